@@ -1,0 +1,46 @@
+cmake_minimum_required(VERSION 3.18)
+project(sm4depth VERSION 0.1.0 LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  # The network is unusably slow without optimisation; tests that run it need Release.
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+set(CMAKE_CXX_FLAGS_RELEASE "-O2 -DNDEBUG")
+
+find_program(CCACHE_PROGRAM ccache)
+if(CCACHE_PROGRAM)
+  set(CMAKE_CXX_COMPILER_LAUNCHER "${CCACHE_PROGRAM}")
+endif()
+
+option(SM4DEPTH_BUILD_TESTS "Build the GoogleTest suite" ON)
+option(SM4DEPTH_BUILD_BENCH "Build the Google Benchmark binaries" ON)
+option(SM4DEPTH_BUILD_SERVER "Build the gRPC server and client" ON)
+
+find_package(Torch REQUIRED)
+find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs)
+find_package(absl REQUIRED)
+find_package(spdlog REQUIRED)
+find_package(CLI11 REQUIRED)
+find_package(Threads REQUIRED)
+
+# Torch's exported flags carry -D_GLIBCXX_USE_CXX11_ABI; keep them on torch users only.
+add_compile_options(-Wall -Wextra)
+
+set(CMAKE_RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/bin)
+add_subdirectory(core)
+if(SM4DEPTH_BUILD_SERVER)
+  add_subdirectory(proto)
+  add_subdirectory(server)
+endif()
+add_subdirectory(client)
+if(SM4DEPTH_BUILD_BENCH)
+  add_subdirectory(bench)
+endif()
+if(SM4DEPTH_BUILD_TESTS)
+  enable_testing()
+  add_subdirectory(tests)
+endif()

@@ -1,0 +1,27 @@
+# libsm4depth_core: the network, weight files, FOV alignment, image decoding and depth encoding.
+# LibTorch stays inside this library: its public headers (include/sm4depth) do not include it.
+add_library(sm4depth_core STATIC
+  checkpoint.cc
+  checkpoint_torch_zip.cc
+  depth_model.cc
+  fov_alignment.cc
+  hsc_decoder.cc
+  image_decode.cc
+  json.cc
+  mapped_file.cc
+  network_config.cc
+  scene_transformer.cc
+  sm4depth_net.cc
+  state_dict.cc
+  swin_backbone.cc
+  zip_archive.cc
+)
+target_include_directories(sm4depth_core
+  PUBLIC ${PROJECT_SOURCE_DIR}/include
+  PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(sm4depth_core
+  PUBLIC absl::status absl::statusor absl::strings absl::str_format absl::span
+         opencv_core opencv_imgproc opencv_imgcodecs Threads::Threads
+  PRIVATE ${TORCH_LIBRARIES})
+target_include_directories(sm4depth_core SYSTEM PRIVATE ${TORCH_INCLUDE_DIRS})
+target_include_directories(sm4depth_core SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})

@@ -1,0 +1,306 @@
+#include "sm4depth/depth_model.h"
+
+#include <ATen/Parallel.h>
+#include <c10/core/InferenceMode.h>
+#include <torch/cuda.h>
+
+#include <algorithm>
+#include <cstring>
+#include <thread>
+
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_split.h"
+#include "infer_config.h"
+#include "sm4depth_net.h"
+#include "state_dict.h"
+
+namespace sm4depth {
+
+const char* PrecisionName(Precision p) {
+  switch (p) {
+    case Precision::kFloat32: return "fp32";
+    case Precision::kFloat16: return "fp16";
+    case Precision::kBFloat16: return "bf16";
+  }
+  return "?";
+}
+
+absl::StatusOr<Precision> ParsePrecision(absl::string_view name) {
+  if (name == "fp32") return Precision::kFloat32;
+  if (name == "fp16") return Precision::kFloat16;
+  if (name == "bf16") return Precision::kBFloat16;
+  return absl::InvalidArgumentError(
+      absl::StrCat("unknown precision '", name, "' (known: fp32, fp16, bf16)"));
+}
+
+std::vector<double> RangeDomainUpperBounds(int k, double z_min, double z_max) {
+  std::vector<double> bounds;
+  double sum = 0;
+  for (int i = 1; i <= k; ++i) {
+    sum += 2.0 * i * (z_max - z_min) / (k * (1.0 + k));
+    bounds.push_back(z_min + sum);
+  }
+  return bounds;
+}
+
+void NormalizeToChw(const cv::Mat& aligned, float* out, bool mirror) {
+  static constexpr float kMean[3] = {0.485f, 0.456f, 0.406f};
+  static constexpr float kStd[3] = {0.229f, 0.224f, 0.225f};
+  const int h = aligned.rows, w = aligned.cols;
+  const size_t plane = static_cast<size_t>(h) * w;
+  for (int y = 0; y < h; ++y) {
+    const float* row = aligned.ptr<float>(y);
+    float* r = out + static_cast<size_t>(y) * w;
+    float* g = r + plane;
+    float* b = g + plane;
+    for (int x = 0; x < w; ++x) {
+      const float* px = row + 3 * (mirror ? w - 1 - x : x);
+      r[x] = (px[0] - kMean[0]) / kStd[0];
+      g[x] = (px[1] - kMean[1]) / kStd[1];
+      b[x] = (px[2] - kMean[2]) / kStd[2];
+    }
+  }
+}
+
+cv::Mat FuseFlipTta(const cv::Mat& d, const cv::Mat& back) {
+  const int w = d.cols;
+  // m(x) = 1 - clamp(20 (x - 0.05), 0, 1) for x = linspace(0, 1, W); m_hat = fliplr(m).
+  std::vector<float> m(w);
+  for (int x = 0; x < w; ++x) {
+    const double t = w > 1 ? static_cast<double>(x) / (w - 1) : 0.0;
+    m[x] = static_cast<float>(1.0 - std::clamp(20.0 * (t - 0.05), 0.0, 1.0));
+  }
+  cv::Mat out(d.rows, w, CV_32F);
+  for (int y = 0; y < d.rows; ++y) {
+    const float* a = d.ptr<float>(y);
+    const float* b = back.ptr<float>(y);
+    float* o = out.ptr<float>(y);
+    for (int x = 0; x < w; ++x) {
+      const float mx = m[x], mh = m[w - 1 - x];
+      o[x] = mh * a[x] + mx * b[x] + (1.0f - mx - mh) * (a[x] + b[x]) * 0.5f;
+    }
+  }
+  return out;
+}
+
+struct DepthModel::Impl {
+  ModelInfo info;
+  torch::Device device{torch::kCPU};
+  Sm4DepthNet net{nullptr};
+};
+
+DepthModel::DepthModel(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+DepthModel::~DepthModel() = default;
+const ModelInfo& DepthModel::info() const { return impl_->info; }
+
+namespace {
+
+// Device, precision and threads, checked before the network is built.
+absl::StatusOr<torch::Device> ResolveDevice(const ModelOptions& options) {
+  if (options.precision != Precision::kFloat32) {
+    return absl::UnimplementedError(absl::StrCat(
+        "precision ", PrecisionName(options.precision), " is not implemented yet; use fp32"));
+  }
+  torch::Device device(torch::kCPU);
+  try {
+    device = torch::Device(options.device);
+  } catch (const std::exception&) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("unknown device '", options.device, "' (use cpu, cuda or cuda:N)"));
+  }
+  if (device.is_cuda()) {
+    if (!torch::cuda::is_available()) {
+      return absl::FailedPreconditionError(absl::StrCat(
+          "device ", options.device, " requested but this LibTorch build has no usable CUDA"));
+    }
+    if (device.has_index() &&
+        device.index() >= static_cast<int>(torch::cuda::device_count())) {
+      return absl::InvalidArgumentError(absl::StrCat("device ", options.device, " does not exist (",
+                                                     torch::cuda::device_count(),
+                                                     " CUDA devices)"));
+    }
+  } else if (!device.is_cpu()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("unsupported device '", options.device, "' (use cpu, cuda or cuda:N)"));
+  }
+  if (options.threads < 0) return absl::InvalidArgumentError("threads must be >= 0");
+  return device;
+}
+
+int ApplyThreads(int requested) {
+  // LibTorch's intra-op pool defaults to one thread on these machines (SPEED.md): set it.
+  int n = requested > 0 ? requested : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
+  at::set_num_threads(n);
+  return n;
+}
+
+absl::StatusOr<std::unique_ptr<DepthModel::Impl>> BuildImpl(const NetworkConfig& config,
+                                                            const ModelOptions& options) {
+  auto device = ResolveDevice(options);
+  if (!device.ok()) return device.status();
+  if (absl::Status st = CheckInputSize(config, options.input_height, options.input_width);
+      !st.ok()) {
+    return st;
+  }
+  auto impl = std::make_unique<DepthModel::Impl>();
+  impl->device = *device;
+  impl->info.config = config;
+  impl->info.variant = VariantName(config);
+  impl->info.device = options.device;
+  impl->info.precision = options.precision;
+  impl->info.input_height = options.input_height;
+  impl->info.input_width = options.input_width;
+  impl->info.threads = ApplyThreads(options.threads);
+  impl->info.range_domain_upper_bounds_m = RangeDomainUpperBounds(config.range_domains);
+  try {
+    impl->net = Sm4DepthNet(config);
+  } catch (const std::exception& e) {
+    return absl::InternalError(absl::StrCat("building the network failed: ", e.what()));
+  }
+  return impl;
+}
+
+absl::Status Finish(DepthModel::Impl& impl) {
+  try {
+    impl.net->eval();
+    impl.net->to(impl.device);
+    impl.net->PrepareForInput(impl.info.input_height, impl.info.input_width);
+  } catch (const std::exception& e) {
+    return absl::InternalError(absl::StrCat("moving the network to ", impl.info.device,
+                                            " failed: ", e.what()));
+  }
+  return absl::OkStatus();
+}
+
+}  // namespace
+
+absl::StatusOr<std::unique_ptr<DepthModel>> DepthModel::Load(const std::string& checkpoint,
+                                                             const ModelOptions& options) {
+  if (auto device = ResolveDevice(options); !device.ok()) return device.status();
+  auto dict = ReadStateDict(checkpoint);
+  if (!dict.ok()) return dict.status();
+  auto config = InferNetworkConfig(*dict);
+  if (!config.ok()) {
+    return absl::InvalidArgumentError(absl::StrCat(checkpoint, ": ", config.status().message()));
+  }
+  auto impl = BuildImpl(*config, options);
+  if (!impl.ok()) return impl.status();
+  if (absl::Status st = LoadStateDict(*(*impl)->net, *dict); !st.ok()) return st;
+  int64_t params = 0;
+  for (const auto& [name, t] : dict->tensors) {
+    if (DTypeIsFloating(t.dtype)) params += t.numel();
+  }
+  (*impl)->info.parameters = params;
+  (*impl)->info.source = checkpoint;
+  (*impl)->info.format = WeightsFormatName(dict->format);
+  if (absl::Status st = Finish(**impl); !st.ok()) return st;
+  return std::unique_ptr<DepthModel>(new DepthModel(std::move(*impl)));
+}
+
+absl::StatusOr<std::unique_ptr<DepthModel>> DepthModel::CreateRandom(absl::string_view spec,
+                                                                     const ModelOptions& options) {
+  std::vector<std::string> parts = absl::StrSplit(spec, ':');
+  uint64_t seed = 0;
+  if (parts.size() > 2 || (parts.size() == 2 && !absl::SimpleAtoi(parts[1], &seed))) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("bad random-weights spec '", spec, "' (use VARIANT[:SEED], e.g. base07:0)"));
+  }
+  auto config = NamedVariant(parts[0]);
+  if (!config.ok()) return config.status();
+  auto impl = BuildImpl(*config, options);
+  if (!impl.ok()) return impl.status();
+  InitializeRandomWeights(*(*impl)->net, seed);
+  int64_t params = 0;
+  for (const auto& p : (*impl)->net->parameters(true)) params += p.numel();
+  for (const auto& b : (*impl)->net->buffers(true)) {
+    if (b.is_floating_point()) params += b.numel();
+  }
+  (*impl)->info.parameters = params;
+  (*impl)->info.source = absl::StrCat("random:", parts[0], ":", seed);
+  (*impl)->info.format = "random";
+  (*impl)->info.random_weights = true;
+  if (absl::Status st = Finish(**impl); !st.ok()) return st;
+  return std::unique_ptr<DepthModel>(new DepthModel(std::move(*impl)));
+}
+
+namespace {
+
+cv::Mat ToMat(const torch::Tensor& map2d) {
+  auto t = map2d.to(torch::kCPU, torch::kFloat32).contiguous();
+  cv::Mat m(static_cast<int>(t.size(0)), static_cast<int>(t.size(1)), CV_32F);
+  std::memcpy(m.data, t.data_ptr<float>(), sizeof(float) * t.numel());
+  return m;
+}
+
+std::vector<float> ToVector(const torch::Tensor& v) {
+  auto t = v.to(torch::kCPU, torch::kFloat32).contiguous();
+  return std::vector<float>(t.data_ptr<float>(), t.data_ptr<float>() + t.numel());
+}
+
+}  // namespace
+
+absl::StatusOr<std::vector<DepthPrediction>> DepthModel::Predict(
+    const std::vector<cv::Mat>& aligned, const std::vector<PredictOptions>& options) {
+  const ModelInfo& info = impl_->info;
+  if (aligned.empty()) return std::vector<DepthPrediction>{};
+  if (!options.empty() && options.size() != aligned.size()) {
+    return absl::InvalidArgumentError("Predict: one PredictOptions per image, or none");
+  }
+  auto opt = [&](size_t i) { return options.empty() ? PredictOptions{} : options[i]; };
+  std::vector<int> mirror_slot(aligned.size(), -1);
+  int batch = static_cast<int>(aligned.size());
+  for (size_t i = 0; i < aligned.size(); ++i) {
+    const cv::Mat& a = aligned[i];
+    if (a.type() != CV_32FC3 || a.rows != info.input_height || a.cols != info.input_width) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "Predict: image ", i, " must be CV_32FC3 ", info.input_width, "x", info.input_height,
+          ", got type ", a.type(), " ", a.cols, "x", a.rows));
+    }
+    if (opt(i).flip_tta) mirror_slot[i] = batch++;
+  }
+  try {
+    c10::InferenceMode guard;
+    const int64_t h = info.input_height, w = info.input_width;
+    auto input = torch::empty({batch, 3, h, w}, torch::kFloat32);
+    float* base = input.data_ptr<float>();
+    const size_t per_image = static_cast<size_t>(3 * h * w);
+    for (size_t i = 0; i < aligned.size(); ++i) {
+      NormalizeToChw(aligned[i], base + i * per_image, false);
+      if (mirror_slot[i] >= 0) NormalizeToChw(aligned[i], base + mirror_slot[i] * per_image, true);
+    }
+    NetworkOutput out = impl_->net->forward(input.to(impl_->device));
+    auto depth = out.depth.to(torch::kCPU).contiguous();
+    auto centers = out.bin_centers.to(torch::kCPU);
+    auto probs = out.domain_probabilities.to(torch::kCPU);
+    std::vector<DepthPrediction> results(aligned.size());
+    for (size_t i = 0; i < aligned.size(); ++i) {
+      DepthPrediction& r = results[i];
+      r.depth = ToMat(depth[i][0]);
+      if (mirror_slot[i] >= 0) {
+        cv::Mat back = ToMat(depth[mirror_slot[i]][0].flip({1}));
+        r.depth = FuseFlipTta(r.depth, back);
+      }
+      if (opt(i).stage_depths) {
+        for (int s = 0; s < 4; ++s) r.stage_depths[s] = ToMat(out.stage[s][i][0]);
+      }
+      r.bin_centers = ToVector(centers[i]);
+      r.range_domain_probabilities = ToVector(probs[i]);
+    }
+    return results;
+  } catch (const std::exception& e) {
+    return absl::InternalError(absl::StrCat("network forward failed: ", e.what()));
+  }
+}
+
+absl::Status DepthModel::Warmup(int max_batch_size) {
+  cv::Mat grey(impl_->info.input_height, impl_->info.input_width, CV_32FC3,
+               cv::Scalar(0.5, 0.5, 0.5));
+  for (int b = 1; b <= max_batch_size; ++b) {
+    auto r = Predict(std::vector<cv::Mat>(b, grey));
+    if (!r.ok()) return r.status();
+  }
+  return absl::OkStatus();
+}
+
+}  // namespace sm4depth

@@ -1,0 +1,128 @@
+#include "hsc_decoder.h"
+
+#include <ATen/ATen.h>
+#include <torch/nn/functional/upsampling.h>
+
+namespace sm4depth {
+namespace F = torch::nn::functional;
+
+namespace {
+
+torch::nn::Conv2d Conv3x3(int in, int out, bool bias) {
+  return torch::nn::Conv2d(torch::nn::Conv2dOptions(in, out, 3).padding(1).bias(bias));
+}
+torch::nn::BatchNorm2d BatchNorm(int channels) {
+  return torch::nn::BatchNorm2d(torch::nn::BatchNormOptions(channels).eps(1e-5));
+}
+// Every bilinear resize of the decoder uses align_corners=True (TRAP).
+torch::Tensor Resize(const torch::Tensor& x, int64_t h, int64_t w) {
+  return F::interpolate(x, F::InterpolateFuncOptions()
+                               .size(std::vector<int64_t>{h, w})
+                               .mode(torch::kBilinear)
+                               .align_corners(true));
+}
+
+}  // namespace
+
+torch::Tensor PredictHead(const torch::Tensor& logits, const torch::Tensor& centers) {
+  const int64_t b = logits.size(0), n = logits.size(1), h = logits.size(2), w = logits.size(3);
+  auto prob = logits.softmax(1).view({b, n, h * w});
+  return torch::bmm(centers.view({b, 1, n}), prob).view({b, 1, h, w});
+}
+
+ResidualConvUnitImpl::ResidualConvUnitImpl(int channels) {
+  conv1_ = register_module("conv1", Conv3x3(channels, channels, false));
+  conv2_ = register_module("conv2", Conv3x3(channels, channels, false));
+  bn1_ = register_module("bn1", BatchNorm(channels));
+  bn2_ = register_module("bn2", BatchNorm(channels));
+}
+
+torch::Tensor ResidualConvUnitImpl::forward(const torch::Tensor& x) {
+  auto y = bn1_(conv1_(torch::relu(x)));
+  y = bn2_(conv2_(torch::relu(y)));
+  return y + x;
+}
+
+ResRefineModuleImpl::ResRefineModuleImpl(int in_channels, int hidden, int bins) {
+  conv_out_ = register_module("conv_out", Conv3x3(in_channels, bins, true));
+  auto rrm = register_module("rrm", std::make_shared<torch::nn::Module>());
+  rrm0_ = rrm->register_module("0", Conv3x3(in_channels, hidden, false));
+  rrm1_ = rrm->register_module("1", BatchNorm(hidden));
+  rrm3_ = rrm->register_module("3", Conv3x3(hidden, hidden, false));
+  rrm4_ = rrm->register_module("4", BatchNorm(hidden));
+  rrm6_ = rrm->register_module("6", Conv3x3(hidden, in_channels, false));
+}
+
+torch::Tensor ResRefineModuleImpl::forward(const torch::Tensor& features,
+                                           const torch::Tensor& depth) {
+  auto z = torch::cat({features, Resize(depth, features.size(2), features.size(3))}, 1);
+  auto y = torch::relu(rrm1_(rrm0_(z)));
+  y = torch::relu(rrm4_(rrm3_(y)));
+  return conv_out_(rrm6_(y) + z);
+}
+
+RefineStageImpl::RefineStageImpl(int channels, int refine_hidden, int out_channels,
+                                 int conv_f_in, int bins) {
+  rcu1_ = register_module("resConfUnit1", ResidualConvUnit(channels));
+  rcu2_ = register_module("resConfUnit2", ResidualConvUnit(channels));
+  rrm_ = register_module("RRM", ResRefineModule(channels + 1, refine_hidden, bins));
+  conv_out_ = register_module("conv_out", Conv3x3(channels, out_channels, true));
+  // conv_f exists in every stage but only refinenet4's is used (it takes d4 channels).
+  conv_f_ = register_module("conv_f", Conv3x3(conv_f_in, bins, true));
+}
+
+std::array<torch::Tensor, 2> RefineStageImpl::ForwardFirst(const torch::Tensor& x,
+                                                           const torch::Tensor& centers,
+                                                           std::array<int64_t, 2> next_grid) {
+  auto y = rcu2_(x);
+  auto depth = PredictHead(conv_f_(y), centers);
+  return {conv_out_(Resize(y, next_grid[0], next_grid[1])), depth};
+}
+
+std::array<torch::Tensor, 2> RefineStageImpl::ForwardRefine(const torch::Tensor& x,
+                                                            const torch::Tensor& skip,
+                                                            const torch::Tensor& previous_depth,
+                                                            const torch::Tensor& centers,
+                                                            std::array<int64_t, 2> next_grid) {
+  auto y = rcu2_(x + rcu1_(skip));
+  auto depth = PredictHead(rrm_(y, previous_depth), centers);
+  return {conv_out_(Resize(y, next_grid[0], next_grid[1])), depth};
+}
+
+HscDecoderImpl::HscDecoderImpl(const NetworkConfig& config) {
+  auto skip = register_module("skip_connect", std::make_shared<torch::nn::Module>());
+  for (int i = 0; i < 4; ++i) {
+    // conv{i+1} maps backbone stage i (C << i channels; f4' has 8C) to decoder width d_{i+1}.
+    const int d = config.decoder[3 - i];
+    skip_[i] = skip->register_module("conv" + std::to_string(i + 1),
+                                     Conv3x3(config.embed_dim << i, d, true));
+  }
+  for (int i = 3; i >= 0; --i) {
+    const int d = config.decoder[3 - i];
+    const int out = i == 0 ? config.decoder_last : config.decoder[4 - i];
+    refine_[i] = register_module("refinenet" + std::to_string(i + 1),
+                                 RefineStage(d, config.stage_refine_hidden[3 - i], out,
+                                             config.decoder[0], config.bins));
+  }
+  refine_out_ = register_module(
+      "refine_out", ResRefineModule(config.decoder_last + 1, config.refine_hidden, config.bins));
+}
+
+DecoderOutput HscDecoderImpl::forward(const std::array<torch::Tensor, 4>& f,
+                                      const torch::Tensor& centers,
+                                      std::array<int64_t, 2> input_size) {
+  auto grid = [&](int i) { return std::array<int64_t, 2>{f[i].size(2), f[i].size(3)}; };
+  DecoderOutput out;
+  // Upsampling targets follow the feature grids (the authors hard-code them for 424 x 564).
+  auto [x4, r4] = refine_[3]->ForwardFirst(skip_[3](f[3]), centers, grid(2));
+  auto [x3, r3] = refine_[2]->ForwardRefine(x4, skip_[2](f[2]), r4, centers, grid(1));
+  auto [x2, r2] = refine_[1]->ForwardRefine(x3, skip_[1](f[1]), r3, centers, grid(0));
+  const std::array<int64_t, 2> twice = {2 * f[0].size(2), 2 * f[0].size(3)};
+  auto [x1, r1] = refine_[0]->ForwardRefine(x2, skip_[0](f[0]), r2, centers, twice);
+  auto depth = PredictHead(refine_out_(x1, r1), centers);
+  out.depth = Resize(depth, input_size[0], input_size[1]);
+  out.stage = {r4, r3, r2, r1};
+  return out;
+}
+
+}  // namespace sm4depth

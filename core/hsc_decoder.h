@@ -1,0 +1,89 @@
+// The HSC decoder (MODEL.md): skip convolutions, four refine stages that each predict a depth
+// map from the fused bin centres, and the final refine module. Names equal the checkpoint's
+// keys under "decoder.".
+#ifndef SM4DEPTH_CORE_HSC_DECODER_H_
+#define SM4DEPTH_CORE_HSC_DECODER_H_
+
+#include <torch/nn/module.h>
+#include <torch/nn/modules/batchnorm.h>
+#include <torch/nn/modules/container/modulelist.h>
+#include <torch/nn/modules/conv.h>
+
+#include <array>
+#include <vector>
+
+#include "sm4depth/network_config.h"
+
+namespace sm4depth {
+
+// Residual conv unit. TRAP: the skip adds the pre-activation input, and the activation is
+// nn.LeakyReLU(False), i.e. slope 0: a ReLU.
+class ResidualConvUnitImpl : public torch::nn::Module {
+ public:
+  explicit ResidualConvUnitImpl(int channels);
+  torch::Tensor forward(const torch::Tensor& x);
+
+ private:
+  torch::nn::Conv2d conv1_{nullptr}, conv2_{nullptr};
+  torch::nn::BatchNorm2d bn1_{nullptr}, bn2_{nullptr};
+};
+TORCH_MODULE(ResidualConvUnit);
+
+// Refine module: concatenates the depth map (resized to the features' grid) and predicts bin
+// logits through a residual conv stack.
+class ResRefineModuleImpl : public torch::nn::Module {
+ public:
+  ResRefineModuleImpl(int in_channels, int hidden, int bins);
+  torch::Tensor forward(const torch::Tensor& features, const torch::Tensor& depth);
+
+ private:
+  torch::nn::Conv2d conv_out_{nullptr};
+  torch::nn::Conv2d rrm0_{nullptr}, rrm3_{nullptr}, rrm6_{nullptr};
+  torch::nn::BatchNorm2d rrm1_{nullptr}, rrm4_{nullptr};
+};
+TORCH_MODULE(ResRefineModule);
+
+class RefineStageImpl : public torch::nn::Module {
+ public:
+  RefineStageImpl(int channels, int refine_hidden, int out_channels, int conv_f_in, int bins);
+  // The deepest stage: depth from conv_f. Returns {upsampled + conv_out features, depth}.
+  std::array<torch::Tensor, 2> ForwardFirst(const torch::Tensor& x, const torch::Tensor& centers,
+                                            std::array<int64_t, 2> next_grid);
+  // The other stages: fuse the skip, refine the previous depth.
+  std::array<torch::Tensor, 2> ForwardRefine(const torch::Tensor& x, const torch::Tensor& skip,
+                                             const torch::Tensor& previous_depth,
+                                             const torch::Tensor& centers,
+                                             std::array<int64_t, 2> next_grid);
+
+ private:
+  ResidualConvUnit rcu1_{nullptr}, rcu2_{nullptr};
+  ResRefineModule rrm_{nullptr};
+  torch::nn::Conv2d conv_out_{nullptr}, conv_f_{nullptr};
+};
+TORCH_MODULE(RefineStage);
+
+struct DecoderOutput {
+  torch::Tensor depth;                 // (B, 1, H, W) at the input size
+  std::array<torch::Tensor, 4> stage;  // r4, r3, r2, r1
+};
+
+class HscDecoderImpl : public torch::nn::Module {
+ public:
+  explicit HscDecoderImpl(const NetworkConfig& config);
+  // f1..f3 from the backbone, f4' from the scene transformer, centres (B, N).
+  DecoderOutput forward(const std::array<torch::Tensor, 4>& features, const torch::Tensor& centers,
+                        std::array<int64_t, 2> input_size);
+
+ private:
+  std::array<torch::nn::Conv2d, 4> skip_{nullptr, nullptr, nullptr, nullptr};  // conv1..conv4
+  std::array<RefineStage, 4> refine_{nullptr, nullptr, nullptr, nullptr};      // refinenet1..4
+  ResRefineModule refine_out_{nullptr};
+};
+TORCH_MODULE(HscDecoder);
+
+// sum_n softmax_n(logits) * c_n over the N channels: (B, N, h, w) x (B, N) -> (B, 1, h, w).
+torch::Tensor PredictHead(const torch::Tensor& logits, const torch::Tensor& centers);
+
+}  // namespace sm4depth
+
+#endif  // SM4DEPTH_CORE_HSC_DECODER_H_

@@ -1,0 +1,322 @@
+#include "state_dict.h"
+
+#include <cstring>
+#include <fstream>
+
+#include "absl/strings/match.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
+#include "sm4depth/json.h"
+#include "zip_archive.h"
+
+namespace sm4depth {
+
+int DTypeSize(DType t) {
+  switch (t) {
+    case DType::kFloat64: case DType::kInt64: return 8;
+    case DType::kFloat32: case DType::kInt32: return 4;
+    case DType::kFloat16: case DType::kBFloat16: case DType::kInt16: return 2;
+    case DType::kInt8: case DType::kUInt8: case DType::kBool: return 1;
+  }
+  return 1;
+}
+
+bool DTypeIsFloating(DType t) {
+  return t == DType::kFloat32 || t == DType::kFloat64 || t == DType::kFloat16 ||
+         t == DType::kBFloat16;
+}
+
+namespace {
+struct DTypeName {
+  DType dtype;
+  const char* name;
+};
+constexpr DTypeName kSafetensorsNames[] = {
+    {DType::kFloat32, "F32"}, {DType::kFloat64, "F64"}, {DType::kFloat16, "F16"},
+    {DType::kBFloat16, "BF16"}, {DType::kInt64, "I64"}, {DType::kInt32, "I32"},
+    {DType::kInt16, "I16"}, {DType::kInt8, "I8"}, {DType::kUInt8, "U8"}, {DType::kBool, "BOOL"},
+};
+}  // namespace
+
+const char* DTypeSafetensorsName(DType t) {
+  for (const auto& e : kSafetensorsNames) {
+    if (e.dtype == t) return e.name;
+  }
+  return "?";
+}
+
+std::optional<DType> DTypeFromSafetensorsName(absl::string_view name) {
+  for (const auto& e : kSafetensorsNames) {
+    if (name == e.name) return e.dtype;
+  }
+  return std::nullopt;
+}
+
+const char* WeightsFormatName(WeightsFormat f) {
+  return f == WeightsFormat::kTorchZip ? "torch-zip" : "safetensors";
+}
+
+int64_t TensorRecord::numel() const {
+  int64_t n = 1;
+  for (int64_t s : shape) n *= s;
+  return n;
+}
+
+bool TensorRecord::is_contiguous() const {
+  int64_t expected = 1;
+  for (size_t d = shape.size(); d-- > 0;) {
+    if (shape[d] != 1 && strides[d] != expected) return false;
+    expected *= shape[d];
+  }
+  return true;
+}
+
+void TensorRecord::CopyContiguous(uint8_t* dst) const {
+  const int64_t esize = DTypeSize(dtype);
+  const int64_t n = numel();
+  if (n == 0) return;
+  const uint8_t* base = storage + storage_offset * esize;
+  if (is_contiguous()) {
+    std::memcpy(dst, base, static_cast<size_t>(n * esize));
+    return;
+  }
+  std::vector<int64_t> idx(shape.size(), 0);
+  for (int64_t i = 0; i < n; ++i) {
+    int64_t off = 0;
+    for (size_t d = 0; d < shape.size(); ++d) off += idx[d] * strides[d];
+    std::memcpy(dst + i * esize, base + off * esize, static_cast<size_t>(esize));
+    for (size_t d = shape.size(); d-- > 0;) {
+      if (++idx[d] < shape[d]) break;
+      idx[d] = 0;
+    }
+  }
+}
+
+std::string ShapeString(const std::vector<int64_t>& shape) {
+  return absl::StrCat("[", absl::StrJoin(shape, ", "), "]");
+}
+
+const TensorRecord* StateDict::Find(const std::string& name) const {
+  auto it = index_.find(name);
+  return it == index_.end() ? nullptr : &tensors[it->second].second;
+}
+
+void StateDict::BuildIndex() {
+  index_.clear();
+  for (size_t i = 0; i < tensors.size(); ++i) index_[tensors[i].first] = i;
+}
+
+namespace {
+
+// Every element a tensor can address must lie inside its storage.
+absl::Status CheckExtent(const std::string& path, const std::string& name, const TensorRecord& t) {
+  if (t.shape.size() > 8) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": tensor ", name, " has rank ",
+                                                   t.shape.size()));
+  }
+  int64_t last = t.storage_offset;
+  if (t.storage_offset < 0) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": tensor ", name, ": negative offset"));
+  }
+  bool empty = false;
+  for (size_t d = 0; d < t.shape.size(); ++d) {
+    if (t.shape[d] < 0 || t.strides[d] < 0 || t.shape[d] > (int64_t{1} << 40) ||
+        t.strides[d] > (int64_t{1} << 40)) {
+      return absl::InvalidArgumentError(absl::StrCat(path, ": tensor ", name, " has shape ",
+                                                     ShapeString(t.shape), " and strides ",
+                                                     ShapeString(t.strides)));
+    }
+    if (t.shape[d] == 0) empty = true;
+    else last += (t.shape[d] - 1) * t.strides[d];
+  }
+  if (!empty) {
+    uint64_t end = static_cast<uint64_t>(last + 1) * DTypeSize(t.dtype);
+    if (end > t.storage_bytes) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          path, ": tensor ", name, " ", ShapeString(t.shape), " reaches byte ", end,
+          " of a storage of ", t.storage_bytes, " bytes (truncated or corrupt file)"));
+    }
+  }
+  return absl::OkStatus();
+}
+
+constexpr uint8_t kLegacyMagic[] = {0x80, 0x02, 0x8a, 0x0a, 0x6c, 0xfc, 0x9c, 0x46, 0xf9, 0x20};
+
+}  // namespace
+
+absl::StatusOr<StateDict> ReadStateDict(const std::string& path) {
+  auto file = MappedFile::Open(path);
+  if (!file.ok()) return file.status();
+  absl::string_view head = (*file)->view().substr(0, 16);
+  absl::StatusOr<StateDict> dict;
+  if (LooksLikeZip(head)) {
+    dict = ReadTorchZipCheckpoint(*file);
+  } else if (head.size() >= sizeof(kLegacyMagic) &&
+             std::memcmp(head.data(), kLegacyMagic, sizeof(kLegacyMagic)) == 0) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        path, ": legacy (pre-1.6) torch.save format is not supported; re-save it in Python "
+              "with torch.save(torch.load(path), new_path) under PyTorch >= 1.6, or convert it "
+              "to safetensors"));
+  } else if (head.size() >= 9 && head[8] == '{') {
+    dict = ReadSafetensors(*file);
+  } else if (head.size() < 9) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        path, ": file of ", (*file)->size(), " bytes is too short to be a checkpoint"));
+  } else {
+    return absl::InvalidArgumentError(absl::StrCat(
+        path, ": not a checkpoint: neither a torch.save zip archive nor a safetensors file"));
+  }
+  if (!dict.ok()) return dict.status();
+  if (dict->tensors.empty()) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": the checkpoint holds no tensors"));
+  }
+  bool all_prefixed = true;
+  for (const auto& [name, t] : dict->tensors) {
+    all_prefixed = all_prefixed && absl::StartsWith(name, "module.");
+    if (absl::Status st = CheckExtent(path, name, t); !st.ok()) return st;
+  }
+  if (all_prefixed) {
+    for (auto& [name, t] : dict->tensors) name = name.substr(std::strlen("module."));
+    dict->stripped_module_prefix = true;
+  }
+  std::map<std::string, int> seen;
+  for (const auto& [name, t] : dict->tensors) {
+    if (++seen[name] > 1) {
+      return absl::InvalidArgumentError(absl::StrCat(path, ": key ", name, " appears twice"));
+    }
+  }
+  dict->BuildIndex();
+  return dict;
+}
+
+// ---- safetensors ---------------------------------------------------------------------------
+
+absl::StatusOr<StateDict> ReadSafetensors(std::shared_ptr<const MappedFile> file) {
+  const std::string& path = file->path();
+  const uint8_t* d = file->data();
+  const uint64_t n = file->size();
+  auto bad = [&](const std::string& what) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": bad safetensors file: ", what));
+  };
+  if (n < 8) return bad("shorter than its 8-byte header length");
+  uint64_t header_len = 0;
+  for (int k = 0; k < 8; ++k) header_len |= static_cast<uint64_t>(d[k]) << (8 * k);
+  if (header_len > n - 8) {
+    return bad(absl::StrCat("header of ", header_len, " bytes but the file has ", n - 8,
+                            " after the length (truncated?)"));
+  }
+  if (header_len > (100u << 20)) return bad("header larger than 100 MiB");
+  auto header = ParseJson(
+      absl::string_view(reinterpret_cast<const char*>(d + 8), header_len), JsonParseLimits{8});
+  if (!header.ok()) return bad(std::string(header.status().message()));
+  if (!header->is_object()) return bad("header is not a JSON object");
+  const uint8_t* data = d + 8 + header_len;
+  const uint64_t data_size = n - 8 - header_len;
+
+  StateDict out;
+  out.format = WeightsFormat::kSafetensors;
+  out.file = file;
+  for (const auto& [name, entry] : header->as_object()) {
+    if (name == "__metadata__") {
+      if (!entry.is_object()) return bad("__metadata__ is not an object");
+      for (const auto& [k, v] : entry.as_object()) {
+        if (!v.is_string()) return bad("__metadata__ values must be strings");
+        out.metadata[k] = v.as_string();
+      }
+      continue;
+    }
+    const JsonValue* dtype = entry.Find("dtype");
+    const JsonValue* shape = entry.Find("shape");
+    const JsonValue* offsets = entry.Find("data_offsets");
+    if (!entry.is_object() || !dtype || !dtype->is_string() || !shape || !shape->is_array() ||
+        !offsets || !offsets->is_array() || offsets->as_array().size() != 2) {
+      return bad(absl::StrCat("entry ", name, " lacks dtype, shape or data_offsets"));
+    }
+    auto dt = DTypeFromSafetensorsName(dtype->as_string());
+    if (!dt) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          path, ": tensor ", name, " has dtype ", dtype->as_string(),
+          ", which the loader does not know (known: F32, F64, F16, BF16, I64, I32, I16, I8, U8, "
+          "BOOL)"));
+    }
+    TensorRecord t;
+    t.dtype = *dt;
+    for (const JsonValue& s : shape->as_array()) {
+      if (!s.is_int() || s.as_int() < 0 || s.as_int() > (int64_t{1} << 40)) {
+        return bad(absl::StrCat("entry ", name, " has a bad shape"));
+      }
+      t.shape.push_back(s.as_int());
+    }
+    if (t.shape.size() > 8) return bad(absl::StrCat("entry ", name, " has rank > 8"));
+    t.strides.assign(t.shape.size(), 1);
+    for (size_t k = t.shape.size(); k-- > 1;) t.strides[k - 1] = t.strides[k] * t.shape[k];
+    const JsonValue& b = offsets->as_array()[0];
+    const JsonValue& e = offsets->as_array()[1];
+    if (!b.is_int() || !e.is_int() || b.as_int() < 0 || e.as_int() < b.as_int()) {
+      return bad(absl::StrCat("entry ", name, " has bad data_offsets"));
+    }
+    uint64_t begin = static_cast<uint64_t>(b.as_int());
+    uint64_t end = static_cast<uint64_t>(e.as_int());
+    if (end > data_size) {
+      return bad(absl::StrCat("entry ", name, " ends at byte ", end, " of ", data_size,
+                              " data bytes (truncated?)"));
+    }
+    uint64_t expect = static_cast<uint64_t>(t.numel()) * DTypeSize(t.dtype);
+    if (end - begin != expect) {
+      return bad(absl::StrCat("entry ", name, " ", ShapeString(t.shape), " ",
+                              dtype->as_string(), " needs ", expect, " bytes, data_offsets span ",
+                              end - begin));
+    }
+    t.storage = data + begin;
+    t.storage_bytes = end - begin;
+    out.tensors.emplace_back(name, std::move(t));
+  }
+  return out;
+}
+
+absl::Status WriteSafetensors(const StateDict& dict, const std::string& path,
+                              const std::map<std::string, std::string>& metadata) {
+  JsonValue header;
+  if (!metadata.empty()) {
+    JsonValue meta;
+    for (const auto& [k, v] : metadata) meta.Set(k, v);
+    header.Set("__metadata__", std::move(meta));
+  }
+  uint64_t offset = 0;
+  for (const auto& [name, t] : dict.tensors) {
+    uint64_t bytes = static_cast<uint64_t>(t.numel()) * DTypeSize(t.dtype);
+    JsonValue entry;
+    entry.Set("dtype", DTypeSafetensorsName(t.dtype));
+    entry.Set("shape", JsonValue::FromVector(t.shape));
+    entry.Set("data_offsets", JsonValue(JsonValue::Array{JsonValue(offset),
+                                                         JsonValue(offset + bytes)}));
+    header.Set(name, std::move(entry));
+    offset += bytes;
+  }
+  std::string text = header.Dump();
+  // The data section starts 8-byte aligned, as the reference implementation writes it.
+  while ((8 + text.size()) % 8 != 0) text.push_back(' ');
+  std::string tmp = path + ".partial";
+  {
+    std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
+    if (!f) return absl::InvalidArgumentError(absl::StrCat("cannot write ", tmp));
+    uint8_t len[8];
+    for (int k = 0; k < 8; ++k) len[k] = static_cast<uint8_t>(text.size() >> (8 * k));
+    f.write(reinterpret_cast<const char*>(len), 8);
+    f.write(text.data(), static_cast<std::streamsize>(text.size()));
+    std::vector<uint8_t> buf;
+    for (const auto& [name, t] : dict.tensors) {
+      buf.resize(static_cast<size_t>(t.numel()) * DTypeSize(t.dtype));
+      t.CopyContiguous(buf.data());
+      f.write(reinterpret_cast<const char*>(buf.data()), static_cast<std::streamsize>(buf.size()));
+    }
+    f.flush();
+    if (!f) return absl::InternalError(absl::StrCat("write to ", tmp, " failed (disk full?)"));
+  }
+  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
+    return absl::InternalError(absl::StrCat("cannot rename ", tmp, " to ", path));
+  }
+  return absl::OkStatus();
+}
+
+}  // namespace sm4depth

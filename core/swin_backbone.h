@@ -1,0 +1,103 @@
+// Swin-V1 backbone, the detection/segmentation flavour the authors use (MODEL.md). Module and
+// parameter names equal the checkpoint's keys under "backbone.".
+#ifndef SM4DEPTH_CORE_SWIN_BACKBONE_H_
+#define SM4DEPTH_CORE_SWIN_BACKBONE_H_
+
+#include <torch/nn/module.h>
+#include <torch/nn/modules/container/modulelist.h>
+#include <torch/nn/modules/conv.h>
+#include <torch/nn/modules/linear.h>
+#include <torch/nn/modules/normalization.h>
+
+#include <array>
+#include <map>
+#include <utility>
+
+#include "sm4depth/network_config.h"
+
+namespace sm4depth {
+
+class WindowAttentionImpl : public torch::nn::Module {
+ public:
+  WindowAttentionImpl(int dim, int heads, int window);
+  // windows: (num_windows * B, w*w, C); bias: (1 or num_windows, heads, w*w, w*w), the relative
+  // position bias with the shift mask folded in where the block is shifted.
+  torch::Tensor forward(const torch::Tensor& windows, const torch::Tensor& bias);
+  // The relative position bias gathered from the table: (heads, w*w, w*w).
+  torch::Tensor RelativePositionBias() const;
+
+ private:
+  int heads_, window_;
+  double scale_;
+  torch::nn::Linear qkv_{nullptr}, proj_{nullptr};
+  torch::Tensor relative_position_bias_table_, relative_position_index_;
+};
+TORCH_MODULE(WindowAttention);
+
+class SwinBlockImpl : public torch::nn::Module {
+ public:
+  SwinBlockImpl(int dim, int heads, int window, int shift);
+  // x: (B, H*W, C). bias: see WindowAttention; built by SwinStage for this block's grid.
+  torch::Tensor forward(const torch::Tensor& x, int height, int width, const torch::Tensor& bias);
+  int shift() const { return shift_; }
+  WindowAttention& attn() { return attn_; }
+
+ private:
+  int window_, shift_;
+  torch::nn::LayerNorm norm1_{nullptr}, norm2_{nullptr};
+  WindowAttention attn_{nullptr};
+  torch::nn::Linear fc1_{nullptr}, fc2_{nullptr};
+};
+TORCH_MODULE(SwinBlock);
+
+class PatchMergingImpl : public torch::nn::Module {
+ public:
+  explicit PatchMergingImpl(int dim);
+  torch::Tensor forward(const torch::Tensor& x, int height, int width);
+
+ private:
+  torch::nn::Linear reduction_{nullptr};
+  torch::nn::LayerNorm norm_{nullptr};
+};
+TORCH_MODULE(PatchMerging);
+
+class SwinStageImpl : public torch::nn::Module {
+ public:
+  SwinStageImpl(int dim, int depth, int heads, int window, bool downsample);
+  // Returns the stage output (B, H*W, C) before merging.
+  torch::Tensor forward(torch::Tensor x, int height, int width);
+  torch::Tensor Downsample(const torch::Tensor& x, int height, int width);
+  // Precomputes each block's bias (relative position bias plus shift mask) for one grid, so a
+  // forward at that grid does no index gathering or mask building.
+  void PrepareForGrid(int height, int width);
+
+ private:
+  std::vector<torch::Tensor> BlockBiases(int height, int width);
+
+  int window_;
+  torch::nn::ModuleList blocks_;
+  PatchMerging downsample_{nullptr};
+  std::pair<int, int> prepared_grid_{-1, -1};
+  std::vector<torch::Tensor> prepared_biases_;
+};
+TORCH_MODULE(SwinStage);
+
+class SwinBackboneImpl : public torch::nn::Module {
+ public:
+  explicit SwinBackboneImpl(const NetworkConfig& config);
+  // images: (B, 3, H, W) normalised. Returns f_1..f_4 as (B, C_i, H_i, W_i).
+  std::array<torch::Tensor, 4> forward(const torch::Tensor& images);
+  void PrepareForInput(int height, int width);
+
+ private:
+  NetworkConfig config_;
+  torch::nn::Conv2d patch_proj_{nullptr};
+  torch::nn::LayerNorm patch_norm_{nullptr};
+  std::array<SwinStage, 4> stages_{nullptr, nullptr, nullptr, nullptr};
+  std::array<torch::nn::LayerNorm, 4> out_norms_{nullptr, nullptr, nullptr, nullptr};
+};
+TORCH_MODULE(SwinBackbone);
+
+}  // namespace sm4depth
+
+#endif  // SM4DEPTH_CORE_SWIN_BACKBONE_H_

@@ -1,0 +1,105 @@
+// The SM4Depth network behind a plain interface: load a checkpoint (or seeded random weights),
+// run batches of FOV-aligned images, get metric depth, bin centres and range-domain
+// probabilities. No LibTorch types here; the implementation lives in core/.
+#ifndef SM4DEPTH_DEPTH_MODEL_H_
+#define SM4DEPTH_DEPTH_MODEL_H_
+
+#include <array>
+#include <cstdint>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include <opencv2/core/mat.hpp>
+
+#include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
+#include "sm4depth/fov_alignment.h"
+#include "sm4depth/network_config.h"
+
+namespace sm4depth {
+
+enum class Precision { kFloat32, kFloat16, kBFloat16 };
+const char* PrecisionName(Precision p);  // fp32, fp16, bf16
+absl::StatusOr<Precision> ParsePrecision(absl::string_view name);
+
+struct ModelOptions {
+  std::string device = "cpu";  // cpu, cuda, cuda:N
+  Precision precision = Precision::kFloat32;
+  int threads = 0;  // intra-op threads; 0: one per core
+  int input_height = kAlignedHeight;
+  int input_width = kAlignedWidth;
+};
+
+struct ModelInfo {
+  std::string variant;     // base07, large07, tiny, custom
+  NetworkConfig config;
+  int64_t parameters = 0;  // floating elements in the checkpoint (unused modules included)
+  std::string source;      // checkpoint path, or "random:<variant>:<seed>"
+  std::string format;      // torch-zip, safetensors, random
+  bool random_weights = false;
+  std::string device;
+  Precision precision = Precision::kFloat32;
+  int input_height = kAlignedHeight;
+  int input_width = kAlignedWidth;
+  int threads = 1;
+  std::vector<double> range_domain_upper_bounds_m;
+};
+
+struct PredictOptions {
+  bool flip_tta = false;      // MODEL.md's flip test-time augmentation
+  bool stage_depths = false;  // also return r4..r1
+};
+
+struct DepthPrediction {
+  cv::Mat depth;                      // CV_32F, input size, metres (flip-fused when asked)
+  std::array<cv::Mat, 4> stage_depths;  // r4, r3, r2, r1 of the unflipped pass, when asked
+  std::vector<float> bin_centers;       // N, metres
+  std::vector<float> range_domain_probabilities;  // K, sums to 1
+};
+
+// Thread-compatible: Predict may be called from one thread at a time (the service's device
+// worker). The intra-op thread count is process-wide in LibTorch; creating a model sets it.
+class DepthModel {
+ public:
+  // Loads a torch.save zip or safetensors checkpoint; the variant is read from its shapes.
+  static absl::StatusOr<std::unique_ptr<DepthModel>> Load(const std::string& checkpoint,
+                                                          const ModelOptions& options);
+  // "VARIANT[:SEED]" (base07, large07, tiny; seed 0 by default): an explicitly labelled,
+  // deterministic randomly initialised network.
+  static absl::StatusOr<std::unique_ptr<DepthModel>> CreateRandom(absl::string_view spec,
+                                                                  const ModelOptions& options);
+  ~DepthModel();
+  DepthModel(const DepthModel&) = delete;
+  DepthModel& operator=(const DepthModel&) = delete;
+
+  const ModelInfo& info() const;
+
+  // One network pass over the batch (flip-TTA frames add their mirror to the same pass).
+  // aligned: RGB CV_32FC3 at the input size, values in [0, 1], as AlignImage makes them.
+  // options: one per image, or empty for defaults.
+  absl::StatusOr<std::vector<DepthPrediction>> Predict(
+      const std::vector<cv::Mat>& aligned, const std::vector<PredictOptions>& options = {});
+  // Runs every batch size from 1 to max_batch_size once, so first requests are not slow.
+  absl::Status Warmup(int max_batch_size);
+
+  struct Impl;  // opaque: defined in core/depth_model.cc
+
+ private:
+  explicit DepthModel(std::unique_ptr<Impl> impl);
+  std::unique_ptr<Impl> impl_;
+};
+
+// The network's input for one aligned image: 3 planes of H x W, ImageNet mean/std normalised.
+// With mirror, columns are reversed (the flip-TTA pass).
+void NormalizeToChw(const cv::Mat& aligned_rgb, float* out, bool mirror = false);
+
+// Flip-TTA fusion (MODEL.md): d is the plain pass, d_flipped_back the mirrored pass flipped back.
+cv::Mat FuseFlipTta(const cv::Mat& d, const cv::Mat& d_flipped_back);
+
+// Upper bounds of the K nested range domains (the paper's eq. 5): 8, 24, 48, 80 m for K = 4.
+std::vector<double> RangeDomainUpperBounds(int k, double z_min = 0.0, double z_max = 80.0);
+
+}  // namespace sm4depth
+
+#endif  // SM4DEPTH_DEPTH_MODEL_H_

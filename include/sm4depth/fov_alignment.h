@@ -1,0 +1,95 @@
+// Field-of-view alignment (MODEL.md, "FOV alignment"): the rectangle of the source image that
+// the canonical camera sees, its cut-out resized to the network's input, and the inverse that
+// puts an aligned depth map back on the source pixel grid.
+#ifndef SM4DEPTH_FOV_ALIGNMENT_H_
+#define SM4DEPTH_FOV_ALIGNMENT_H_
+
+#include <cstdint>
+#include <optional>
+
+#include <opencv2/core/mat.hpp>
+
+#include "absl/status/statusor.h"
+
+namespace sm4depth {
+
+inline constexpr int kAlignedWidth = 564;
+inline constexpr int kAlignedHeight = 424;
+// The canonical camera's field of view, in radians.
+inline constexpr double kCanonicalFovX = 1.017153;
+inline constexpr double kCanonicalFovY = 0.792055;
+// Default limit on decoded and aligned pixels (an 8K frame is 33 M).
+inline constexpr int64_t kDefaultMaxFramePixels = 40'000'000;
+
+// Pixel focal lengths and principal point of the image as sent. Without cx/cy the principal
+// point is the image centre.
+struct Intrinsics {
+  Intrinsics() = default;
+  Intrinsics(double fx_px, double fy_px) : fx(fx_px), fy(fy_px) {}
+  Intrinsics(double fx_px, double fy_px, double cx_px, double cy_px)
+      : fx(fx_px), fy(fy_px), cx(cx_px), cy(cy_px) {}
+
+  double fx = 0;
+  double fy = 0;
+  std::optional<double> cx;
+  std::optional<double> cy;
+};
+
+// Rejects non-positive or non-finite focal lengths and non-finite principal points.
+absl::Status ValidateIntrinsics(const Intrinsics& k);
+
+struct PixelRect {
+  int64_t x = 0, y = 0, width = 0, height = 0;
+  int64_t right() const { return x + width; }
+  int64_t bottom() const { return y + height; }
+  int64_t area() const { return width * height; }
+  bool empty() const { return width <= 0 || height <= 0; }
+  PixelRect Intersect(const PixelRect& o) const;
+  bool operator==(const PixelRect& o) const {
+    return x == o.x && y == o.y && width == o.width && height == o.height;
+  }
+};
+
+// The alignment of one frame, as a value: post-processing inverts it.
+struct FovAlignment {
+  int image_width = 0;
+  int image_height = 0;
+  PixelRect source;  // [x0, x1) x [y0, y1) in source pixels; may extend past the image
+  int aligned_width = kAlignedWidth;
+  int aligned_height = kAlignedHeight;
+
+  // Aligned pixels per source pixel.
+  double scale_x() const { return static_cast<double>(aligned_width) / source.width; }
+  double scale_y() const { return static_cast<double>(aligned_height) / source.height; }
+  // The part of the image the network sees: source rectangle intersected with the image.
+  PixelRect valid_region() const;
+  // Focal lengths of the aligned frame (about 574.6 px for the canonical camera).
+  double aligned_fx(double fx) const { return fx * scale_x(); }
+  double aligned_fy(double fy) const { return fy * scale_y(); }
+  bool needs_padding() const;
+};
+
+// Computes the rectangle exactly as MODEL.md states. Errors: bad intrinsics, an empty window,
+// or a window of more than max_pixels source pixels (checked before anything is allocated).
+absl::StatusOr<FovAlignment> ComputeFovAlignment(int image_width, int image_height,
+                                                 const Intrinsics& k,
+                                                 int64_t max_pixels = kDefaultMaxFramePixels,
+                                                 int aligned_width = kAlignedWidth,
+                                                 int aligned_height = kAlignedHeight);
+
+enum class PixelOrder { kRgb, kBgr };
+
+// Cuts the rectangle out of an 8-bit 3-channel image as float RGB in [0, 1], white (1.0)
+// outside the image, and resizes it with INTER_LINEAR: CV_32FC3 aligned_height x aligned_width.
+absl::StatusOr<cv::Mat> AlignImage(const cv::Mat& image, PixelOrder order,
+                                   const FovAlignment& alignment);
+
+// Puts an aligned map (CV_32F, aligned size) back on the image grid: resized to the
+// rectangle (INTER_LINEAR), placed at its origin, 0 where the rectangle does not reach.
+cv::Mat MapToOriginal(const cv::Mat& aligned_depth, const FovAlignment& alignment);
+// 255 inside valid_region(), 0 elsewhere (CV_8U, image size).
+cv::Mat ValidityMask(const FovAlignment& alignment);
+
+}  // namespace sm4depth
+
+#endif  // SM4DEPTH_FOV_ALIGNMENT_H_

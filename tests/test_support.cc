@@ -1,0 +1,102 @@
+#include "test_support.h"
+
+#include <sys/stat.h>
+#include <sys/wait.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <cstdio>
+#include <cstdlib>
+#include <fstream>
+#include <sstream>
+
+namespace sm4depth::testing {
+
+std::optional<std::string> ParityFixtureDir() {
+  std::vector<std::string> candidates;
+  if (const char* env = std::getenv("SM4DEPTH_FIXTURE_DIR")) candidates.push_back(env);
+  candidates.push_back(std::string(SM4DEPTH_SOURCE_DIR) + "/../shared/fixtures/parity-tiny");
+  for (const std::string& c : candidates) {
+    struct stat st;
+    if (::stat((c + "/manifest.json").c_str(), &st) == 0) return c;
+  }
+  return std::nullopt;
+}
+
+std::string ReadFileBytes(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  EXPECT_TRUE(f.good()) << "cannot read " << path;
+  std::stringstream ss;
+  ss << f.rdbuf();
+  return ss.str();
+}
+
+void WriteFileBytes(const std::string& path, const std::string& bytes) {
+  std::ofstream f(path, std::ios::binary | std::ios::trunc);
+  f.write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
+  ASSERT_TRUE(f.good()) << "cannot write " << path;
+}
+
+std::vector<float> ReadFloats(const std::string& path) {
+  std::string bytes = ReadFileBytes(path);
+  std::vector<float> v(bytes.size() / sizeof(float));
+  std::memcpy(v.data(), bytes.data(), v.size() * sizeof(float));
+  return v;
+}
+
+std::string MakeTempDir(const std::string& name) {
+  const char* base = std::getenv("TEST_TMPDIR");
+  std::string root = base ? base : "/tmp";
+  std::string templ = root + "/sm4depth-" + name + "-XXXXXX";
+  std::vector<char> buf(templ.begin(), templ.end());
+  buf.push_back('\0');
+  char* dir = ::mkdtemp(buf.data());
+  EXPECT_NE(dir, nullptr);
+  return dir ? std::string(dir) : root;
+}
+
+RelativeError CompareRelative(const float* a, const float* ref, size_t n, double floor) {
+  RelativeError e;
+  e.count = n;
+  double sum = 0;
+  for (size_t i = 0; i < n; ++i) {
+    double r = std::abs(static_cast<double>(a[i]) - ref[i]) /
+               std::max(std::abs(static_cast<double>(ref[i])), floor);
+    if (!std::isfinite(r)) r = 1e30;
+    sum += r;
+    e.max = std::max(e.max, r);
+  }
+  e.mean = n ? sum / n : 0;
+  return e;
+}
+
+RelativeError CompareRelative(const cv::Mat& a, const std::vector<float>& ref, double floor) {
+  EXPECT_EQ(a.total(), ref.size());
+  EXPECT_TRUE(a.isContinuous());
+  if (a.total() != ref.size()) return RelativeError{1e30, 1e30, 0};
+  return CompareRelative(a.ptr<float>(), ref.data(), ref.size(), floor);
+}
+
+double MaxAbsDiff(const float* a, const float* b, size_t n) {
+  double m = 0;
+  for (size_t i = 0; i < n; ++i) m = std::max(m, std::abs(static_cast<double>(a[i]) - b[i]));
+  return m;
+}
+
+std::string BinaryDir() { return SM4DEPTH_BINARY_DIR; }
+
+int RunCommand(const std::string& command, std::string* output) {
+  std::string full = command + " 2>&1";
+  FILE* p = ::popen(full.c_str(), "r");
+  if (p == nullptr) return -1;
+  char buf[4096];
+  size_t got;
+  while ((got = std::fread(buf, 1, sizeof(buf), p)) > 0) {
+    if (output) output->append(buf, got);
+  }
+  int status = ::pclose(p);
+  return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+}
+
+}  // namespace sm4depth::testing
