@@ -14,6 +14,7 @@ add_library(sm4depth_core STATIC
   sm4depth_net.cc
   state_dict.cc
   swin_backbone.cc
+  window_attention_kernel.cc
   zip_archive.cc
 )
 target_include_directories(sm4depth_core
@@ -25,3 +26,13 @@ target_link_libraries(sm4depth_core
   PRIVATE ${TORCH_LIBRARIES})
 target_include_directories(sm4depth_core SYSTEM PRIVATE ${TORCH_INCLUDE_DIRS})
 target_include_directories(sm4depth_core SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
+
+# The fused window attention calls the Fortran BLAS sgemm_ that LibTorch links (Debian's
+# libblas.so.3, provided by libopenblas0-openmp). Without it the kernel falls back to ATen ops.
+find_library(SM4DEPTH_BLAS_LIBRARY NAMES libblas.so.3 blas openblas)
+if(SM4DEPTH_BLAS_LIBRARY)
+  target_compile_definitions(sm4depth_core PRIVATE SM4DEPTH_HAVE_SGEMM)
+  target_link_libraries(sm4depth_core PRIVATE ${SM4DEPTH_BLAS_LIBRARY})
+else()
+  message(WARNING "No BLAS library found: window attention uses the slower ATen path")
+endif()

@@ -1,6 +1,7 @@
 #include "sm4depth/depth_model.h"
 
 #include <ATen/Parallel.h>
+#include <malloc.h>
 #include <c10/core/InferenceMode.h>
 #include <torch/cuda.h>
 
@@ -128,6 +129,17 @@ absl::StatusOr<torch::Device> ResolveDevice(const ModelOptions& options) {
   return device;
 }
 
+void RetainFreedMemory() {
+  static const bool done = [] {
+    // Serve every allocation from the heap (no per-allocation mmap) and never trim it, so the
+    // steady state of repeated forwards touches no fresh pages.
+    mallopt(M_MMAP_MAX, 0);
+    mallopt(M_TRIM_THRESHOLD, 1 << 30);
+    return true;
+  }();
+  (void)done;
+}
+
 int ApplyThreads(int requested) {
   // LibTorch's intra-op pool defaults to one thread on these machines (SPEED.md): set it.
   int n = requested > 0 ? requested : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
@@ -152,6 +164,7 @@ absl::StatusOr<std::unique_ptr<DepthModel::Impl>> BuildImpl(const NetworkConfig&
   impl->info.input_height = options.input_height;
   impl->info.input_width = options.input_width;
   impl->info.threads = ApplyThreads(options.threads);
+  if (options.retain_freed_memory) RetainFreedMemory();
   impl->info.range_domain_upper_bounds_m = RangeDomainUpperBounds(config.range_domains);
   try {
     impl->net = Sm4DepthNet(config);

@@ -38,6 +38,8 @@ NetworkOutput Sm4DepthNetImpl::forward(const torch::Tensor& images) {
   const int64_t n = fused.size(1) - 1;
   auto centers = 0.5 * (fused.slice(1, 0, n) + fused.slice(1, 1, n + 1));          // B, N
   feats[3] = scene.features;
+  // The decoder runs channels-last: oneDNN's convolutions take half the time in that layout.
+  for (auto& f : feats) f = f.contiguous(torch::MemoryFormat::ChannelsLast);
   auto dec = decoder_->forward(feats, centers, {images.size(2), images.size(3)});
   NetworkOutput out;
   out.depth = dec.depth;

@@ -5,6 +5,8 @@
 
 #include <cmath>
 
+#include "window_attention_kernel.h"
+
 namespace sm4depth {
 namespace F = torch::nn::functional;
 
@@ -55,16 +57,8 @@ torch::Tensor WindowAttentionImpl::RelativePositionBias() const {
 }
 
 torch::Tensor WindowAttentionImpl::forward(const torch::Tensor& windows, const torch::Tensor& bias) {
-  const int64_t bw = windows.size(0), n = windows.size(1), c = windows.size(2);
-  auto qkv = qkv_(windows).reshape({bw, n, 3, heads_, c / heads_}).permute({2, 0, 3, 1, 4});
-  auto q = qkv[0] * scale_;
-  auto attn = torch::matmul(q, qkv[1].transpose(-2, -1));  // (bw, heads, n, n)
-  const int64_t groups = bias.size(0);
-  attn = (attn.view({bw / groups, groups, heads_, n, n}) + bias.unsqueeze(0))
-             .view({bw, heads_, n, n})
-             .softmax(-1);
-  auto out = torch::matmul(attn, qkv[2]).transpose(1, 2).reshape({bw, n, c});
-  return proj_(out);
+  // q * scale @ k^T + relative position bias (+ shift mask), softmax, @ v: fused per window.
+  return proj_(FusedWindowAttention(qkv_(windows).contiguous(), bias, heads_, scale_));
 }
 
 SwinBlockImpl::SwinBlockImpl(int dim, int heads, int window, int shift)

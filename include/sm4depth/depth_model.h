@@ -29,6 +29,10 @@ struct ModelOptions {
   int threads = 0;  // intra-op threads; 0: one per core
   int input_height = kAlignedHeight;
   int input_width = kAlignedWidth;
+  // Keep freed memory in the process heap instead of returning it to the OS (glibc mallopt,
+  // process-wide). TRAP: with glibc's defaults every large tensor is a fresh mmap, and the
+  // page faults of first touch made matrix products 3x slower here (55 vs 175 GFLOP/s).
+  bool retain_freed_memory = true;
 };
 
 struct ModelInfo {

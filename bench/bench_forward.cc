@@ -1,0 +1,55 @@
+// The base07 forward at 424 x 564 on the CPU, random weights built in memory, all cores.
+//   build/bin/bench_forward --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
+// Reports seconds per frame (batch 1 and 2) as the counter "s_per_frame".
+#include <benchmark/benchmark.h>
+
+#include <cstdlib>
+#include <iostream>
+#include <memory>
+#include <string>
+
+#include <opencv2/core.hpp>
+
+#include "sm4depth/depth_model.h"
+
+namespace {
+
+sm4depth::DepthModel* Model() {
+  static std::unique_ptr<sm4depth::DepthModel> model = [] {
+    const char* spec = std::getenv("SM4DEPTH_BENCH_VARIANT");
+    auto m = sm4depth::DepthModel::CreateRandom(spec ? spec : "base07:0", {});
+    if (!m.ok()) {
+      std::cerr << m.status() << "\n";
+      std::exit(1);
+    }
+    return std::move(*m);
+  }();
+  return model.get();
+}
+
+void BM_Forward(benchmark::State& state) {
+  const int batch = static_cast<int>(state.range(0));
+  sm4depth::DepthModel* model = Model();
+  cv::Mat image(sm4depth::kAlignedHeight, sm4depth::kAlignedWidth, CV_32FC3);
+  cv::randu(image, 0.0f, 1.0f);
+  std::vector<cv::Mat> batch_images(batch, image);
+  // The first runs grow the heap (page faults cost milliseconds per MiB on these machines):
+  // not the steady state a service runs in.
+  for (int i = 0; i < 2; ++i) {
+    auto warm = model->Predict(batch_images);
+    if (!warm.ok()) state.SkipWithError(std::string(warm.status().message()).c_str());
+  }
+  for (auto _ : state) {
+    auto r = model->Predict(batch_images);
+    benchmark::DoNotOptimize(r);
+  }
+  state.counters["s_per_frame"] = benchmark::Counter(
+      static_cast<double>(batch), benchmark::Counter::kIsIterationInvariantRate |
+                                      benchmark::Counter::kInvert);
+  state.counters["threads"] = model->info().threads;
+}
+BENCHMARK(BM_Forward)->Arg(1)->Arg(2)->Unit(benchmark::kSecond)->UseRealTime()->Iterations(3);
+
+}  // namespace
+
+BENCHMARK_MAIN();

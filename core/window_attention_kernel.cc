@@ -1,0 +1,102 @@
+#include "window_attention_kernel.h"
+
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <vector>
+
+#ifdef SM4DEPTH_HAVE_SGEMM
+// The Fortran BLAS entry LibTorch itself uses (Debian: libblas.so.3 from libopenblas0-openmp).
+// Called inside at::parallel_for, OpenBLAS's OpenMP build runs each call on the calling thread.
+extern "C" void sgemm_(const char* transa, const char* transb, const int* m, const int* n,
+                       const int* k, const float* alpha, const float* a, const int* lda,
+                       const float* b, const int* ldb, const float* beta, float* c,
+                       const int* ldc);
+#endif
+
+namespace sm4depth {
+
+bool FusedWindowAttentionUsesBlas() {
+#ifdef SM4DEPTH_HAVE_SGEMM
+  return true;
+#else
+  return false;
+#endif
+}
+
+namespace {
+
+at::Tensor AtenWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, int heads,
+                               double scale) {
+  const int64_t bw = qkv.size(0), n = qkv.size(1), c = qkv.size(2) / 3;
+  auto parts = qkv.view({bw, n, 3, heads, c / heads}).permute({2, 0, 3, 1, 4});
+  auto attn = at::matmul(parts[0] * scale, parts[1].transpose(-2, -1));
+  const int64_t groups = bias.size(0);
+  attn = (attn.view({bw / groups, groups, heads, n, n}) + bias.unsqueeze(0))
+             .view({bw, heads, n, n})
+             .softmax(-1);
+  return at::matmul(attn, parts[2]).transpose(1, 2).reshape({bw, n, c});
+}
+
+}  // namespace
+
+at::Tensor FusedWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, int heads,
+                                double scale) {
+#ifndef SM4DEPTH_HAVE_SGEMM
+  return AtenWindowAttention(qkv, bias, heads, scale);
+#else
+  if (!qkv.device().is_cpu() || qkv.scalar_type() != at::kFloat) {
+    return AtenWindowAttention(qkv, bias, heads, scale);
+  }
+  TORCH_CHECK(qkv.dim() == 3 && qkv.is_contiguous(), "qkv must be contiguous (Bw, N, 3C)");
+  const at::Tensor b = bias.contiguous();
+  const int64_t bw = qkv.size(0), n = qkv.size(1), c3 = qkv.size(2), c = c3 / 3;
+  const int64_t hd = c / heads, groups = b.size(0);
+  TORCH_CHECK(bw % groups == 0 && b.size(1) == heads && b.size(2) == n && b.size(3) == n,
+              "bias must be (G, heads, N, N)");
+  at::Tensor out = at::empty({bw, n, c}, qkv.options());
+  const float* q_base = qkv.data_ptr<float>();
+  const float* bias_base = b.data_ptr<float>();
+  float* out_base = out.data_ptr<float>();
+  const int in = static_cast<int>(n), ihd = static_cast<int>(hd), ld_qkv = static_cast<int>(c3),
+            ld_out = static_cast<int>(c);
+  const float alpha = static_cast<float>(scale), one = 1.0f, zero = 0.0f;
+  at::parallel_for(0, bw * heads, 1, [&](int64_t begin, int64_t end) {
+    std::vector<float> s(static_cast<size_t>(n * n));
+    for (int64_t job = begin; job < end; ++job) {
+      const int64_t w = job / heads, h = job % heads;
+      const float* q = q_base + w * n * c3 + h * hd;
+      const float* k = q + c;
+      const float* v = q + 2 * c;
+      // Row-major S = scale * Q K^T (column-major: S^T = K Q^T).
+      sgemm_("T", "N", &in, &in, &ihd, &alpha, k, &ld_qkv, q, &ld_qkv, &zero, s.data(), &in);
+      const float* bias_wh = bias_base + ((w % groups) * heads + h) * n * n;
+      for (int64_t i = 0; i < n; ++i) {
+        float* row = s.data() + i * n;
+        const float* brow = bias_wh + i * n;
+        float mx = -std::numeric_limits<float>::infinity();
+        for (int64_t j = 0; j < n; ++j) {
+          row[j] += brow[j];
+          mx = std::max(mx, row[j]);
+        }
+        float sum = 0;
+        for (int64_t j = 0; j < n; ++j) {
+          row[j] = std::exp(row[j] - mx);
+          sum += row[j];
+        }
+        const float inv = 1.0f / sum;
+        for (int64_t j = 0; j < n; ++j) row[j] *= inv;
+      }
+      // Row-major O = P V (column-major: O^T = V^T P^T), written at its head's columns.
+      float* o = out_base + w * n * c + h * hd;
+      sgemm_("N", "N", &ihd, &in, &in, &one, v, &ld_qkv, s.data(), &in, &zero, o, &ld_out);
+    }
+  });
+  return out;
+#endif
+}
+
+}  // namespace sm4depth

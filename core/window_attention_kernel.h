@@ -1,0 +1,23 @@
+// Fused window attention for the Swin blocks: softmax(scale * q k^T + bias) v for every window
+// and head, one small GEMM pair per (window, head), run in parallel with a per-thread scratch
+// matrix. at::bmm on CPU loops over the batch calling BLAS once per matrix through select() on
+// the whole batch; on the base07 network that loop alone took about a second per frame.
+#ifndef SM4DEPTH_CORE_WINDOW_ATTENTION_KERNEL_H_
+#define SM4DEPTH_CORE_WINDOW_ATTENTION_KERNEL_H_
+
+#include <ATen/core/Tensor.h>
+
+namespace sm4depth {
+
+// qkv: (Bw, N, 3C) float32 contiguous, as the qkv linear makes it ([3][heads][head_dim] per
+// token). bias: (G, heads, N, N) float32 contiguous with Bw % G == 0; window w uses
+// bias[w % G]. Returns (Bw, N, C), heads concatenated per token.
+at::Tensor FusedWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, int heads,
+                                double scale);
+
+// Whether FusedWindowAttention runs on the CPU BLAS (else it falls back to ATen ops).
+bool FusedWindowAttentionUsesBlas();
+
+}  // namespace sm4depth
+
+#endif  // SM4DEPTH_CORE_WINDOW_ATTENTION_KERNEL_H_
