@@ -3,6 +3,7 @@
 add_library(sm4depth_core STATIC
   checkpoint.cc
   checkpoint_torch_zip.cc
+  depth_encoding.cc
   depth_model.cc
   fov_alignment.cc
   hsc_decoder.cc

@@ -10,6 +10,7 @@
 #include <opencv2/core/mat.hpp>
 
 #include "absl/status/statusor.h"
+#include "sm4depth/limits.h"
 
 namespace sm4depth {
 
@@ -18,8 +19,6 @@ inline constexpr int kAlignedHeight = 424;
 // The canonical camera's field of view, in radians.
 inline constexpr double kCanonicalFovX = 1.017153;
 inline constexpr double kCanonicalFovY = 0.792055;
-// Default limit on decoded and aligned pixels (an 8K frame is 33 M).
-inline constexpr int64_t kDefaultMaxFramePixels = 40'000'000;
 
 // Pixel focal lengths and principal point of the image as sent. Without cx/cy the principal
 // point is the image centre.

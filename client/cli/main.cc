@@ -1,0 +1,44 @@
+// sm4depth: the command-line tool. Offline subcommands run the network in-process; the
+// streaming subcommands (image, video, stereo, pointcloud, bench) talk to sm4depth-server.
+#include <CLI/CLI.hpp>
+
+#include <functional>
+#include <iostream>
+#include <map>
+
+#include "exit_codes.h"
+#include "offline_commands.h"
+
+int main(int argc, char** argv) {
+  CLI::App app{"sm4depth: monocular metric depth (SM4Depth) from images with intrinsics"};
+  app.require_subcommand(1);
+  app.set_version_flag("--version", "sm4depth 0.1.0");
+  std::map<CLI::App*, std::function<int()>> runners;
+  auto add = [&](std::function<int()> (*adder)(CLI::App&)) {
+    auto run = adder(app);
+    runners[app.get_subcommands({}).back()] = std::move(run);
+  };
+  add(sm4depth::cli::AddInferCommand);
+  add(sm4depth::cli::AddConvertCommand);
+  add(sm4depth::cli::AddInfoCommand);
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::CallForHelp&) {
+    std::cout << app.help();
+    return sm4depth::cli::kExitOk;
+  } catch (const CLI::CallForAllHelp&) {
+    std::cout << app.help("", CLI::AppFormatMode::All);
+    return sm4depth::cli::kExitOk;
+  } catch (const CLI::CallForVersion&) {
+    std::cout << app.version() << "\n";
+    return sm4depth::cli::kExitOk;
+  } catch (const CLI::ParseError& e) {
+    std::cerr << "sm4depth: " << e.what() << " (see sm4depth --help)\n";
+    return sm4depth::cli::kExitBadInput;
+  }
+  for (CLI::App* sub : app.get_subcommands()) {
+    auto it = runners.find(sub);
+    if (it != runners.end()) return it->second();
+  }
+  return sm4depth::cli::kExitBadInput;
+}

@@ -1,0 +1,391 @@
+#include "offline_commands.h"
+
+#include <sys/stat.h>
+
+#include <algorithm>
+#include <cmath>
+#include <chrono>
+#include <cstdlib>
+#include <fstream>
+#include <iostream>
+#include <memory>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "absl/strings/str_join.h"
+#include "absl/strings/str_split.h"
+#include "exit_codes.h"
+#include "sm4depth/checkpoint.h"
+#include "sm4depth/depth_encoding.h"
+#include "sm4depth/depth_model.h"
+#include "sm4depth/fov_alignment.h"
+#include "sm4depth/image_decode.h"
+#include "sm4depth/json.h"
+
+#include <opencv2/imgcodecs.hpp>
+
+namespace sm4depth::cli {
+namespace {
+
+constexpr char kDefaultCheckpoint[] = "models/best_ckpt";
+constexpr char kCheckpointHelp[] =
+    "the authors' best_ckpt from github.com/1hao-Liu/SM4Depth (Google Drive or Baidu Netdisk, "
+    "see README)";
+
+double SecondsSince(std::chrono::steady_clock::time_point t0) {
+  return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+}
+
+bool FileExists(const std::string& path) {
+  struct stat st;
+  return ::stat(path.c_str(), &st) == 0;
+}
+
+// Where the weights come from, shared by every command that builds the network.
+struct WeightsFlags {
+  std::string checkpoint;
+  std::string random_weights;
+  std::string device = "cpu";
+  std::string precision = "fp32";
+  int threads = 0;
+
+  void Add(CLI::App* cmd) {
+    auto* ckpt = cmd->add_option(
+        "--checkpoint", checkpoint,
+        absl::StrCat("checkpoint (torch.save zip or safetensors); default $SM4DEPTH_CHECKPOINT or ",
+                     kDefaultCheckpoint));
+    cmd->add_option("--random-weights", random_weights,
+                    "VARIANT[:SEED]: an explicitly labelled, randomly initialised network "
+                    "(base07, large07, tiny) instead of a checkpoint")
+        ->excludes(ckpt);
+    cmd->add_option("--device", device, "cpu, cuda or cuda:N")->capture_default_str();
+    cmd->add_option("--precision", precision, "fp32 (fp16 and bf16 are not implemented yet)")
+        ->capture_default_str();
+    cmd->add_option("--threads", threads, "intra-op threads (0: one per core)")
+        ->check(CLI::NonNegativeNumber)
+        ->capture_default_str();
+  }
+
+  absl::StatusOr<std::unique_ptr<DepthModel>> Build() const {
+    ModelOptions options;
+    options.device = device;
+    options.threads = threads;
+    auto p = ParsePrecision(precision);
+    if (!p.ok()) return p.status();
+    options.precision = *p;
+    if (!random_weights.empty()) {
+      auto model = DepthModel::CreateRandom(random_weights, options);
+      if (model.ok()) {
+        std::cerr << "sm4depth: WARNING: randomly initialised network (--random-weights "
+                  << random_weights << "): the depth values are meaningless\n";
+      }
+      return model;
+    }
+    std::string path = checkpoint;
+    if (path.empty()) {
+      const char* env = std::getenv("SM4DEPTH_CHECKPOINT");
+      path = env && *env ? env : kDefaultCheckpoint;
+      if (!FileExists(path)) {
+        return absl::NotFoundError(absl::StrCat(
+            "no checkpoint at ", path, ": put ", kCheckpointHelp,
+            " there, pass --checkpoint or set SM4DEPTH_CHECKPOINT, or run an untrained network "
+            "with --random-weights base07"));
+      }
+    }
+    return DepthModel::Load(path, options);
+  }
+};
+
+JsonValue RectJson(const PixelRect& r) {
+  return JsonValue(JsonValue::Array{JsonValue(r.x), JsonValue(r.y), JsonValue(r.width),
+                                    JsonValue(r.height)});
+}
+
+JsonValue FloatsJson(const std::vector<float>& v) {
+  JsonValue::Array a;
+  for (float x : v) a.emplace_back(static_cast<double>(x));
+  return JsonValue(std::move(a));
+}
+
+// Min, median and max over valid (> 0, finite) pixels.
+JsonValue DepthStats(const cv::Mat& depth) {
+  std::vector<float> v;
+  v.reserve(depth.total());
+  for (int y = 0; y < depth.rows; ++y) {
+    const float* r = depth.ptr<float>(y);
+    for (int x = 0; x < depth.cols; ++x) {
+      if (r[x] > 0 && std::isfinite(r[x])) v.push_back(r[x]);
+    }
+  }
+  JsonValue s;
+  s.Set("valid_pixels", static_cast<int64_t>(v.size()));
+  if (v.empty()) return s;
+  std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
+  s.Set("median_m", static_cast<double>(v[v.size() / 2]));
+  s.Set("min_m", static_cast<double>(*std::min_element(v.begin(), v.end())));
+  s.Set("max_m", static_cast<double>(*std::max_element(v.begin(), v.end())));
+  return s;
+}
+
+absl::StatusOr<std::pair<double, double>> ParseRange(const std::string& text) {
+  std::vector<std::string> parts = absl::StrSplit(text, ':');
+  double lo, hi;
+  if (parts.size() != 2 || !absl::SimpleAtod(parts[0], &lo) || !absl::SimpleAtod(parts[1], &hi) ||
+      !(lo > 0) || !(hi > lo) || !std::isfinite(hi)) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "--colorize-range must be MIN:MAX metres with 0 < MIN < MAX, got '", text, "'"));
+  }
+  return std::make_pair(lo, hi);
+}
+
+absl::Status WriteText(const std::string& path, const std::string& text) {
+  std::ofstream f(path, std::ios::trunc);
+  f << text;
+  f.close();
+  if (!f) return absl::InvalidArgumentError(absl::StrCat("cannot write ", path));
+  return absl::OkStatus();
+}
+
+struct InferFlags {
+  WeightsFlags weights;
+  std::string image;
+  double fx = 0, fy = 0;
+  std::optional<double> cx, cy;
+  std::string frame = "original";
+  bool flip_tta = false;
+  std::string out;
+  std::string json;
+  std::string colorize;
+  std::string colorize_range = "0.5:80";
+  int64_t max_frame_pixels = kDefaultMaxFramePixels;
+};
+
+int RunInfer(const InferFlags& f) {
+  const auto t_start = std::chrono::steady_clock::now();
+  if (!IsDepthFileExtension(f.out)) {
+    return Fail(absl::InvalidArgumentError(
+        absl::StrCat("--out ", f.out, ": use a .pfm, .png (16-bit, depth x 256) or .exr file")));
+  }
+  std::pair<double, double> range;
+  if (!f.colorize.empty()) {
+    auto r = ParseRange(f.colorize_range);
+    if (!r.ok()) return Fail(r.status());
+    range = *r;
+  }
+  Intrinsics k(f.fx, f.fy);
+  k.cx = f.cx;
+  k.cy = f.cy;
+  if (absl::Status st = ValidateIntrinsics(k); !st.ok()) return Fail(st);
+
+  auto t0 = std::chrono::steady_clock::now();
+  auto image = ReadImageFile(f.image, f.max_frame_pixels);
+  if (!image.ok()) return Fail(image.status());
+  const double decode_s = SecondsSince(t0);
+
+  t0 = std::chrono::steady_clock::now();
+  auto alignment = ComputeFovAlignment(image->cols, image->rows, k, f.max_frame_pixels);
+  if (!alignment.ok()) return Fail(alignment.status());
+  auto aligned = AlignImage(*image, PixelOrder::kBgr, *alignment);
+  if (!aligned.ok()) return Fail(aligned.status());
+  const double align_s = SecondsSince(t0);
+
+  t0 = std::chrono::steady_clock::now();
+  auto model = f.weights.Build();
+  if (!model.ok()) return Fail(model.status());
+  const double load_s = SecondsSince(t0);
+
+  PredictOptions options;
+  options.flip_tta = f.flip_tta;
+  t0 = std::chrono::steady_clock::now();
+  auto prediction = (*model)->Predict({*aligned}, {options});
+  if (!prediction.ok()) return Fail(prediction.status());
+  const double network_s = SecondsSince(t0);
+  const DepthPrediction& p = (*prediction)[0];
+
+  t0 = std::chrono::steady_clock::now();
+  const bool original = f.frame == "original";
+  cv::Mat depth = original ? MapToOriginal(p.depth, *alignment) : p.depth;
+  if (absl::Status st = WriteDepthFile(f.out, depth); !st.ok()) return Fail(st);
+  if (!f.colorize.empty()) {
+    cv::Mat preview = ColorizeDepth(depth, range.first, range.second);
+    auto bytes = std::vector<uchar>();
+    if (!cv::imencode(".png", preview, bytes)) {
+      return Fail(absl::InternalError("PNG encoding of the preview failed"));
+    }
+    if (absl::Status st = WriteText(f.colorize, std::string(bytes.begin(), bytes.end()));
+        !st.ok()) {
+      return Fail(st);
+    }
+  }
+  const double post_s = SecondsSince(t0);
+
+  const ModelInfo& info = (*model)->info();
+  if (!f.json.empty()) {
+    JsonValue meta;
+    meta.Set("image", f.image);
+    meta.Set("image_size", JsonValue(JsonValue::Array{JsonValue(image->cols), JsonValue(image->rows)}));
+    JsonValue intr;
+    intr.Set("fx", f.fx);
+    intr.Set("fy", f.fy);
+    intr.Set("cx", k.cx ? JsonValue(*k.cx) : JsonValue(image->cols / 2.0));
+    intr.Set("cy", k.cy ? JsonValue(*k.cy) : JsonValue(image->rows / 2.0));
+    meta.Set("intrinsics", std::move(intr));
+    meta.Set("output", f.out);
+    meta.Set("frame", f.frame);
+    meta.Set("output_size", JsonValue(JsonValue::Array{JsonValue(depth.cols), JsonValue(depth.rows)}));
+    meta.Set("flip_tta", f.flip_tta);
+    JsonValue m;
+    m.Set("variant", info.variant);
+    m.Set("source", info.source);
+    m.Set("format", info.format);
+    m.Set("random_weights", info.random_weights);
+    m.Set("parameters", info.parameters);
+    m.Set("device", info.device);
+    m.Set("precision", PrecisionName(info.precision));
+    m.Set("threads", info.threads);
+    meta.Set("model", std::move(m));
+    JsonValue a;
+    a.Set("source_rect", RectJson(alignment->source));
+    a.Set("valid_rect", RectJson(alignment->valid_region()));
+    a.Set("aligned_size", JsonValue(JsonValue::Array{JsonValue(alignment->aligned_width),
+                                                     JsonValue(alignment->aligned_height)}));
+    a.Set("scale", JsonValue(JsonValue::Array{JsonValue(alignment->scale_x()),
+                                              JsonValue(alignment->scale_y())}));
+    a.Set("aligned_fx", alignment->aligned_fx(f.fx));
+    a.Set("aligned_fy", alignment->aligned_fy(f.fy));
+    a.Set("padded", alignment->needs_padding());
+    meta.Set("alignment", std::move(a));
+    meta.Set("range_domain_probabilities", FloatsJson(p.range_domain_probabilities));
+    meta.Set("range_domain_upper_bounds_m", JsonValue::FromVector(info.range_domain_upper_bounds_m));
+    meta.Set("bin_centers_m", FloatsJson(p.bin_centers));
+    meta.Set("depth", DepthStats(depth));
+    JsonValue t;
+    t.Set("decode", decode_s * 1e3);
+    t.Set("align", align_s * 1e3);
+    t.Set("model_load", load_s * 1e3);
+    t.Set("network", network_s * 1e3);
+    t.Set("postprocess", post_s * 1e3);
+    t.Set("total", SecondsSince(t_start) * 1e3);
+    meta.Set("timings_ms", std::move(t));
+    if (absl::Status st = WriteText(f.json, meta.Dump(2) + "\n"); !st.ok()) return Fail(st);
+  }
+  std::vector<std::string> domains;
+  for (size_t i = 0; i < p.range_domain_probabilities.size(); ++i) {
+    domains.push_back(absl::StrFormat("<=%.0fm %.2f", info.range_domain_upper_bounds_m[i],
+                                      p.range_domain_probabilities[i]));
+  }
+  std::cout << absl::StrFormat(
+      "wrote %s: %dx%d %s frame, %s network%s, %.2f s (network %.2f s); range domains: %s\n",
+      f.out, depth.cols, depth.rows, f.frame, info.variant,
+      info.random_weights ? " (RANDOM WEIGHTS)" : "", SecondsSince(t_start), network_s,
+      absl::StrJoin(domains, ", "));
+  return kExitOk;
+}
+
+}  // namespace
+
+std::function<int()> AddInferCommand(CLI::App& app) {
+  auto flags = std::make_shared<InferFlags>();
+  CLI::App* cmd = app.add_subcommand(
+      "infer", "run the network on one image, offline (no server), and write its depth map");
+  flags->weights.Add(cmd);
+  cmd->add_option("--image", flags->image, "input image (JPEG or PNG)")->required();
+  cmd->add_option("--fx", flags->fx, "focal length in pixels of the image")->required();
+  cmd->add_option("--fy", flags->fy, "focal length in pixels of the image")->required();
+  auto* cx = cmd->add_option("--cx", flags->cx, "principal point x in pixels (default: centre)");
+  auto* cy = cmd->add_option("--cy", flags->cy, "principal point y in pixels (default: centre)");
+  cx->needs(cy);
+  cy->needs(cx);
+  cmd->add_option("--frame", flags->frame,
+                  "original: depth on the image's pixel grid, 0 outside the aligned field of "
+                  "view; aligned: the network's 564x424 frame")
+      ->check(CLI::IsMember({"aligned", "original"}))
+      ->capture_default_str();
+  cmd->add_flag("--flip-tta", flags->flip_tta, "average with the mirrored image (authors' TTA)");
+  cmd->add_option("--out", flags->out,
+                  "depth file: .pfm (float32 m), .png (16-bit, m x 256), .exr (float32 m)")
+      ->required();
+  cmd->add_option("--json", flags->json,
+                  "also write range-domain probabilities, bin centres, alignment and timings");
+  cmd->add_option("--colorize", flags->colorize, "also write a colour-mapped preview PNG");
+  cmd->add_option("--colorize-range", flags->colorize_range,
+                  "MIN:MAX metres of the preview's colour scale (fixed, not per image)")
+      ->capture_default_str();
+  cmd->add_option("--max-frame-pixels", flags->max_frame_pixels,
+                  "refuse images (and field-of-view windows) with more pixels")
+      ->check(CLI::PositiveNumber)
+      ->capture_default_str();
+  return [flags] { return RunInfer(*flags); };
+}
+
+std::function<int()> AddConvertCommand(CLI::App& app) {
+  auto in = std::make_shared<std::string>();
+  auto out = std::make_shared<std::string>();
+  CLI::App* cmd = app.add_subcommand(
+      "convert", "convert a checkpoint (torch.save zip) to safetensors, checking it loads");
+  cmd->add_option("IN", *in, "checkpoint to read")->required();
+  cmd->add_option("OUT", *out, "safetensors file to write (.safetensors)")->required();
+  return [in, out] {
+    if (out->size() < 12 || out->substr(out->size() - 12) != ".safetensors") {
+      return Fail(absl::InvalidArgumentError(
+          absl::StrCat("OUT ", *out, " must end in .safetensors")));
+    }
+    auto t0 = std::chrono::steady_clock::now();
+    if (absl::Status st = ConvertCheckpointToSafetensors(*in, *out); !st.ok()) return Fail(st);
+    auto summary = InspectCheckpoint(*out);
+    if (!summary.ok()) return Fail(summary.status());
+    std::cout << absl::StrFormat("wrote %s: %s, %d tensors, %.1f M parameters, in %.1f s\n", *out,
+                                 summary->variant, summary->tensors, summary->parameters / 1e6,
+                                 SecondsSince(t0));
+    return kExitOk;
+  };
+}
+
+std::function<int()> AddInfoCommand(CLI::App& app) {
+  auto path = std::make_shared<std::string>();
+  auto json = std::make_shared<bool>(false);
+  CLI::App* cmd = app.add_subcommand("info", "describe a checkpoint: variant, sizes, format");
+  cmd->add_option("CHECKPOINT", *path, "checkpoint file")->required();
+  cmd->add_flag("--json", *json, "print JSON instead of text");
+  return [path, json] {
+    auto s = InspectCheckpoint(*path);
+    if (!s.ok()) return Fail(s.status());
+    const NetworkConfig& c = s->config;
+    JsonValue j;
+    j.Set("path", s->path);
+    j.Set("format", WeightsFormatName(s->format));
+    j.Set("variant", s->variant);
+    j.Set("parameters", s->parameters);
+    j.Set("tensors", s->tensors);
+    j.Set("bytes", s->bytes);
+    j.Set("range_domains", c.range_domains);
+    j.Set("bins", c.bins);
+    j.Set("input_size", JsonValue(JsonValue::Array{JsonValue(kAlignedWidth), JsonValue(kAlignedHeight)}));
+    j.Set("embed_dim", c.embed_dim);
+    j.Set("depths", JsonValue(JsonValue::Array{c.depths[0], c.depths[1], c.depths[2], c.depths[3]}));
+    j.Set("heads", JsonValue(JsonValue::Array{c.heads[0], c.heads[1], c.heads[2], c.heads[3]}));
+    j.Set("window", c.window);
+    j.Set("range_domain_upper_bounds_m", JsonValue::FromVector(RangeDomainUpperBounds(c.range_domains)));
+    if (s->global_step) j.Set("global_step", *s->global_step);
+    j.Set("module_prefix", s->stripped_module_prefix);
+    if (*json) {
+      std::cout << j.Dump(2) << "\n";
+      return kExitOk;
+    }
+    std::cout << absl::StrFormat(
+        "%s\n  format: %s\n  variant: %s (%s)\n  parameters: %d (%.1f M) in %d tensors\n"
+        "  range domains K: %d (upper bounds %s m)\n  bins N: %d\n  input size: %dx%d\n",
+        s->path, WeightsFormatName(s->format), s->variant, c.DebugString(), s->parameters,
+        s->parameters / 1e6, s->tensors, c.range_domains,
+        absl::StrJoin(RangeDomainUpperBounds(c.range_domains), ", "), c.bins, kAlignedWidth,
+        kAlignedHeight);
+    if (s->global_step) std::cout << "  global step: " << *s->global_step << "\n";
+    return kExitOk;
+  };
+}
+
+}  // namespace sm4depth::cli

@@ -1,0 +1,14 @@
+// Limits shared by the decode path, the alignment and the service.
+#ifndef SM4DEPTH_LIMITS_H_
+#define SM4DEPTH_LIMITS_H_
+
+#include <cstdint>
+
+namespace sm4depth {
+
+// Default limit on decoded and aligned pixels per frame (an 8K frame has 33 M).
+inline constexpr int64_t kDefaultMaxFramePixels = 40'000'000;
+
+}  // namespace sm4depth
+
+#endif  // SM4DEPTH_LIMITS_H_

@@ -1,0 +1,193 @@
+// The `sm4depth` binary end to end: offline infer against the parity fixture, convert, info,
+// and a one-line error with exit code 2 for every kind of bad argument or input.
+#include <gtest/gtest.h>
+
+#include <algorithm>
+
+#include <opencv2/core.hpp>
+#include <opencv2/imgcodecs.hpp>
+
+#include "sm4depth/depth_encoding.h"
+#include "sm4depth/json.h"
+#include "test_support.h"
+
+namespace sm4depth {
+namespace {
+
+using testing::RunCommand;
+
+std::string Cli() { return testing::BinaryDir() + "/sm4depth"; }
+
+struct Result {
+  int code;
+  std::string output;
+};
+
+Result RunCli(const std::string& args) {
+  Result r;
+  r.code = RunCommand("env -u SM4DEPTH_CHECKPOINT " + Cli() + " " + args, &r.output);
+  return r;
+}
+
+const std::string& Tmp() {
+  static const std::string dir = testing::MakeTempDir("cli");
+  return dir;
+}
+
+void ExpectBadInput(const std::string& args, const std::string& message_part) {
+  Result r = RunCli(args);
+  EXPECT_EQ(r.code, 2) << args << "\n" << r.output;
+  EXPECT_NE(r.output.find(message_part), std::string::npos) << args << "\n" << r.output;
+  EXPECT_EQ(std::count(r.output.begin(), r.output.end(), '\n'), 1) << "one line: " << r.output;
+}
+
+TEST(CliInfer, AlignedFrameMatchesTheFixtureEndToEnd) {
+  SM4DEPTH_REQUIRE_FIXTURE(dir);
+  for (const char* ckpt : {"checkpoint.pth", "model.safetensors"}) {
+    const std::string out = Tmp() + "/aloe_" + ckpt + ".pfm";
+    Result r = RunCli("infer --checkpoint " + dir + "/" + ckpt + " --image " + dir +
+                   "/aloe_left.png --fx 1000 --fy 1000 --frame aligned --out " + out);
+    ASSERT_EQ(r.code, 0) << r.output;
+    auto depth = ReadDepthFile(out);
+    ASSERT_TRUE(depth.ok()) << depth.status();
+    ASSERT_EQ(depth->size(), cv::Size(564, 424));
+    auto e = testing::CompareRelative(*depth, testing::ReadFloats(dir + "/depth.f32"));
+    EXPECT_LE(e.mean, 1e-5) << ckpt;
+    EXPECT_LE(e.max, 5e-4) << ckpt;
+  }
+}
+
+TEST(CliInfer, OriginalFrameWithJsonPngExrAndPreview) {
+  SM4DEPTH_REQUIRE_FIXTURE(dir);
+  const std::string base = Tmp() + "/orig";
+  Result r = RunCli("infer --checkpoint " + dir + "/checkpoint.pth --image " + dir +
+                 "/aloe_left.png --fx 1000 --fy 1000 --out " + base + ".exr --json " + base +
+                 ".json --colorize " + base + "_preview.png");
+  ASSERT_EQ(r.code, 0) << r.output;
+  auto depth = ReadDepthFile(base + ".exr");
+  ASSERT_TRUE(depth.ok());
+  ASSERT_EQ(depth->size(), cv::Size(1282, 1110));
+  auto e = testing::CompareRelative(*depth, testing::ReadFloats(dir + "/depth_original.f32"));
+  EXPECT_LE(e.mean, 1e-5);
+  EXPECT_LE(e.max, 5e-4);
+
+  auto meta = ParseJson(testing::ReadFileBytes(base + ".json"));
+  ASSERT_TRUE(meta.ok()) << meta.status();
+  const auto& probs = meta->Find("range_domain_probabilities")->as_array();
+  ASSERT_EQ(probs.size(), 4u);
+  double sum = 0;
+  for (const auto& p : probs) sum += p.as_double();
+  EXPECT_NEAR(sum, 1.0, 1e-5);
+  EXPECT_EQ(meta->Find("bin_centers_m")->as_array().size(), 64u);
+  const auto& rect = meta->Find("alignment")->Find("source_rect")->as_array();
+  EXPECT_EQ(rect[0].as_int(), 160);
+  EXPECT_EQ(rect[2].as_int(), 982);
+  EXPECT_EQ(meta->Find("range_domain_upper_bounds_m")->as_array()[3].as_double(), 80.0);
+  EXPECT_FALSE(meta->Find("model")->Find("random_weights")->as_bool());
+  EXPECT_GT(meta->Find("timings_ms")->Find("network")->as_double(), 0.0);
+
+  cv::Mat preview = cv::imread(base + "_preview.png");
+  EXPECT_EQ(preview.size(), cv::Size(1282, 1110));
+
+  r = RunCli("infer --checkpoint " + dir + "/checkpoint.pth --image " + dir +
+          "/aloe_left.png --fx 1000 --fy 1000 --flip-tta --frame aligned --out " + base + ".png");
+  ASSERT_EQ(r.code, 0) << r.output;
+  auto png = ReadDepthFile(base + ".png");
+  ASSERT_TRUE(png.ok());
+  auto flip = testing::ReadFloats(dir + "/depth_flip_tta.f32");
+  auto pe = testing::CompareRelative(png->ptr<float>(), flip.data(), flip.size());
+  EXPECT_LE(pe.max, 0.5 / 256 / 0.01);  // x256 quantisation on depths of at least ~1 cm
+}
+
+TEST(CliInfer, RandomWeightsAreLabelledAndDeterministic) {
+  SM4DEPTH_REQUIRE_FIXTURE(dir);
+  const std::string img = dir + "/aloe_left.png";
+  auto run = [&](const std::string& spec, const std::string& out) {
+    Result r = RunCli("infer --random-weights " + spec + " --image " + img +
+                   " --fx 1000 --fy 1000 --frame aligned --out " + out);
+    EXPECT_EQ(r.code, 0) << r.output;
+    EXPECT_NE(r.output.find("RANDOM WEIGHTS"), std::string::npos) << r.output;
+    return testing::ReadFileBytes(out);
+  };
+  std::string a = run("tiny:3", Tmp() + "/r1.pfm");
+  std::string b = run("tiny:3", Tmp() + "/r2.pfm");
+  std::string c = run("tiny:4", Tmp() + "/r3.pfm");
+  EXPECT_EQ(a, b);
+  EXPECT_NE(a, c);
+}
+
+TEST(CliErrors, EveryBadArgumentOrInputIsOneLineAndExitCodeTwo) {
+  SM4DEPTH_REQUIRE_FIXTURE(dir);
+  const std::string img = " --image " + dir + "/aloe_left.png";
+  const std::string ok = " --random-weights tiny" + img + " --fx 1000 --fy 1000";
+  const std::string out = " --out " + Tmp() + "/e.pfm";
+  ExpectBadInput("infer" + img + " --fx 1000 --fy 1000" + out, "no checkpoint at models/best_ckpt");
+  ExpectBadInput("infer --checkpoint " + Tmp() + "/none.pth" + img + " --fx 1000 --fy 1000" + out,
+                 "cannot open");
+  testing::WriteFileBytes(Tmp() + "/junk.pth", std::string(1000, 'j'));
+  ExpectBadInput("infer --checkpoint " + Tmp() + "/junk.pth" + img + " --fx 1000 --fy 1000" + out,
+                 "not a checkpoint");
+  ExpectBadInput("infer --random-weights tiny --image /etc/hostname --fx 1000 --fy 1000" + out,
+                 "neither JPEG nor PNG");
+  ExpectBadInput("infer --random-weights tiny --image " + Tmp() + "/none.png --fx 9 --fy 9" + out,
+                 "cannot read image");
+  ExpectBadInput("infer --random-weights tiny" + img + " --fx 0 --fy 1000" + out,
+                 "focal lengths must be positive");
+  ExpectBadInput("infer --random-weights tiny" + img + " --fx nan --fy 1000" + out,
+                 "focal lengths must be positive");
+  ExpectBadInput("infer" + ok + " --cx 3" + out, "requires --cy");
+  ExpectBadInput("infer" + ok + " --out " + Tmp() + "/e.txt", "use a .pfm, .png");
+  ExpectBadInput("infer" + ok + " --frame sideways" + out, "--frame");
+  ExpectBadInput("infer" + ok + " --device tpu" + out, "unknown device");
+  ExpectBadInput("infer" + ok + " --precision fp16" + out, "not implemented yet");
+  ExpectBadInput("infer --random-weights huge07" + img + " --fx 1000 --fy 1000" + out,
+                 "unknown variant 'huge07'");
+  ExpectBadInput("infer" + ok + " --max-frame-pixels 1000" + out, "pixel limit");
+  ExpectBadInput("infer --random-weights tiny" + img + " --fx 1 --fy 1" + out,
+                 "empty field-of-view window");
+  ExpectBadInput("infer" + ok + out + " --no-such-flag", "no-such-flag");
+  ExpectBadInput("", "subcommand");
+  ExpectBadInput("info " + Tmp() + "/none.safetensors", "cannot open");
+  ExpectBadInput("convert " + dir + "/checkpoint.pth " + Tmp() + "/x.bin", "must end in .safetensors");
+}
+
+TEST(CliCheckpoint, ConvertThenInfo) {
+  SM4DEPTH_REQUIRE_FIXTURE(dir);
+  const std::string out = Tmp() + "/converted.safetensors";
+  Result r = RunCli("convert " + dir + "/checkpoint.pth " + out);
+  ASSERT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find("tiny, 451 tensors"), std::string::npos) << r.output;
+  r = RunCli("info " + out + " --json");
+  ASSERT_EQ(r.code, 0) << r.output;
+  auto info = ParseJson(r.output);
+  ASSERT_TRUE(info.ok()) << r.output;
+  EXPECT_EQ(info->Find("variant")->as_string(), "tiny");
+  EXPECT_EQ(info->Find("format")->as_string(), "safetensors");
+  EXPECT_EQ(info->Find("parameters")->as_int(), 1585558);
+  EXPECT_EQ(info->Find("range_domains")->as_int(), 4);
+  EXPECT_EQ(info->Find("bins")->as_int(), 64);
+  r = RunCli("info " + dir + "/checkpoint.pth");
+  ASSERT_EQ(r.code, 0);
+  EXPECT_NE(r.output.find("format: torch-zip"), std::string::npos) << r.output;
+  EXPECT_NE(r.output.find("global step: 123456"), std::string::npos) << r.output;
+  // The converted file gives the same depth.
+  r = RunCli("infer --checkpoint " + out + " --image " + dir +
+          "/aloe_left.png --fx 1000 --fy 1000 --frame aligned --out " + Tmp() + "/conv.pfm");
+  ASSERT_EQ(r.code, 0) << r.output;
+  auto depth = ReadDepthFile(Tmp() + "/conv.pfm");
+  auto e = testing::CompareRelative(*depth, testing::ReadFloats(dir + "/depth.f32"));
+  EXPECT_LE(e.mean, 1e-5);
+}
+
+TEST(CliHelp, HelpDocumentsEveryInferFlagAndExitsZero) {
+  Result r = RunCli("infer --help");
+  EXPECT_EQ(r.code, 0);
+  for (const char* flag : {"--checkpoint", "--random-weights", "--image", "--fx", "--fy", "--cx",
+                           "--cy", "--frame", "--flip-tta", "--device", "--out", "--json",
+                           "--colorize"}) {
+    EXPECT_NE(r.output.find(flag), std::string::npos) << flag;
+  }
+}
+
+}  // namespace
+}  // namespace sm4depth

@@ -1,0 +1,165 @@
+// Network-level behaviour with seeded random weights (no fixture needed): range domains,
+// input-size rules, determinism, batching, flip-TTA fusion, device and precision errors.
+#include <gtest/gtest.h>
+
+#include <cmath>
+
+#include <opencv2/core.hpp>
+
+#include "sm4depth/depth_model.h"
+#include "sm4depth/network_config.h"
+#include "test_support.h"
+
+namespace sm4depth {
+namespace {
+
+cv::Mat RandomImage(uint64_t seed) {
+  cv::Mat m(kAlignedHeight, kAlignedWidth, CV_32FC3);
+  cv::RNG rng(seed);
+  rng.fill(m, cv::RNG::UNIFORM, 0.0, 1.0);
+  return m;
+}
+
+std::unique_ptr<DepthModel> Tiny(const std::string& spec = "tiny:7") {
+  auto m = DepthModel::CreateRandom(spec, ModelOptions{});
+  EXPECT_TRUE(m.ok()) << m.status();
+  return m.ok() ? std::move(*m) : nullptr;
+}
+
+TEST(RangeDomains, UpperBoundsFollowEquationFive) {
+  EXPECT_EQ(RangeDomainUpperBounds(4), (std::vector<double>{8, 24, 48, 80}));
+  EXPECT_EQ(RangeDomainUpperBounds(1), (std::vector<double>{80}));
+  // K = 6: Z_min + sum_{i<=k} 2i (Z_max - Z_min) / (K (K + 1)).
+  std::vector<double> b = RangeDomainUpperBounds(6, 1.0, 43.0);
+  ASSERT_EQ(b.size(), 6u);
+  double sum = 0;
+  for (int k = 1; k <= 6; ++k) {
+    sum += 2.0 * k * 42.0 / 42.0;
+    EXPECT_NEAR(b[k - 1], 1.0 + sum, 1e-12);
+  }
+  EXPECT_NEAR(b.back(), 43.0, 1e-12);
+}
+
+TEST(InputSize, DefaultIsAcceptedAndUnsplittableSizesAreRefused) {
+  NetworkConfig c = *NamedVariant("base07");
+  EXPECT_TRUE(CheckInputSize(c, 424, 564).ok());
+  // 480 x 640: the 15 x 20 grid's 2x2 stage has 7 x 10 = 70 tokens, which the authors'
+  // reshape to ceil(15/2) = 8 rows cannot split (MODEL.md).
+  absl::Status st = CheckInputSize(c, 480, 640);
+  EXPECT_EQ(st.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(st.message().find("2x2 stage has 70 tokens"), std::string::npos) << st;
+  // Too many cells for the positional table.
+  EXPECT_FALSE(CheckInputSize(c, 1024, 1024).ok());
+  ModelOptions o;
+  o.input_height = 480;
+  o.input_width = 640;
+  EXPECT_FALSE(DepthModel::CreateRandom("tiny", o).ok());
+}
+
+TEST(InputSize, OtherSplittableSizesRun) {
+  ModelOptions o;
+  o.input_height = 384;
+  o.input_width = 512;
+  ASSERT_TRUE(CheckInputSize(*NamedVariant("tiny"), 384, 512).ok());
+  auto m = DepthModel::CreateRandom("tiny:1", o);
+  ASSERT_TRUE(m.ok()) << m.status();
+  cv::Mat img(384, 512, CV_32FC3, cv::Scalar(0.4, 0.5, 0.6));
+  auto p = (*m)->Predict({img});
+  ASSERT_TRUE(p.ok()) << p.status();
+  EXPECT_EQ((*p)[0].depth.size(), cv::Size(512, 384));
+}
+
+TEST(RandomWeights, SameSeedSameOutputOtherSeedOtherOutput) {
+  auto a = Tiny("tiny:7"), b = Tiny("tiny:7"), c = Tiny("tiny:8");
+  cv::Mat img = RandomImage(1);
+  auto pa = a->Predict({img}), pb = b->Predict({img}), pc = c->Predict({img});
+  ASSERT_TRUE(pa.ok() && pb.ok() && pc.ok());
+  EXPECT_EQ(cv::norm((*pa)[0].depth, (*pb)[0].depth, cv::NORM_INF), 0.0);
+  EXPECT_GT(cv::norm((*pa)[0].depth, (*pc)[0].depth, cv::NORM_INF), 1e-3);
+  EXPECT_TRUE(a->info().random_weights);
+  EXPECT_EQ(a->info().source, "random:tiny:7");
+}
+
+TEST(RandomWeights, OutputsAreFiniteAndPlausible) {
+  auto m = Tiny();
+  PredictOptions o;
+  o.stage_depths = true;
+  auto p = m->Predict({RandomImage(2)}, {o});
+  ASSERT_TRUE(p.ok());
+  double lo, hi;
+  cv::minMaxLoc((*p)[0].depth, &lo, &hi);
+  EXPECT_TRUE(std::isfinite(lo) && std::isfinite(hi));
+  EXPECT_GT(hi, 0.0);
+  EXPECT_LT(hi, 200.0);
+  float sum = 0;
+  for (float v : (*p)[0].range_domain_probabilities) sum += v;
+  EXPECT_NEAR(sum, 1.0f, 1e-5);
+  EXPECT_EQ((*p)[0].bin_centers.size(), 64u);
+  EXPECT_EQ((*p)[0].stage_depths[0].size(), cv::Size(18, 14));
+  EXPECT_EQ((*p)[0].stage_depths[3].size(), cv::Size(141, 106));
+}
+
+TEST(Batching, BatchOfThreeEqualsThreeSingleRuns) {
+  auto m = Tiny();
+  std::vector<cv::Mat> imgs = {RandomImage(3), RandomImage(4), RandomImage(5)};
+  std::vector<PredictOptions> opts(3);
+  opts[1].flip_tta = true;  // a flipped frame in the middle of the batch
+  auto batch = m->Predict(imgs, opts);
+  ASSERT_TRUE(batch.ok());
+  for (int i = 0; i < 3; ++i) {
+    auto single = m->Predict({imgs[i]}, {opts[i]});
+    ASSERT_TRUE(single.ok());
+    const cv::Mat& a = (*batch)[i].depth;
+    const cv::Mat& b = (*single)[0].depth;
+    auto e = testing::CompareRelative(a.ptr<float>(), b.ptr<float>(), a.total());
+    EXPECT_LE(e.mean, 1e-6) << i;
+    EXPECT_LE(e.max, 1e-4) << i;
+  }
+}
+
+TEST(FlipTta, FusionWeightsFollowTheAuthorsMasks) {
+  const int w = 564;
+  cv::Mat d(2, w, CV_32F, cv::Scalar(1.0f)), back(2, w, CV_32F, cv::Scalar(3.0f));
+  cv::Mat out = FuseFlipTta(d, back);
+  // Left edge: m = 1, m_hat = 0 -> the flipped pass; right edge: the plain pass; middle: mean.
+  EXPECT_FLOAT_EQ(out.at<float>(0, 0), 3.0f);
+  EXPECT_FLOAT_EQ(out.at<float>(0, w - 1), 1.0f);
+  EXPECT_FLOAT_EQ(out.at<float>(1, w / 2), 2.0f);
+  // x = 0.075 of the width: m = 0.5 -> 0.5 * 3 + 0.5 * (1 + 3) / 2 = 2.5.
+  const int x = static_cast<int>(std::lround(0.075 * (w - 1)));
+  const double t = static_cast<double>(x) / (w - 1);
+  const double m = 1.0 - std::clamp(20.0 * (t - 0.05), 0.0, 1.0);
+  EXPECT_NEAR(out.at<float>(0, x), m * 3.0 + (1.0 - m) * 2.0, 1e-5);
+}
+
+TEST(ModelOptionsErrors, UnknownDeviceMissingCudaAndHalfPrecision) {
+  ModelOptions o;
+  o.device = "tpu:0";
+  EXPECT_EQ(DepthModel::CreateRandom("tiny", o).status().code(),
+            absl::StatusCode::kInvalidArgument);
+  o.device = "cuda:0";
+  auto cuda = DepthModel::CreateRandom("tiny", o);
+  // On a machine with CUDA this succeeds; without it the error says so.
+  if (!cuda.ok()) {
+    EXPECT_NE(cuda.status().message().find("CUDA"), std::string::npos) << cuda.status();
+  }
+  o.device = "cpu";
+  o.precision = Precision::kFloat16;
+  EXPECT_EQ(DepthModel::CreateRandom("tiny", o).status().code(),
+            absl::StatusCode::kUnimplemented);
+  EXPECT_FALSE(DepthModel::CreateRandom("tiny:notanumber", ModelOptions{}).ok());
+  EXPECT_FALSE(DepthModel::CreateRandom("huge07", ModelOptions{}).ok());
+}
+
+TEST(Predict, RejectsWrongImageTypeOrSize) {
+  auto m = Tiny();
+  EXPECT_FALSE(m->Predict({cv::Mat(424, 564, CV_8UC3)}).ok());
+  EXPECT_FALSE(m->Predict({cv::Mat(400, 564, CV_32FC3)}).ok());
+  EXPECT_FALSE(m->Predict({RandomImage(1)}, {PredictOptions{}, PredictOptions{}}).ok());
+  auto none = m->Predict({});
+  ASSERT_TRUE(none.ok());
+  EXPECT_TRUE(none->empty());
+}
+
+}  // namespace
+}  // namespace sm4depth
