@@ -3,3 +3,17 @@ add_library(sm4depth_scheduler STATIC scheduler.cc)
 target_include_directories(sm4depth_scheduler PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(sm4depth_scheduler PUBLIC absl::status absl::statusor absl::strings
                       Threads::Threads)
+
+find_package(gRPC CONFIG REQUIRED)
+add_library(sm4depth_service STATIC
+  depth_server.cc
+  depth_service.cc
+  frame_processing.cc
+  metrics.cc)
+target_include_directories(sm4depth_service PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(sm4depth_service
+  PUBLIC sm4depth_scheduler sm4depth_core sm4depth_proto gRPC::grpc++
+         gRPC::grpc++_reflection spdlog::spdlog)
+
+add_executable(sm4depth-server server_main.cc)
+target_link_libraries(sm4depth-server PRIVATE sm4depth_service CLI11::CLI11)

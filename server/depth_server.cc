@@ -1,0 +1,182 @@
+#include "depth_server.h"
+
+#include <grpcpp/ext/proto_server_reflection_plugin.h>
+#include <grpcpp/grpcpp.h>
+#include <grpcpp/health_check_service_interface.h>
+
+#include "absl/strings/str_cat.h"
+#include "sm4depth/checkpoint.h"
+#include "spdlog/spdlog.h"
+
+namespace sm4depth::server {
+
+DepthServer::DepthServer(const ServerOptions& options) : options_(options) {}
+
+absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOptions& options) {
+  auto policy = ParseDropPolicy(options.drop_policy);
+  if (!policy.ok()) return policy.status();
+  auto precision = ParsePrecision(options.precision);
+  if (!precision.ok()) return precision.status();
+  if (options.max_batch_size < 1 || options.max_batch_size > 64) {
+    return absl::InvalidArgumentError("--max-batch-size must be 1..64");
+  }
+  if (options.max_queue_frames < 1 || options.max_inflight_per_stream < 1 ||
+      options.max_queue_delay_us < 0 || options.preprocess_threads < 1 ||
+      options.max_frame_pixels < 1 || options.threads < 0) {
+    return absl::InvalidArgumentError(
+        "--max-queue-frames, --max-inflight-per-stream, --preprocess-threads and "
+        "--max-frame-pixels must be positive; --max-queue-delay-us and --threads >= 0");
+  }
+  if (options.max_message_bytes < (1 << 20) || options.max_message_bytes > (int64_t{1} << 31) - 1) {
+    return absl::InvalidArgumentError("--max-message-bytes must be between 1 MiB and 2 GiB");
+  }
+  if (options.checkpoint.empty() == options.random_weights.empty()) {
+    return absl::InvalidArgumentError(
+        "give exactly one of --checkpoint (the authors' best_ckpt or a safetensors file) and "
+        "--random-weights VARIANT[:SEED]");
+  }
+  if (!options.checkpoint.empty()) {
+    // Fail fast on a bad file; the heavy load happens in the background.
+    auto summary = InspectCheckpoint(options.checkpoint);
+    if (!summary.ok()) return summary.status();
+  } else if (auto v = NamedVariant(options.random_weights.substr(
+                 0, options.random_weights.find(':')));
+             !v.ok()) {
+    return v.status();
+  }
+
+  std::unique_ptr<DepthServer> server(new DepthServer(options));
+  SchedulerOptions so;
+  so.max_batch_size = options.max_batch_size;
+  so.max_queue_delay = std::chrono::microseconds(options.max_queue_delay_us);
+  so.max_queue_frames = options.max_queue_frames;
+  so.max_inflight_per_stream = options.max_inflight_per_stream;
+  so.drop_policy = *policy;
+  ServiceLimits limits;
+  limits.max_frame_pixels = options.max_frame_pixels;
+  limits.max_message_bytes = options.max_message_bytes;
+  server->core_ =
+      std::make_unique<ServiceCore>(so, limits, options.preprocess_threads, &server->metrics_);
+  server->service_ = std::make_unique<DepthServiceImpl>(server->core_.get(), kServerVersion);
+
+  grpc::EnableDefaultHealthCheckService(true);
+  if (options.reflection) grpc::reflection::InitProtoReflectionServerBuilderPlugin();
+  grpc::ServerBuilder builder;
+  builder.AddListeningPort(options.listen, grpc::InsecureServerCredentials(), &server->port_);
+  builder.SetMaxReceiveMessageSize(static_cast<int>(options.max_message_bytes));
+  builder.SetMaxSendMessageSize(static_cast<int>(options.max_message_bytes));
+  builder.RegisterService(server->service_.get());
+  server->grpc_server_ = builder.BuildAndStart();
+  if (!server->grpc_server_ || server->port_ == 0) {
+    return absl::UnavailableError(absl::StrCat("cannot listen on ", options.listen,
+                                               " (address in use or invalid?)"));
+  }
+  server->SetHealth(false);
+
+  if (!options.metrics_listen.empty()) {
+    ServiceCore* core = server->core_.get();
+    server->metrics_server_ =
+        std::make_unique<MetricsHttpServer>(&server->metrics_, [core] { return core->serving(); });
+    auto port = server->metrics_server_->Start(options.metrics_listen);
+    if (!port.ok()) {
+      server->Shutdown();
+      return port.status();
+    }
+    server->metrics_port_ = *port;
+  }
+  spdlog::info("listening on {} (port {}), metrics {}", options.listen, server->port_,
+               options.metrics_listen.empty() ? "off"
+                                              : absl::StrCat("on port ", server->metrics_port_));
+  server->loader_ = std::thread([s = server.get()] { s->LoadModel(); });
+  return server;
+}
+
+void DepthServer::SetHealth(bool serving) {
+  if (!grpc_server_) return;
+  if (auto* health = grpc_server_->GetHealthCheckService()) {
+    health->SetServingStatus(serving);
+    health->SetServingStatus(kHealthServiceName, serving);
+  }
+}
+
+void DepthServer::LoadModel() {
+  ModelOptions mo;
+  mo.device = options_.device;
+  mo.threads = options_.threads;
+  mo.precision = *ParsePrecision(options_.precision);
+  const auto t0 = std::chrono::steady_clock::now();
+  absl::StatusOr<std::unique_ptr<DepthModel>> model =
+      options_.checkpoint.empty() ? DepthModel::CreateRandom(options_.random_weights, mo)
+                                  : DepthModel::Load(options_.checkpoint, mo);
+  absl::Status status = model.status();
+  if (status.ok() && options_.warmup) {
+    spdlog::info("warming up batch sizes 1..{}", options_.max_batch_size);
+    status = (*model)->Warmup(options_.max_batch_size);
+  }
+  const double seconds =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  if (status.ok() && !shut_down_.load()) {
+    const ModelInfo& info = (*model)->info();
+    metrics_.model_labels = {{"variant", info.variant},
+                             {"device", info.device},
+                             {"precision", PrecisionName(info.precision)},
+                             {"random_weights", info.random_weights ? "true" : "false"}};
+    if (info.random_weights) {
+      spdlog::warn("serving a randomly initialised network ({}): depth values are meaningless",
+                   info.source);
+    }
+    core_->InstallModel(std::shared_ptr<DepthModel>(std::move(*model)));
+    SetHealth(true);
+    spdlog::info("SERVING {} ({:.1f} M parameters) on {} after {:.1f} s", info.variant,
+                 info.parameters / 1e6, info.device, seconds);
+  } else if (!status.ok()) {
+    spdlog::error("model loading failed: {}", std::string(status.message()));
+  }
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    load_finished_ = true;
+    load_status_ = status;
+  }
+  cv_.notify_all();
+}
+
+absl::Status DepthServer::WaitUntilServing(std::chrono::milliseconds timeout) {
+  std::unique_lock<std::mutex> lock(mu_);
+  if (!cv_.wait_for(lock, timeout, [&] { return load_finished_; })) {
+    return absl::DeadlineExceededError("the model is still loading");
+  }
+  return load_status_;
+}
+
+absl::Status DepthServer::load_status() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return load_status_;
+}
+
+void DepthServer::Shutdown() {
+  if (shut_down_.exchange(true)) return;
+  spdlog::info("shutting down: NOT_SERVING, finishing frames in flight");
+  SetHealth(false);
+  if (core_) {
+    core_->StopServing("the server is shutting down");
+    if (!core_->Drain(std::chrono::milliseconds(options_.shutdown_grace_ms))) {
+      spdlog::warn("frames still in flight after {} ms; cancelling them",
+                   options_.shutdown_grace_ms);
+    }
+  }
+  if (grpc_server_) {
+    // Answers already computed are written; streams still open are then cancelled.
+    grpc_server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(2));
+  }
+  if (loader_.joinable()) loader_.join();
+  if (core_) core_->Stop();
+  if (metrics_server_) metrics_server_->Stop();
+  spdlog::info("stopped");
+}
+
+DepthServer::~DepthServer() {
+  Shutdown();
+  if (grpc_server_) grpc_server_->Wait();
+}
+
+}  // namespace sm4depth::server

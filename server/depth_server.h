@@ -1,0 +1,91 @@
+// The whole server: gRPC (service, health, reflection), the service core, model loading and
+// warm-up, the metrics endpoint, and the graceful stop. main() and the tests both use it.
+#ifndef SM4DEPTH_SERVER_DEPTH_SERVER_H_
+#define SM4DEPTH_SERVER_DEPTH_SERVER_H_
+
+#include <grpcpp/server.h>
+
+#include <atomic>
+#include <chrono>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <thread>
+
+#include "absl/status/statusor.h"
+#include "depth_service.h"
+#include "metrics.h"
+#include "scheduler.h"
+
+namespace sm4depth::server {
+
+inline constexpr char kServerVersion[] = "sm4depth-server 0.1.0";
+inline constexpr char kHealthServiceName[] = "sm4depth.v1.DepthService";
+
+struct ServerOptions {
+  std::string listen = "0.0.0.0:50051";
+  std::string checkpoint;      // or
+  std::string random_weights;  // VARIANT[:SEED]
+  std::string device = "cpu";
+  std::string precision = "fp32";
+  int threads = 0;             // the network's intra-op threads; 0: one per core
+  int preprocess_threads = 2;  // decode, alignment and postprocessing workers
+  int max_batch_size = 4;
+  int64_t max_queue_delay_us = 5000;
+  int max_queue_frames = 64;
+  int max_inflight_per_stream = 4;
+  std::string drop_policy = "block";
+  std::string metrics_listen;  // empty: no metrics endpoint
+  int64_t max_frame_pixels = kDefaultMaxFramePixels;
+  // A 4K float32 depth map is 33.2 MB; the default leaves room for it and a 4K raw frame.
+  int64_t max_message_bytes = 64 << 20;
+  bool reflection = false;
+  bool warmup = true;
+  int64_t shutdown_grace_ms = 30000;
+};
+
+class DepthServer {
+ public:
+  // Checks the options (and that the checkpoint is readable), starts listening, and loads and
+  // warms up the model in the background; health is NOT_SERVING until then.
+  static absl::StatusOr<std::unique_ptr<DepthServer>> Start(const ServerOptions& options);
+  ~DepthServer();
+
+  int port() const { return port_; }
+  int metrics_port() const { return metrics_port_; }
+  ServiceCore& core() { return *core_; }
+  ServiceMetrics& metrics() { return metrics_; }
+
+  // Blocks until the model serves or its loading failed.
+  absl::Status WaitUntilServing(std::chrono::milliseconds timeout);
+  // Set when model loading failed (the server then never serves).
+  absl::Status load_status() const;
+
+  // Graceful stop: NOT_SERVING, refuse new frames, finish those in flight (up to the grace
+  // period), then shut gRPC down. Idempotent.
+  void Shutdown();
+
+ private:
+  explicit DepthServer(const ServerOptions& options);
+  void LoadModel();
+  void SetHealth(bool serving);
+
+  ServerOptions options_;
+  ServiceMetrics metrics_;
+  std::unique_ptr<ServiceCore> core_;
+  std::unique_ptr<DepthServiceImpl> service_;
+  std::unique_ptr<grpc::Server> grpc_server_;
+  std::unique_ptr<MetricsHttpServer> metrics_server_;
+  int port_ = 0;
+  int metrics_port_ = 0;
+  std::thread loader_;
+  mutable std::mutex mu_;
+  std::condition_variable cv_;
+  bool load_finished_ = false;
+  absl::Status load_status_;
+  std::atomic<bool> shut_down_{false};
+};
+
+}  // namespace sm4depth::server
+
+#endif  // SM4DEPTH_SERVER_DEPTH_SERVER_H_

@@ -1,0 +1,175 @@
+#include "frame_processing.h"
+
+#include <algorithm>
+#include <cmath>
+
+#include "absl/strings/str_cat.h"
+#include "sm4depth/depth_encoding.h"
+#include "sm4depth/image_decode.h"
+
+namespace sm4depth::server {
+namespace {
+
+DepthEncoding ToEncoding(v1::DepthEncoding e) {
+  switch (e) {
+    case v1::FLOAT16: return DepthEncoding::kFloat16;
+    case v1::UINT16_MM: return DepthEncoding::kUint16Mm;
+    default: return DepthEncoding::kFloat32;
+  }
+}
+
+void SetRect(const PixelRect& r, v1::Rect* out) {
+  out->set_x(static_cast<int32_t>(r.x));
+  out->set_y(static_cast<int32_t>(r.y));
+  out->set_width(static_cast<int32_t>(r.width));
+  out->set_height(static_cast<int32_t>(r.height));
+}
+
+absl::StatusOr<cv::Mat> RawImageMat(const v1::RawImage& raw, int64_t max_frame_pixels,
+                                    PixelOrder* order) {
+  if (raw.width() == 0 || raw.height() == 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("raw image is empty (", raw.width(), "x", raw.height(), ")"));
+  }
+  const uint64_t pixels = uint64_t{raw.width()} * raw.height();
+  if (pixels > static_cast<uint64_t>(max_frame_pixels)) {
+    return absl::ResourceExhaustedError(absl::StrCat(
+        "raw image of ", raw.width(), "x", raw.height(), " = ", pixels, " pixels is over the ",
+        max_frame_pixels, "-pixel limit"));
+  }
+  if (raw.format() == v1::RGB8) {
+    *order = PixelOrder::kRgb;
+  } else if (raw.format() == v1::BGR8) {
+    *order = PixelOrder::kBgr;
+  } else {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "raw image pixel format ", static_cast<int>(raw.format()), " is not RGB8 or BGR8"));
+  }
+  const uint64_t row = uint64_t{raw.width()} * 3;
+  const uint64_t stride = raw.row_stride() == 0 ? row : raw.row_stride();
+  if (stride < row) {
+    return absl::InvalidArgumentError(absl::StrCat("raw image row_stride ", stride,
+                                                   " is less than width x 3 = ", row));
+  }
+  if (raw.data().size() != stride * raw.height()) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "raw image data has ", raw.data().size(), " bytes; ", raw.width(), "x", raw.height(),
+        " with row_stride ", stride, " needs ", stride * raw.height()));
+  }
+  // A header over the request's bytes: alignment copies only the rectangle it needs.
+  return cv::Mat(static_cast<int>(raw.height()), static_cast<int>(raw.width()), CV_8UC3,
+                 const_cast<char*>(raw.data().data()), static_cast<size_t>(stride));
+}
+
+}  // namespace
+
+absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
+                                           int64_t max_frame_pixels, int aligned_width,
+                                           int aligned_height) {
+  if (!v1::DepthEncoding_IsValid(request.depth_encoding())) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("unknown depth_encoding value ", request.depth_encoding()));
+  }
+  if (!v1::OutputFrame_IsValid(request.output_frame())) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("unknown output_frame value ", request.output_frame()));
+  }
+  if (!request.has_intrinsics()) {
+    return absl::InvalidArgumentError("intrinsics are missing (fx, fy in pixels are required)");
+  }
+  const v1::Intrinsics& in = request.intrinsics();
+  PreparedFrame out;
+  out.intrinsics = Intrinsics(in.fx(), in.fy());
+  if (in.cx() != 0 || in.cy() != 0) {
+    out.intrinsics.cx = in.cx();
+    out.intrinsics.cy = in.cy();
+  }
+  if (absl::Status st = ValidateIntrinsics(out.intrinsics); !st.ok()) return st;
+
+  cv::Mat image;
+  PixelOrder order = PixelOrder::kBgr;
+  switch (request.image_case()) {
+    case v1::DepthRequest::kEncoded: {
+      auto decoded = DecodeImage(request.encoded(), max_frame_pixels);
+      if (!decoded.ok()) return decoded.status();
+      image = std::move(*decoded);
+      break;
+    }
+    case v1::DepthRequest::kRaw: {
+      auto raw = RawImageMat(request.raw(), max_frame_pixels, &order);
+      if (!raw.ok()) return raw.status();
+      image = *raw;
+      break;
+    }
+    default:
+      return absl::InvalidArgumentError("no image: set encoded (JPEG/PNG bytes) or raw");
+  }
+  auto alignment = ComputeFovAlignment(image.cols, image.rows, out.intrinsics, max_frame_pixels,
+                                       aligned_width, aligned_height);
+  if (!alignment.ok()) return alignment.status();
+  out.alignment = *alignment;
+  if (!out.intrinsics.cx) {
+    out.intrinsics.cx = image.cols / 2.0;
+    out.intrinsics.cy = image.rows / 2.0;
+  }
+  auto aligned = AlignImage(image, order, out.alignment);
+  if (!aligned.ok()) return aligned.status();
+  out.aligned = std::move(*aligned);
+  return out;
+}
+
+void FillDepthResponse(const DepthPrediction& prediction, const PreparedFrame& frame,
+                       const v1::DepthRequest& request,
+                       const std::vector<double>& range_domain_upper_bounds_m,
+                       v1::DepthResponse* response) {
+  const FovAlignment& a = frame.alignment;
+  v1::DepthMap* depth = response->mutable_depth();
+  const bool aligned = request.output_frame() == v1::ALIGNED;
+  cv::Mat map = aligned ? prediction.depth : MapToOriginal(prediction.depth, a);
+  const DepthEncoding encoding = ToEncoding(request.depth_encoding());
+  depth->set_width(static_cast<uint32_t>(map.cols));
+  depth->set_height(static_cast<uint32_t>(map.rows));
+  depth->set_encoding(request.depth_encoding());
+  depth->set_frame(request.output_frame());
+  depth->set_data(EncodeDepth(map, encoding));
+  const double cx = *frame.intrinsics.cx, cy = *frame.intrinsics.cy;
+  v1::Intrinsics* k = depth->mutable_intrinsics();
+  if (aligned) {
+    // The image's part of the aligned frame, and the aligned pixel grid's intrinsics
+    // (INTER_LINEAR maps source pixel centres: dst = (src + 0.5) * scale - 0.5).
+    const PixelRect in = a.valid_region();
+    const int64_t x0 = static_cast<int64_t>(std::floor((in.x - a.source.x) * a.scale_x()));
+    const int64_t y0 = static_cast<int64_t>(std::floor((in.y - a.source.y) * a.scale_y()));
+    const int64_t x1 = static_cast<int64_t>(std::ceil((in.right() - a.source.x) * a.scale_x()));
+    const int64_t y1 = static_cast<int64_t>(std::ceil((in.bottom() - a.source.y) * a.scale_y()));
+    PixelRect r{std::max<int64_t>(0, x0), std::max<int64_t>(0, y0), 0, 0};
+    r.width = std::min<int64_t>(a.aligned_width, x1) - r.x;
+    r.height = std::min<int64_t>(a.aligned_height, y1) - r.y;
+    SetRect(r, depth->mutable_valid_rect());
+    k->set_fx(a.aligned_fx(frame.intrinsics.fx));
+    k->set_fy(a.aligned_fy(frame.intrinsics.fy));
+    k->set_cx((cx - a.source.x + 0.5) * a.scale_x() - 0.5);
+    k->set_cy((cy - a.source.y + 0.5) * a.scale_y() - 0.5);
+  } else {
+    SetRect(a.valid_region(), depth->mutable_valid_rect());
+    k->set_fx(frame.intrinsics.fx);
+    k->set_fy(frame.intrinsics.fy);
+    k->set_cx(cx);
+    k->set_cy(cy);
+  }
+  for (float p : prediction.range_domain_probabilities) {
+    response->add_range_domain_probabilities(p);
+  }
+  for (double b : range_domain_upper_bounds_m) {
+    response->add_range_domain_upper_bounds_m(static_cast<float>(b));
+  }
+  if (request.include_bin_centers()) {
+    for (float c : prediction.bin_centers) response->add_bin_centers_m(c);
+  }
+  v1::Alignment* al = response->mutable_alignment();
+  SetRect(a.source, al->mutable_source_rect());
+  al->set_scale_x(a.scale_x());
+  al->set_scale_y(a.scale_y());
+}
+
+}  // namespace sm4depth::server

@@ -1,0 +1,39 @@
+// A request's journey through the pixels: validation, decoding and FOV alignment before the
+// network; mapping back, encoding and the response's fields after it. Pure functions over the
+// wire types, shared by the streaming and the unary call (and the client library's tests).
+#ifndef SM4DEPTH_SERVER_FRAME_PROCESSING_H_
+#define SM4DEPTH_SERVER_FRAME_PROCESSING_H_
+
+#include <vector>
+
+#include <opencv2/core/mat.hpp>
+
+#include "absl/status/statusor.h"
+#include "sm4depth/depth_model.h"
+#include "sm4depth/fov_alignment.h"
+#include "sm4depth/v1/depth_service.pb.h"
+
+namespace sm4depth::server {
+
+struct PreparedFrame {
+  cv::Mat aligned;  // CV_32FC3 RGB in [0, 1] at the network's input size
+  FovAlignment alignment;
+  Intrinsics intrinsics;  // with the principal point resolved
+};
+
+// Every check a frame must pass, then decode and align. INVALID_ARGUMENT names the problem;
+// RESOURCE_EXHAUSTED for images over the pixel limit (checked before decoding allocates).
+absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
+                                           int64_t max_frame_pixels, int aligned_width,
+                                           int aligned_height);
+
+// Fills depth (in the requested frame and encoding), probabilities, bounds, bin centres and
+// alignment. Status and timings are the caller's.
+void FillDepthResponse(const DepthPrediction& prediction, const PreparedFrame& frame,
+                       const v1::DepthRequest& request,
+                       const std::vector<double>& range_domain_upper_bounds_m,
+                       v1::DepthResponse* response);
+
+}  // namespace sm4depth::server
+
+#endif  // SM4DEPTH_SERVER_FRAME_PROCESSING_H_

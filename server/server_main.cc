@@ -1,0 +1,154 @@
+// sm4depth-server: the streaming depth service. SIGTERM/SIGINT stop it gracefully (exit 0).
+#include <CLI/CLI.hpp>
+
+#include <csignal>
+#include <iostream>
+#include <pthread.h>
+
+#include "absl/strings/str_cat.h"
+#include "depth_server.h"
+#include "spdlog/pattern_formatter.h"
+#include "spdlog/sinks/stdout_sinks.h"
+#include "spdlog/spdlog.h"
+
+namespace {
+
+// %j: the message as a JSON string body (quotes, backslashes and control characters escaped).
+class JsonMessageFlag : public spdlog::custom_flag_formatter {
+ public:
+  void format(const spdlog::details::log_msg& msg, const std::tm&,
+              spdlog::memory_buf_t& dest) override {
+    for (char c : msg.payload) {
+      switch (c) {
+        case '"': dest.append(std::string_view("\\\"")); break;
+        case '\\': dest.append(std::string_view("\\\\")); break;
+        case '\n': dest.append(std::string_view("\\n")); break;
+        default:
+          if (static_cast<unsigned char>(c) < 0x20) {
+            char buf[8];
+            std::snprintf(buf, sizeof(buf), "\\u%04x", c);
+            dest.append(std::string_view(buf));
+          } else {
+            dest.push_back(c);
+          }
+      }
+    }
+  }
+  std::unique_ptr<custom_flag_formatter> clone() const override {
+    return std::make_unique<JsonMessageFlag>();
+  }
+};
+
+void ConfigureLogging(const std::string& format) {
+  auto logger = spdlog::stderr_logger_mt("sm4depth-server");
+  if (format == "json") {
+    auto formatter = std::make_unique<spdlog::pattern_formatter>();
+    formatter->add_flag<JsonMessageFlag>('j').set_pattern(
+        R"({"time":"%Y-%m-%dT%H:%M:%S.%e%z","level":"%l","logger":"%n","msg":"%j"})");
+    logger->set_formatter(std::move(formatter));
+  } else {
+    logger->set_pattern("%Y-%m-%d %H:%M:%S.%e %^%l%$ %v");
+  }
+  spdlog::set_default_logger(logger);
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  sm4depth::server::ServerOptions o;
+  std::string log_format = "text";
+  CLI::App app{"sm4depth-server: streaming monocular metric depth (SM4Depth) over gRPC"};
+  app.set_version_flag("--version", sm4depth::server::kServerVersion);
+  app.set_config("--config", "", "read these flags from a TOML/INI file (same keys)");
+  auto* ckpt = app.add_option("--checkpoint", o.checkpoint,
+                              "checkpoint: the authors' best_ckpt (torch.save zip) or safetensors");
+  app.add_option("--random-weights", o.random_weights,
+                 "VARIANT[:SEED]: a labelled, randomly initialised network instead (tests)")
+      ->excludes(ckpt);
+  app.add_option("--listen", o.listen, "gRPC address")->capture_default_str();
+  app.add_option("--device", o.device, "cpu, cuda or cuda:N")->capture_default_str();
+  app.add_option("--precision", o.precision, "fp32 (fp16, bf16: not yet)")->capture_default_str();
+  app.add_option("--threads", o.threads, "the network's intra-op threads (0: one per core)")
+      ->capture_default_str();
+  app.add_option("--preprocess-threads", o.preprocess_threads,
+                 "workers for decoding, FOV alignment and postprocessing")
+      ->capture_default_str();
+  app.add_option("--max-batch-size", o.max_batch_size, "frames per batch, across streams")
+      ->capture_default_str();
+  app.add_option("--max-queue-delay-us", o.max_queue_delay_us,
+                 "longest a ready frame waits for a fuller batch")
+      ->capture_default_str();
+  app.add_option("--max-queue-frames", o.max_queue_frames,
+                 "frames admitted and not yet running, over all streams")
+      ->capture_default_str();
+  app.add_option("--max-inflight-per-stream", o.max_inflight_per_stream,
+                 "frames of one stream received and not yet answered")
+      ->capture_default_str();
+  app.add_option("--drop-policy", o.drop_policy,
+                 "at a limit: block (stop reading: backpressure), drop-oldest (answer the oldest "
+                 "queued frame RESOURCE_EXHAUSTED), latest-only (a new frame supersedes the "
+                 "stream's queued one; for live cameras)")
+      ->check(CLI::IsMember({"block", "drop-oldest", "latest-only"}))
+      ->capture_default_str();
+  app.add_option("--metrics-listen", o.metrics_listen,
+                 "HOST:PORT for HTTP /metrics (Prometheus) and /healthz; empty: off")
+      ->capture_default_str();
+  app.add_option("--max-frame-pixels", o.max_frame_pixels,
+                 "larger images (by their header) are answered RESOURCE_EXHAUSTED")
+      ->capture_default_str();
+  app.add_option("--max-message-bytes", o.max_message_bytes,
+                 "largest gRPC message either way (the client library uses the same default)")
+      ->capture_default_str();
+  app.add_flag("--reflection", o.reflection, "serve gRPC reflection (for grpcurl)");
+  app.add_option("--log-format", log_format, "text or json")
+      ->check(CLI::IsMember({"text", "json"}))
+      ->capture_default_str();
+  app.add_option("--shutdown-grace-ms", o.shutdown_grace_ms,
+                 "how long SIGTERM waits for frames in flight")
+      ->capture_default_str();
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::CallForHelp&) {
+    std::cout << app.help();
+    return 0;
+  } catch (const CLI::CallForVersion&) {
+    std::cout << app.version() << "\n";
+    return 0;
+  } catch (const CLI::ParseError& e) {
+    std::cerr << "sm4depth-server: " << e.what() << " (see --help)\n";
+    return 2;
+  }
+  ConfigureLogging(log_format);
+
+  // Signals go to a waiting thread only: block them before any thread starts.
+  sigset_t signals;
+  sigemptyset(&signals);
+  sigaddset(&signals, SIGTERM);
+  sigaddset(&signals, SIGINT);
+  pthread_sigmask(SIG_BLOCK, &signals, nullptr);
+
+  auto server = sm4depth::server::DepthServer::Start(o);
+  if (!server.ok()) {
+    std::cerr << "sm4depth-server: " << server.status().message() << "\n";
+    return server.status().code() == absl::StatusCode::kUnavailable ? 1 : 2;
+  }
+  // Wait for a signal, or for model loading to fail.
+  std::atomic<bool> load_failed{false};
+  std::thread watcher([&] {
+    absl::Status st = (*server)->WaitUntilServing(std::chrono::hours(24 * 365));
+    if (!st.ok() && !absl::IsDeadlineExceeded(st)) {
+      load_failed.store(true);
+      kill(getpid(), SIGTERM);
+    }
+  });
+  int sig = 0;
+  sigwait(&signals, &sig);
+  if (!load_failed.load()) spdlog::info("received {}", sig == SIGTERM ? "SIGTERM" : "SIGINT");
+  (*server)->Shutdown();
+  if (watcher.joinable()) watcher.join();
+  if (load_failed.load()) {
+    std::cerr << "sm4depth-server: " << (*server)->load_status().message() << "\n";
+    return 2;
+  }
+  return 0;
+}
