@@ -1,0 +1,537 @@
+// sm4depth-server in-process on 127.0.0.1 with seeded tiny weights: ordering and batching
+// across streams, parity with offline inference, bad inputs, limits, health, cancellation,
+// client death and shutdown without leaks.
+#include <grpcpp/grpcpp.h>
+#include <grpcpp/health_check_service_interface.h>
+#include <gtest/gtest.h>
+
+#include <fcntl.h>
+#include <spawn.h>
+#include <sys/wait.h>
+
+#include <atomic>
+#include <cmath>
+#include <csignal>
+#include <cstdlib>
+#include <limits>
+#include <thread>
+
+#include <opencv2/imgcodecs.hpp>
+
+#include "sm4depth/depth_encoding.h"
+#include "service_test_support.h"
+#include "grpc/health/v1/health.grpc.pb.h"
+#include "test_support.h"
+
+namespace sm4depth {
+namespace {
+
+using namespace ::sm4depth::testing;  // NOLINT
+using grpc::ClientContext;
+
+int Code(const v1::DepthResponse& r) { return r.status().code(); }
+
+// Sends every request on one stream (from a writer thread) and reads every answer.
+std::vector<v1::DepthResponse> RunStream(v1::DepthService::Stub* stub,
+                                         const std::vector<v1::DepthRequest>& requests,
+                                         grpc::Status* status = nullptr) {
+  ClientContext ctx;
+  auto stream = stub->StreamDepth(&ctx);
+  std::thread writer([&] {
+    for (const auto& r : requests) {
+      if (!stream->Write(r)) break;
+    }
+    stream->WritesDone();
+  });
+  std::vector<v1::DepthResponse> out;
+  v1::DepthResponse resp;
+  while (stream->Read(&resp)) out.push_back(resp);
+  writer.join();
+  grpc::Status st = stream->Finish();
+  if (status) *status = st;
+  return out;
+}
+
+class ServiceTest : public ::testing::Test {
+ protected:
+  void SetUp() override { Start(TestServerOptions()); }
+  void Start(const server::ServerOptions& o) {
+    server_ = StartTestServer(o);
+    ASSERT_NE(server_, nullptr);
+    stub_ = v1::DepthService::NewStub(Channel(server_->port()));
+  }
+  void TearDown() override {
+    if (server_) {
+      EXPECT_TRUE(WaitFor([&] { return NothingLeaked(*server_); }, std::chrono::seconds(20)))
+          << "frame states " << server_->metrics().frame_states_created.value() << " created, "
+          << server_->metrics().frame_states_released.value() << " released; stream states "
+          << server_->metrics().stream_states_created.value() << "/"
+          << server_->metrics().stream_states_released.value();
+      server_->Shutdown();
+    }
+  }
+  std::unique_ptr<server::DepthServer> server_;
+  std::unique_ptr<v1::DepthService::Stub> stub_;
+};
+
+TEST_F(ServiceTest, ThreeConcurrentStreamsAnswerInOrderBatchedAcrossStreams) {
+  std::vector<std::vector<v1::DepthResponse>> results(3);
+  std::vector<std::thread> threads;
+  for (int s = 0; s < 3; ++s) {
+    threads.emplace_back([&, s] {
+      std::vector<v1::DepthRequest> reqs;
+      for (int i = 0; i < 8; ++i) reqs.push_back(GoodRequest(s * 100 + i, SyntheticImage(320, 240, s * 10 + i)));
+      results[s] = RunStream(stub_.get(), reqs);
+    });
+  }
+  for (auto& t : threads) t.join();
+  for (int s = 0; s < 3; ++s) {
+    ASSERT_EQ(results[s].size(), 8u) << "stream " << s;
+    for (int i = 0; i < 8; ++i) {
+      const v1::DepthResponse& r = results[s][i];
+      EXPECT_EQ(r.frame_id(), static_cast<uint64_t>(s * 100 + i)) << "order";
+      EXPECT_EQ(r.timestamp_us(), (s * 100 + i) * 33333);
+      EXPECT_EQ(Code(r), 0) << r.status().message();
+      EXPECT_EQ(r.depth().width(), 320u);
+      EXPECT_EQ(r.depth().height(), 240u);
+      EXPECT_EQ(r.range_domain_probabilities_size(), 4);
+      EXPECT_EQ(r.range_domain_upper_bounds_m(3), 80.0f);
+      EXPECT_GE(r.timings().batch_size(), 1u);
+    }
+  }
+  // Batches of more than one frame formed across the streams, as the metrics show.
+  auto m = ScrapeMetrics(server_->metrics_port());
+  const double batches = m["sm4depth_batch_frames_count"];
+  const double single = m["sm4depth_batch_frames_bucket{le=\"1\"}"];
+  EXPECT_GT(batches, 0);
+  EXPECT_LT(single, batches) << "every batch held one frame";
+  EXPECT_EQ(m["sm4depth_frames_total{status=\"ok\"}"], 24);
+  EXPECT_EQ(m["sm4depth_serving"], 1);
+}
+
+TEST_F(ServiceTest, DepthEqualsOfflineInferForTheSameFrame) {
+  const std::string dir = MakeTempDir("svc-parity");
+  cv::Mat img = SyntheticImage(400, 300, 5);
+  cv::imwrite(dir + "/frame.png", img);
+  for (bool aligned : {false, true}) {
+    v1::DepthRequest req = GoodRequest(1, img, 420.0);
+    if (aligned) req.set_output_frame(v1::ALIGNED);
+    auto out = RunStream(stub_.get(), {req});
+    ASSERT_EQ(out.size(), 1u);
+    ASSERT_EQ(Code(out[0]), 0) << out[0].status().message();
+    auto depth = DecodeDepth(out[0].depth().data(), out[0].depth().width(),
+                             out[0].depth().height(), DepthEncoding::kFloat32);
+    ASSERT_TRUE(depth.ok());
+    std::string output;
+    const std::string pfm = dir + (aligned ? "/a.pfm" : "/o.pfm");
+    int rc = RunCommand(BinaryDir() + "/sm4depth infer --random-weights " + kTestWeights +
+                            " --image " + dir + "/frame.png --fx 420 --fy 420 --frame " +
+                            (aligned ? "aligned" : "original") + " --out " + pfm,
+                        &output);
+    ASSERT_EQ(rc, 0) << output;
+    auto offline = ReadDepthFile(pfm);
+    ASSERT_TRUE(offline.ok());
+    ASSERT_EQ(offline->size(), depth->size());
+    std::vector<float> ref(offline->begin<float>(), offline->end<float>());
+    auto e = CompareRelative(*depth, ref);
+    EXPECT_LE(e.mean, 1e-5) << (aligned ? "aligned" : "original");
+    EXPECT_LE(e.max, 5e-4);
+  }
+}
+
+TEST_F(ServiceTest, EveryBadInputFailsAloneAndTheNextFrameSucceeds) {
+  cv::Mat img = SyntheticImage(160, 120, 1);
+  std::vector<std::pair<v1::DepthRequest, std::pair<int, std::string>>> cases;
+  auto bad = [&](std::function<void(v1::DepthRequest*)> mutate, grpc::StatusCode code,
+                 std::string text) {
+    v1::DepthRequest r = GoodRequest(cases.size(), img);
+    mutate(&r);
+    cases.push_back({r, {code, text}});
+  };
+  std::string jpg = EncodeJpeg(img), png = EncodePng(img);
+  bad([](auto* r) { r->set_encoded("GIF89a not an image at all"); }, grpc::INVALID_ARGUMENT,
+      "neither JPEG nor PNG");
+  bad([](auto* r) { r->set_encoded(std::string("BM") + std::string(100, 'x')); },
+      grpc::INVALID_ARGUMENT, "neither JPEG nor PNG");
+  bad([&](auto* r) { r->set_encoded(jpg.substr(0, jpg.size() / 2)); }, grpc::INVALID_ARGUMENT,
+      "truncated JPEG");
+  bad([&](auto* r) { r->set_encoded(png.substr(0, png.size() / 2)); }, grpc::INVALID_ARGUMENT,
+      "truncated PNG");
+  bad([&](auto* r) {
+        std::string corrupt = png;
+        for (size_t i = 40; i + 20 < corrupt.size(); ++i) corrupt[i] ^= 0x5a;
+        r->set_encoded(corrupt);
+      },
+      grpc::INVALID_ARGUMENT, "PNG");
+  bad([&](auto* r) {
+        std::string huge = png;  // IHDR claims 50000 x 50000
+        huge[16] = 0; huge[17] = 0; huge[18] = static_cast<char>(0xC3); huge[19] = 0x50;
+        huge[20] = 0; huge[21] = 0; huge[22] = static_cast<char>(0xC3); huge[23] = 0x50;
+        r->set_encoded(huge);
+      },
+      grpc::RESOURCE_EXHAUSTED, "pixel limit");
+  auto raw = [&](uint32_t w, uint32_t h, uint32_t stride, size_t bytes, v1::PixelFormat f) {
+    return [=](v1::DepthRequest* r) {
+      r->mutable_raw()->set_width(w);
+      r->mutable_raw()->set_height(h);
+      r->mutable_raw()->set_row_stride(stride);
+      r->mutable_raw()->set_format(f);
+      r->mutable_raw()->set_data(std::string(bytes, '\x40'));
+    };
+  };
+  bad(raw(160, 120, 0, 160 * 120 * 3 - 1, v1::BGR8), grpc::INVALID_ARGUMENT, "needs 57600");
+  bad(raw(160, 120, 400, 400 * 120 - 10, v1::RGB8), grpc::INVALID_ARGUMENT, "row_stride 400");
+  bad(raw(160, 120, 100, 100 * 120, v1::RGB8), grpc::INVALID_ARGUMENT, "less than width x 3");
+  bad(raw(160, 120, 0, 160 * 120 * 3, v1::PIXEL_FORMAT_UNSPECIFIED), grpc::INVALID_ARGUMENT,
+      "pixel format");
+  bad(raw(100000, 100000, 0, 10, v1::RGB8), grpc::RESOURCE_EXHAUSTED, "pixel limit");
+  bad([](auto* r) { r->clear_intrinsics(); }, grpc::INVALID_ARGUMENT, "intrinsics are missing");
+  bad([](auto* r) { r->mutable_intrinsics()->set_fx(0); }, grpc::INVALID_ARGUMENT,
+      "must be positive");
+  bad([](auto* r) { r->mutable_intrinsics()->set_fy(-300); }, grpc::INVALID_ARGUMENT,
+      "must be positive");
+  bad([](auto* r) { r->mutable_intrinsics()->set_fx(std::nan("")); }, grpc::INVALID_ARGUMENT,
+      "finite");
+  bad([](auto* r) { r->mutable_intrinsics()->set_fy(std::numeric_limits<double>::infinity()); },
+      grpc::INVALID_ARGUMENT, "finite");
+  bad([](auto* r) { r->mutable_intrinsics()->set_cx(std::nan("")); r->mutable_intrinsics()->set_cy(3); },
+      grpc::INVALID_ARGUMENT, "principal point");
+  bad([](auto* r) { r->set_depth_encoding(static_cast<v1::DepthEncoding>(7)); },
+      grpc::INVALID_ARGUMENT, "unknown depth_encoding value 7");
+  bad([](auto* r) { r->set_output_frame(static_cast<v1::OutputFrame>(-2)); },
+      grpc::INVALID_ARGUMENT, "unknown output_frame");
+  bad([](auto* r) { r->clear_encoded(); }, grpc::INVALID_ARGUMENT, "no image");
+  bad([](auto* r) { r->mutable_intrinsics()->set_fx(1e9); r->mutable_intrinsics()->set_fy(1e9); },
+      grpc::INVALID_ARGUMENT, "field-of-view window");
+
+  std::vector<v1::DepthRequest> reqs;
+  for (const auto& c : cases) {
+    reqs.push_back(c.first);
+    v1::DepthRequest good = GoodRequest(1000 + reqs.size(), img);
+    reqs.push_back(good);
+  }
+  grpc::Status st;
+  auto out = RunStream(stub_.get(), reqs, &st);
+  EXPECT_TRUE(st.ok()) << st.error_message();
+  ASSERT_EQ(out.size(), reqs.size());
+  for (size_t i = 0; i < cases.size(); ++i) {
+    const v1::DepthResponse& r = out[2 * i];
+    EXPECT_EQ(r.frame_id(), reqs[2 * i].frame_id());
+    EXPECT_EQ(Code(r), cases[i].second.first) << i << ": " << r.status().message();
+    EXPECT_NE(r.status().message().find(cases[i].second.second), std::string::npos)
+        << i << ": '" << r.status().message() << "' lacks '" << cases[i].second.second << "'";
+    EXPECT_EQ(r.depth().data().size(), 0u);
+    const v1::DepthResponse& next = out[2 * i + 1];
+    EXPECT_EQ(Code(next), 0) << "the good frame after case " << i << ": " << next.status().message();
+    EXPECT_GT(next.depth().data().size(), 0u);
+  }
+}
+
+TEST_F(ServiceTest, RawFramesAndEveryEncodingAndFrame) {
+  cv::Mat img = SyntheticImage(200, 150, 3);
+  // The same pixels as PNG and as raw BGR (with padded rows) give the same depth.
+  v1::DepthRequest png = GoodRequest(1, img);
+  v1::DepthRequest raw = GoodRequest(2, img);
+  raw.clear_encoded();
+  const uint32_t stride = 200 * 3 + 8;
+  std::string bytes(stride * 150, '\0');
+  for (int y = 0; y < 150; ++y) std::memcpy(&bytes[y * stride], img.ptr(y), 600);
+  raw.mutable_raw()->set_width(200);
+  raw.mutable_raw()->set_height(150);
+  raw.mutable_raw()->set_row_stride(stride);
+  raw.mutable_raw()->set_format(v1::BGR8);
+  raw.mutable_raw()->set_data(bytes);
+  v1::DepthRequest half = png, mm = png, aligned = png;
+  half.set_frame_id(3);
+  half.set_depth_encoding(v1::FLOAT16);
+  mm.set_frame_id(4);
+  mm.set_depth_encoding(v1::UINT16_MM);
+  aligned.set_frame_id(5);
+  aligned.set_output_frame(v1::ALIGNED);
+  aligned.set_include_bin_centers(true);
+  auto out = RunStream(stub_.get(), {png, raw, half, mm, aligned});
+  ASSERT_EQ(out.size(), 5u);
+  for (const auto& r : out) ASSERT_EQ(Code(r), 0) << r.frame_id() << ": " << r.status().message();
+  auto f32 = DecodeDepth(out[0].depth().data(), 200, 150, DepthEncoding::kFloat32);
+  auto raw32 = DecodeDepth(out[1].depth().data(), 200, 150, DepthEncoding::kFloat32);
+  ASSERT_TRUE(f32.ok() && raw32.ok());
+  std::vector<float> png_depth(f32->begin<float>(), f32->end<float>());
+  // The same pixels; only the batch they ran in may differ (float summation order).
+  EXPECT_LE(CompareRelative(*raw32, png_depth).mean, 1e-5) << "raw and PNG differ";
+  auto f16 = DecodeDepth(out[2].depth().data(), 200, 150, DepthEncoding::kFloat16);
+  auto u16 = DecodeDepth(out[3].depth().data(), 200, 150, DepthEncoding::kUint16Mm);
+  ASSERT_TRUE(f32.ok() && f16.ok() && u16.ok());
+  EXPECT_EQ(out[2].depth().data().size(), 200u * 150 * 2);
+  EXPECT_LT(cv::norm(*f32, *f16, cv::NORM_INF), 0.05);
+  EXPECT_LT(cv::norm(*f32, *u16, cv::NORM_INF), 0.0006);
+  EXPECT_EQ(out[4].depth().width(), 564u);
+  EXPECT_EQ(out[4].depth().height(), 424u);
+  EXPECT_EQ(out[4].depth().frame(), v1::ALIGNED);
+  EXPECT_EQ(out[4].bin_centers_m_size(), 64);
+  EXPECT_EQ(out[0].bin_centers_m_size(), 0);
+  EXPECT_NEAR(out[4].depth().intrinsics().fx(), 574.6, 2.0);
+  // The valid rectangle of the original frame is the window's part of the image.
+  const v1::Rect& v = out[0].depth().valid_rect();
+  EXPECT_GE(v.x(), 0);
+  EXPECT_LE(v.x() + v.width(), 200);
+}
+
+TEST_F(ServiceTest, UnaryCallAndModelInfo) {
+  v1::DepthResponse resp;
+  ClientContext ctx;
+  grpc::Status st = stub_->EstimateDepth(&ctx, GoodRequest(9, SyntheticImage(128, 96, 2)), &resp);
+  ASSERT_TRUE(st.ok()) << st.error_message();
+  EXPECT_EQ(Code(resp), 0);
+  EXPECT_EQ(resp.frame_id(), 9u);
+  EXPECT_EQ(resp.depth().width(), 128u);
+
+  v1::ModelInfo info;
+  ClientContext ctx2;
+  ASSERT_TRUE(stub_->GetModelInfo(&ctx2, v1::GetModelInfoRequest(), &info).ok());
+  EXPECT_EQ(info.variant(), "tiny");
+  EXPECT_EQ(info.range_domains(), 4u);
+  EXPECT_EQ(info.bins(), 64u);
+  EXPECT_EQ(info.input_width(), 564u);
+  EXPECT_EQ(info.input_height(), 424u);
+  EXPECT_EQ(info.max_batch_size(), 4u);
+  EXPECT_TRUE(info.random_weights());
+  EXPECT_EQ(info.limits().max_message_bytes(), 64u << 20);
+  EXPECT_EQ(info.server_version(), server::kServerVersion);
+  EXPECT_EQ(info.drop_policy(), "block");
+}
+
+TEST_F(ServiceTest, FrameTimeoutIsAnsweredDeadlineExceededAndNotComputed) {
+  v1::DepthRequest late = GoodRequest(1, SyntheticImage(640, 480, 4));
+  late.set_timeout_us(1);  // certain to pass during decoding
+  auto out = RunStream(stub_.get(), {late, GoodRequest(2, SyntheticImage(64, 48, 4))});
+  ASSERT_EQ(out.size(), 2u);
+  EXPECT_EQ(Code(out[0]), grpc::DEADLINE_EXCEEDED) << out[0].status().message();
+  EXPECT_EQ(Code(out[1]), 0);
+  auto m = ScrapeMetrics(server_->metrics_port());
+  EXPECT_EQ(m["sm4depth_frames_total{status=\"deadline_exceeded\"}"], 1);
+}
+
+TEST_F(ServiceTest, OversizedMessageIsRefusedByGrpcAndTheServerKeepsServing) {
+  server_->Shutdown();
+  server::ServerOptions o = TestServerOptions();
+  o.max_message_bytes = 1 << 20;
+  Start(o);
+  v1::DepthRequest big = GoodRequest(1, SyntheticImage(64, 48, 1));
+  big.set_encoded(big.encoded() + std::string(2 << 20, '\0'));
+  v1::DepthResponse resp;
+  ClientContext ctx;
+  grpc::Status st = stub_->EstimateDepth(&ctx, big, &resp);
+  EXPECT_EQ(st.error_code(), grpc::RESOURCE_EXHAUSTED) << st.error_message();
+  ClientContext ctx2;
+  st = stub_->EstimateDepth(&ctx2, GoodRequest(2, SyntheticImage(64, 48, 1)), &resp);
+  ASSERT_TRUE(st.ok()) << st.error_message();
+  EXPECT_EQ(Code(resp), 0);
+}
+
+TEST_F(ServiceTest, LatestOnlyAnswersEveryFrameInOrderAndDropsStaleOnes) {
+  server_->Shutdown();
+  server::ServerOptions o = TestServerOptions();
+  o.drop_policy = "latest-only";
+  o.max_queue_delay_us = 0;
+  Start(o);
+  std::vector<v1::DepthRequest> reqs;
+  for (int i = 0; i < 12; ++i) reqs.push_back(GoodRequest(i, SyntheticImage(480, 360, i)));
+  auto out = RunStream(stub_.get(), reqs);
+  ASSERT_EQ(out.size(), 12u) << "every frame is answered";
+  int ok = 0, dropped = 0;
+  for (int i = 0; i < 12; ++i) {
+    EXPECT_EQ(out[i].frame_id(), static_cast<uint64_t>(i));
+    ok += Code(out[i]) == 0;
+    dropped += Code(out[i]) == grpc::RESOURCE_EXHAUSTED;
+  }
+  EXPECT_EQ(ok + dropped, 12);
+  EXPECT_GT(ok, 0);
+  EXPECT_EQ(Code(out.back()), 0) << "the latest frame always runs";
+  EXPECT_EQ(server_->core().scheduler_stats().superseded, dropped);
+}
+
+TEST_F(ServiceTest, BlockPolicyBoundsFramesInFlightPerStream) {
+  // With block the server stops reading: in flight never exceeds the limit.
+  std::atomic<bool> done{false};
+  double max_in_flight = 0;
+  std::thread sampler([&] {
+    while (!done.load()) {
+      max_in_flight = std::max(max_in_flight, server_->metrics().frames_in_flight.value());
+      std::this_thread::sleep_for(std::chrono::milliseconds(2));
+    }
+  });
+  std::vector<v1::DepthRequest> reqs;
+  for (int i = 0; i < 16; ++i) reqs.push_back(GoodRequest(i, SyntheticImage(320, 240, i)));
+  auto out = RunStream(stub_.get(), reqs);
+  done.store(true);
+  sampler.join();
+  ASSERT_EQ(out.size(), 16u);
+  for (const auto& r : out) EXPECT_EQ(Code(r), 0);
+  EXPECT_LE(max_in_flight, 4 + 1);  // the limit, plus the frame being read
+}
+
+TEST_F(ServiceTest, CancellingAStreamMidFlightReleasesEverything) {
+  ClientContext ctx;
+  auto stream = stub_->StreamDepth(&ctx);
+  for (int i = 0; i < 4; ++i) ASSERT_TRUE(stream->Write(GoodRequest(i, SyntheticImage(640, 480, i))));
+  ASSERT_TRUE(WaitFor([&] { return server_->metrics().frames_in_flight.value() >= 2; },
+                      std::chrono::seconds(10)));
+  ctx.TryCancel();
+  v1::DepthResponse r;
+  while (stream->Read(&r)) {
+  }
+  EXPECT_EQ(stream->Finish().error_code(), grpc::CANCELLED);
+  EXPECT_TRUE(WaitFor([&] { return NothingLeaked(*server_); }, std::chrono::seconds(20)));
+  // A new stream works.
+  auto out = RunStream(stub_.get(), {GoodRequest(7, SyntheticImage(64, 48, 7))});
+  ASSERT_EQ(out.size(), 1u);
+  EXPECT_EQ(Code(out[0]), 0);
+}
+
+TEST_F(ServiceTest, KilledClientProcessLeavesNothingBehind) {
+  const std::string cmd = BinaryDir() + "/stream_client_for_tests 127.0.0.1:" +
+                          std::to_string(server_->port());
+  FILE* child = ::popen(("exec " + cmd + " & echo $!").c_str(), "r");
+  ASSERT_NE(child, nullptr);
+  int pid = 0;
+  ASSERT_EQ(std::fscanf(child, "%d", &pid), 1);
+  ::pclose(child);
+  ASSERT_TRUE(WaitFor([&] { return server_->metrics().frames.With("ok").value() >= 2; },
+                      std::chrono::seconds(30)))
+      << "the client never got answers";
+  ASSERT_TRUE(WaitFor([&] { return server_->metrics().frames_in_flight.value() >= 1; },
+                      std::chrono::seconds(10)));
+  ::kill(pid, SIGKILL);
+  EXPECT_TRUE(WaitFor([&] { return NothingLeaked(*server_) &&
+                                   server_->metrics().streams_active.value() == 0; },
+                      std::chrono::seconds(30)))
+      << server_->metrics().frame_states_created.value() << " vs "
+      << server_->metrics().frame_states_released.value();
+  auto out = RunStream(stub_.get(), {GoodRequest(7, SyntheticImage(64, 48, 7))});
+  ASSERT_EQ(out.size(), 1u);
+  EXPECT_EQ(Code(out[0]), 0);
+}
+
+grpc::health::v1::HealthCheckResponse::ServingStatus Health(grpc::Channel* channel,
+                                                            const std::string& service,
+                                                            grpc::Status* st) {
+  auto stub = grpc::health::v1::Health::NewStub(std::shared_ptr<grpc::Channel>(
+      channel, [](grpc::Channel*) {}));
+  grpc::health::v1::HealthCheckRequest req;
+  req.set_service(service);
+  grpc::health::v1::HealthCheckResponse resp;
+  ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(5));
+  *st = stub->Check(&ctx, req, &resp);
+  return resp.status();
+}
+
+TEST(ServiceLifecycle, HealthGoesNotServingToServingAndNotServingAtShutdown) {
+  using grpc::health::v1::HealthCheckResponse;
+  server::ServerOptions o = TestServerOptions();
+  o.max_batch_size = 12;  // a longer warm-up to observe
+  auto started = server::DepthServer::Start(o);
+  ASSERT_TRUE(started.ok()) << started.status();
+  std::unique_ptr<server::DepthServer> server = std::move(*started);
+  auto channel = Channel(server->port());
+  grpc::Status st;
+  EXPECT_EQ(Health(channel.get(), "", &st), HealthCheckResponse::NOT_SERVING);
+  ASSERT_TRUE(st.ok()) << st.error_message();
+  EXPECT_EQ(Health(channel.get(), server::kHealthServiceName, &st),
+            HealthCheckResponse::NOT_SERVING);
+  // Depth requests before SERVING are answered UNAVAILABLE at once.
+  auto stub = v1::DepthService::NewStub(channel);
+  auto early = RunStream(stub.get(), {GoodRequest(1, SyntheticImage(64, 48, 1))});
+  ASSERT_EQ(early.size(), 1u);
+  EXPECT_EQ(Code(early[0]), grpc::UNAVAILABLE) << early[0].status().message();
+  int code = 0;
+  HttpGet(server->metrics_port(), "/healthz", &code);
+  EXPECT_EQ(code, 503);
+
+  ASSERT_TRUE(server->WaitUntilServing(std::chrono::seconds(120)).ok());
+  EXPECT_EQ(Health(channel.get(), "", &st), HealthCheckResponse::SERVING);
+  EXPECT_EQ(Health(channel.get(), server::kHealthServiceName, &st), HealthCheckResponse::SERVING);
+  HttpGet(server->metrics_port(), "/healthz", &code);
+  EXPECT_EQ(code, 200);
+
+  // Shut down while a stream has frames in flight: health turns NOT_SERVING first, in-flight
+  // frames are answered, and nothing leaks.
+  ClientContext ctx;
+  auto stream = stub->StreamDepth(&ctx);
+  for (int i = 0; i < 4; ++i) ASSERT_TRUE(stream->Write(GoodRequest(i, SyntheticImage(640, 480, i))));
+  ASSERT_TRUE(WaitFor([&] { return server->metrics().frames_in_flight.value() >= 3; },
+                      std::chrono::seconds(10)));
+  std::thread stopper([&] { server->Shutdown(); });
+  bool saw_not_serving = false;
+  WaitFor([&] {
+    grpc::Status hs;
+    auto s = Health(channel.get(), "", &hs);
+    saw_not_serving = saw_not_serving || (hs.ok() && s == HealthCheckResponse::NOT_SERVING);
+    return saw_not_serving || !hs.ok();
+  }, std::chrono::seconds(10));
+  int answered = 0;
+  v1::DepthResponse r;
+  while (stream->Read(&r)) answered += Code(r) == 0;
+  stream->Finish();
+  stopper.join();
+  EXPECT_TRUE(saw_not_serving);
+  EXPECT_EQ(answered, 4) << "frames in flight at shutdown are finished";
+  EXPECT_TRUE(NothingLeaked(*server));
+  // A new server on a new port serves a new stream.
+  auto again = StartTestServer(TestServerOptions());
+  ASSERT_NE(again, nullptr);
+  auto stub2 = v1::DepthService::NewStub(Channel(again->port()));
+  auto out = RunStream(stub2.get(), {GoodRequest(1, SyntheticImage(64, 48, 1))});
+  ASSERT_EQ(out.size(), 1u);
+  EXPECT_EQ(Code(out[0]), 0);
+}
+
+TEST(ServiceLifecycle, SigtermStopsTheServerProcessGracefullyWithExitZero) {
+  const std::string log = MakeTempDir("sigterm") + "/server.log";
+  const std::string binary = BinaryDir() + "/sm4depth-server";
+  std::vector<std::string> args = {binary, "--random-weights", "tiny", "--listen",
+                                   "127.0.0.1:0", "--max-batch-size", "2"};
+  std::vector<char*> argv;
+  for (auto& a : args) argv.push_back(a.data());
+  argv.push_back(nullptr);
+  posix_spawn_file_actions_t actions;
+  posix_spawn_file_actions_init(&actions);
+  posix_spawn_file_actions_addopen(&actions, 2, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  pid_t pid = 0;
+  ASSERT_EQ(posix_spawn(&pid, binary.c_str(), &actions, nullptr, argv.data(), environ), 0);
+  posix_spawn_file_actions_destroy(&actions);
+  ASSERT_TRUE(WaitFor([&] { return ReadFileBytes(log).find("SERVING") != std::string::npos; },
+                      std::chrono::seconds(60)))
+      << ReadFileBytes(log);
+  ::kill(pid, SIGTERM);
+  int status = 0;
+  ASSERT_EQ(::waitpid(pid, &status, 0), pid);
+  ASSERT_TRUE(WIFEXITED(status)) << "killed by signal " << WTERMSIG(status);
+  EXPECT_EQ(WEXITSTATUS(status), 0);
+  const std::string text = ReadFileBytes(log);
+  EXPECT_NE(text.find("received SIGTERM"), std::string::npos) << text;
+  EXPECT_NE(text.find("stopped"), std::string::npos) << text;
+}
+
+TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
+  for (const std::string args : {"--random-weights huge07", "--checkpoint /etc/hostname",
+                                 "--random-weights tiny --drop-policy sometimes",
+                                 "--random-weights tiny --max-batch-size 0", ""}) {
+    std::string out;
+    int rc = RunCommand(BinaryDir() + "/sm4depth-server --listen 127.0.0.1:0 " + args, &out);
+    EXPECT_EQ(rc, 2) << args << ": " << out;
+    EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << args << ": " << out;
+  }
+  std::string help;
+  EXPECT_EQ(RunCommand(BinaryDir() + "/sm4depth-server --help", &help), 0);
+  for (const char* flag : {"--listen", "--checkpoint", "--random-weights", "--device",
+                           "--max-batch-size", "--max-queue-delay-us", "--max-queue-frames",
+                           "--max-inflight-per-stream", "--drop-policy", "--threads",
+                           "--metrics-listen", "--max-frame-pixels", "--max-message-bytes",
+                           "--reflection", "--log-format", "--config"}) {
+    EXPECT_NE(help.find(flag), std::string::npos) << flag;
+  }
+}
+
+}  // namespace
+}  // namespace sm4depth
