@@ -14,6 +14,11 @@ absl::StatusOr<CheckpointSummary> InspectCheckpoint(const std::string& path) {
   if (!config.ok()) {
     return absl::InvalidArgumentError(absl::StrCat(path, ": ", config.status().message()));
   }
+  {
+    // Every name and shape must match the network the shapes describe.
+    Sm4DepthNet net(*config);
+    if (absl::Status st = CheckStateDictMatches(*net, *dict); !st.ok()) return st;
+  }
   CheckpointSummary s;
   s.path = path;
   s.format = dict->format;

@@ -154,3 +154,22 @@ cv::Mat ValidityMask(const FovAlignment& a) {
 }
 
 }  // namespace sm4depth
+
+namespace sm4depth {
+
+cv::Mat AlignedValidityMask(const FovAlignment& a) {
+  const PixelRect in = a.valid_region();
+  cv::Mat inside = cv::Mat::zeros(static_cast<int>(a.source.height),
+                                  static_cast<int>(a.source.width), CV_32F);
+  if (!in.empty()) {
+    inside(cv::Rect(static_cast<int>(in.x - a.source.x), static_cast<int>(in.y - a.source.y),
+                    static_cast<int>(in.width), static_cast<int>(in.height)))
+        .setTo(1.0f);
+  }
+  cv::Mat resized;
+  cv::resize(inside, resized, cv::Size(a.aligned_width, a.aligned_height), 0, 0,
+             cv::INTER_LINEAR);
+  return resized >= 0.5f;
+}
+
+}  // namespace sm4depth

@@ -83,7 +83,7 @@ c10::ScalarType ToScalarType(DType t) {
 
 }  // namespace
 
-absl::Status LoadStateDict(Sm4DepthNetImpl& net, const StateDict& dict) {
+absl::Status CheckStateDictMatches(Sm4DepthNetImpl& net, const StateDict& dict) {
   auto state = NamedState(net);
   std::vector<std::string> missing, unexpected;
   for (const auto& [name, tensor] : state) {
@@ -92,7 +92,7 @@ absl::Status LoadStateDict(Sm4DepthNetImpl& net, const StateDict& dict) {
   for (const auto& [name, record] : dict.tensors) {
     if (state.count(name) == 0) unexpected.push_back(name);
   }
-  const std::string& path = dict.file->path();
+  const std::string path = dict.file ? dict.file->path() : std::string("state dict");
   if (!missing.empty()) {
     return absl::InvalidArgumentError(
         absl::StrCat(path, ": missing key(s) for the ", VariantName(net.config()),
@@ -117,6 +117,12 @@ absl::Status LoadStateDict(Sm4DepthNetImpl& net, const StateDict& dict) {
           dst_floating ? "a floating type" : "an integer type"));
     }
   }
+  return absl::OkStatus();
+}
+
+absl::Status LoadStateDict(Sm4DepthNetImpl& net, const StateDict& dict) {
+  if (absl::Status st = CheckStateDictMatches(net, dict); !st.ok()) return st;
+  auto state = NamedState(net);
   torch::NoGradGuard no_grad;
   for (const auto& [name, record] : dict.tensors) {
     auto src = torch::from_blob(

@@ -44,6 +44,8 @@ TORCH_MODULE(Sm4DepthNet);
 // Copies the state dict into the network's parameters and buffers by name. Every name must be
 // present on both sides with the same shape; errors name the first few offenders.
 absl::Status LoadStateDict(Sm4DepthNetImpl& net, const StateDict& dict);
+// The checks of LoadStateDict (names, shapes, dtype kinds) without copying anything.
+absl::Status CheckStateDictMatches(Sm4DepthNetImpl& net, const StateDict& dict);
 
 // Deterministic random weights for a seed (the same on every machine and thread count): a
 // network whose outputs are finite and in a plausible range, for tests and set-up checks.

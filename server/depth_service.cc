@@ -57,10 +57,23 @@ ServiceCore::ServiceCore(const SchedulerOptions& scheduler_options, const Servic
                          int preprocess_threads, ServiceMetrics* metrics)
     : limits_(limits), metrics_(metrics), scheduler_(scheduler_options, &clock_, this),
       pool_(preprocess_threads) {
+  metrics_->dropped_frames = [this] {
+    const SchedulerStats s = scheduler_.stats();
+    return std::map<std::string, double>{
+        {"queue_full", static_cast<double>(s.dropped_queue_full)},
+        {"stream_limit", static_cast<double>(s.dropped_stream_limit)},
+        {"superseded", static_cast<double>(s.superseded)},
+        {"deadline", static_cast<double>(s.expired)},
+        {"cancelled", static_cast<double>(s.cancelled)},
+        {"shutting_down", static_cast<double>(s.refused_stopping)}};
+  };
   scheduler_.Start(this);
 }
 
-ServiceCore::~ServiceCore() { Stop(); }
+ServiceCore::~ServiceCore() {
+  Stop();
+  metrics_->dropped_frames = nullptr;
+}
 
 void ServiceCore::InstallModel(std::shared_ptr<DepthModel> model) {
   {

@@ -127,9 +127,14 @@ std::string ServiceMetrics::RenderPrometheus() const {
   std::string out;
   RenderFamily(&out, "sm4depth_frames_total", "status",
                "Frames answered, by final status (ok or the gRPC status name).", frames);
-  RenderFamily(&out, "sm4depth_frames_dropped_total", "reason",
-               "Frames answered without running: drop policy, deadline, cancellation.",
-               frames_dropped);
+  Header(&out, "sm4depth_frames_dropped_total", "counter",
+         "Frames answered without running, by reason (drop policy, deadline, cancellation).");
+  if (dropped_frames) {
+    for (const auto& [reason, v] : dropped_frames()) {
+      absl::StrAppend(&out, "sm4depth_frames_dropped_total{reason=\"", reason, "\"} ", Num(v),
+                      "\n");
+    }
+  }
   RenderScalar(&out, "sm4depth_batches_total", "counter", "Batches run by the network.",
                batches.value());
   RenderHistogram(&out, "sm4depth_batch_frames", "Frames per batch.", batch_frames);

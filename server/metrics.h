@@ -79,7 +79,8 @@ class CounterFamily {
 struct ServiceMetrics {
   ServiceMetrics();
   CounterFamily frames;          // sm4depth_frames_total{status} (final status of every frame)
-  CounterFamily frames_dropped;  // sm4depth_frames_dropped_total{reason}
+  // sm4depth_frames_dropped_total{reason}: read from the scheduler at scrape time.
+  std::function<std::map<std::string, double>()> dropped_frames;
   Counter batches;               // sm4depth_batches_total
   Histogram batch_frames;        // sm4depth_batch_frames
   Histogram queue_seconds, preprocess_seconds, inference_seconds, postprocess_seconds,

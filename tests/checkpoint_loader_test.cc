@@ -304,5 +304,59 @@ TEST(ConvertCheckpoint, RefusesAFileThatWouldNotLoad) {
   EXPECT_THAT(st.message(), HasSubstr("missing key"));
 }
 
+// The CLI turns every one of these into a one-line error and exit code 2.
+TEST(CliBadCheckpoints, InfoAndInferExitTwoWithOneLineForEveryBadFile) {
+  SM4DEPTH_REQUIRE_FIXTURE(dir);
+  std::vector<std::pair<std::string, std::string>> files;  // path, expected message part
+  TorchZipOptions hostile;
+  hostile.extra_global = "os system";
+  files.emplace_back(WriteTorchZip("cli_hostile.pth", FixtureTensors(dir), hostile),
+                     "not on the allow-list");
+  TensorList complex = FixtureTensors(dir);
+  complex[1].second.storage_type = "ComplexFloatStorage";
+  files.emplace_back(WriteTorchZip("cli_complex.pth", complex), "unsupported tensor dtype");
+  std::string bytes = testing::ReadFileBytes(dir + "/checkpoint.pth");
+  std::string cut = TempFile("cli_cut.pth");
+  WriteFileBytes(cut, bytes.substr(0, bytes.size() / 3));
+  files.emplace_back(cut, "corrupt or truncated zip");
+  std::string junk = TempFile("cli_junk.bin");
+  WriteFileBytes(junk, std::string(5000, 'z'));
+  files.emplace_back(junk, "not a checkpoint");
+  TensorList missing = FixtureTensors(dir);
+  missing.erase(missing.begin() + 200);
+  files.emplace_back(WriteTorchZip("cli_missing.pth", missing), "missing key(s)");
+  TensorList extra = FixtureTensors(dir);
+  extra.push_back(extra.back());
+  extra.back().first = "pst.extra.bias";
+  files.emplace_back(WriteTorchZip("cli_extra.pth", extra), "unexpected key(s): pst.extra.bias");
+  TensorList shape = FixtureTensors(dir);
+  for (auto& [name, f] : shape) {
+    if (name == "decoder.refinenet3.conv_out.bias") {
+      f.shape = {13};
+      f.data.assign(52, '\0');
+    }
+  }
+  files.emplace_back(WriteTorchZip("cli_shape.pth", shape), "shape mismatch for key");
+  std::string f8 = testing::ReadFileBytes(dir + "/model.safetensors");
+  f8.replace(f8.find("\"F32\""), 5, "\"F8E\"");
+  std::string f8_path = TempFile("cli_f8.safetensors");
+  WriteFileBytes(f8_path, f8);
+  files.emplace_back(f8_path, "which the loader does not know");
+
+  const std::string cli = testing::BinaryDir() + "/sm4depth";
+  for (const auto& [path, part] : files) {
+    for (const std::string& cmd :
+         {cli + " info " + path,
+          cli + " infer --checkpoint " + path + " --image " + dir +
+              "/aloe_left.png --fx 1000 --fy 1000 --out " + TempFile("x.pfm")}) {
+      std::string out;
+      int rc = testing::RunCommand(cmd, &out);
+      EXPECT_EQ(rc, 2) << cmd << "\n" << out;
+      EXPECT_NE(out.find(part), std::string::npos) << cmd << "\n" << out;
+      EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << out;
+    }
+  }
+}
+
 }  // namespace
 }  // namespace sm4depth

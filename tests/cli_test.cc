@@ -62,7 +62,7 @@ TEST(CliInfer, OriginalFrameWithJsonPngExrAndPreview) {
   const std::string base = Tmp() + "/orig";
   Result r = RunCli("infer --checkpoint " + dir + "/checkpoint.pth --image " + dir +
                  "/aloe_left.png --fx 1000 --fy 1000 --out " + base + ".exr --json " + base +
-                 ".json --colorize " + base + "_preview.png");
+                 ".json --colorize " + base + "_preview.png --mask " + base + "_mask.png");
   ASSERT_EQ(r.code, 0) << r.output;
   auto depth = ReadDepthFile(base + ".exr");
   ASSERT_TRUE(depth.ok());
@@ -88,6 +88,11 @@ TEST(CliInfer, OriginalFrameWithJsonPngExrAndPreview) {
 
   cv::Mat preview = cv::imread(base + "_preview.png");
   EXPECT_EQ(preview.size(), cv::Size(1282, 1110));
+  // The mask is 255 exactly where the depth is valid (the 982 x 738 window inside the image).
+  cv::Mat mask = cv::imread(base + "_mask.png", cv::IMREAD_GRAYSCALE);
+  ASSERT_EQ(mask.size(), cv::Size(1282, 1110));
+  EXPECT_EQ(cv::countNonZero(mask), 982 * 738);
+  EXPECT_EQ(cv::countNonZero(*depth > 0), 982 * 738);
 
   r = RunCli("infer --checkpoint " + dir + "/checkpoint.pth --image " + dir +
           "/aloe_left.png --fx 1000 --fy 1000 --flip-tta --frame aligned --out " + base + ".png");

@@ -117,6 +117,19 @@ TEST(FovAlignment, InverseMappingRoundTripsAndMarksOutsideInvalid) {
   EXPECT_LT(worst, 0.03);
 }
 
+TEST(FovAlignment, AlignedMaskMarksThePaddingInvalid) {
+  auto a = ComputeFovAlignment(100, 80, Intrinsics(5000, 5000));
+  ASSERT_TRUE(a.ok());
+  cv::Mat mask = AlignedValidityMask(*a);
+  ASSERT_EQ(mask.size(), cv::Size(kAlignedWidth, kAlignedHeight));
+  EXPECT_EQ(mask.at<uint8_t>(194, 275), 255);  // the image
+  EXPECT_EQ(mask.at<uint8_t>(0, 0), 0);        // padding
+  const int valid = cv::countNonZero(mask);
+  EXPECT_NEAR(valid, 100.0 * 80 * a->scale_x() * a->scale_y(), 40);
+  auto full = ComputeFovAlignment(640, 480, Intrinsics(518.86, 519.47));
+  EXPECT_EQ(cv::countNonZero(AlignedValidityMask(*full)), kAlignedWidth * kAlignedHeight);
+}
+
 TEST(FovAlignment, RefusesBadIntrinsicsBeforeAllocating) {
   const double nan = std::numeric_limits<double>::quiet_NaN();
   const double inf = std::numeric_limits<double>::infinity();

@@ -1,6 +1,7 @@
 // sm4depth-server in-process on 127.0.0.1 with seeded tiny weights: ordering and batching
 // across streams, parity with offline inference, bad inputs, limits, health, cancellation,
 // client death and shutdown without leaks.
+#include <grpcpp/generic/generic_stub.h>
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
 #include <gtest/gtest.h>
@@ -348,6 +349,9 @@ TEST_F(ServiceTest, LatestOnlyAnswersEveryFrameInOrderAndDropsStaleOnes) {
   EXPECT_GT(ok, 0);
   EXPECT_EQ(Code(out.back()), 0) << "the latest frame always runs";
   EXPECT_EQ(server_->core().scheduler_stats().superseded, dropped);
+  auto m = ScrapeMetrics(server_->metrics_port());
+  EXPECT_EQ(m["sm4depth_frames_dropped_total{reason=\"superseded\"}"], dropped);
+  EXPECT_EQ(m["sm4depth_frames_total{status=\"resource_exhausted\"}"], dropped);
 }
 
 TEST_F(ServiceTest, BlockPolicyBoundsFramesInFlightPerStream) {
@@ -410,6 +414,73 @@ TEST_F(ServiceTest, KilledClientProcessLeavesNothingBehind) {
   auto out = RunStream(stub_.get(), {GoodRequest(7, SyntheticImage(64, 48, 7))});
   ASSERT_EQ(out.size(), 1u);
   EXPECT_EQ(Code(out[0]), 0);
+}
+
+// grpcurl's view: the reflection service lists the depth service and serves its descriptor.
+class ReflectionCall : public grpc::ClientBidiReactor<grpc::ByteBuffer, grpc::ByteBuffer> {
+ public:
+  ReflectionCall(grpc::GenericStub* stub, const std::string& request) {
+    grpc::Slice slice(request);
+    request_ = grpc::ByteBuffer(&slice, 1);
+    stub->PrepareBidiStreamingCall(
+        &ctx_, "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
+        grpc::StubOptions(), this);
+    StartWrite(&request_);
+    StartRead(&response_);
+    StartCall();
+  }
+  void OnWriteDone(bool) override { StartWritesDone(); }
+  void OnReadDone(bool ok) override {
+    if (!ok) return;
+    std::vector<grpc::Slice> slices;
+    response_.Dump(&slices);
+    for (const auto& s : slices) received_.append(reinterpret_cast<const char*>(s.begin()), s.size());
+    StartRead(&response_);
+  }
+  void OnDone(const grpc::Status& s) override {
+    std::lock_guard<std::mutex> l(mu_);
+    status_ = s;
+    done_ = true;
+    cv_.notify_all();
+  }
+  std::string Wait(grpc::Status* status) {
+    std::unique_lock<std::mutex> l(mu_);
+    cv_.wait(l, [&] { return done_; });
+    *status = status_;
+    return received_;
+  }
+
+ private:
+  grpc::ClientContext ctx_;
+  grpc::ByteBuffer request_, response_;
+  std::string received_;
+  std::mutex mu_;
+  std::condition_variable cv_;
+  bool done_ = false;
+  grpc::Status status_;
+};
+
+TEST(ServiceReflection, ListsTheServicesAndServesTheirDescriptors) {
+  server::ServerOptions o = TestServerOptions();
+  o.reflection = true;
+  auto server = StartTestServer(o);
+  ASSERT_NE(server, nullptr);
+  grpc::GenericStub stub(Channel(server->port()));
+  grpc::Status st;
+  // ServerReflectionRequest{list_services: ""}: field 7, empty string.
+  ReflectionCall list(&stub, std::string("\x3a\x00", 2));
+  std::string services = list.Wait(&st);
+  ASSERT_TRUE(st.ok()) << st.error_message();
+  EXPECT_NE(services.find("sm4depth.v1.DepthService"), std::string::npos);
+  EXPECT_NE(services.find("grpc.health.v1.Health"), std::string::npos);
+  // ServerReflectionRequest{file_containing_symbol: "sm4depth.v1.DepthService"}: field 4.
+  const std::string symbol = "sm4depth.v1.DepthService";
+  ReflectionCall file(&stub, std::string("\x22") + static_cast<char>(symbol.size()) + symbol);
+  std::string descriptor = file.Wait(&st);
+  ASSERT_TRUE(st.ok()) << st.error_message();
+  EXPECT_NE(descriptor.find("sm4depth/v1/depth_service.proto"), std::string::npos);
+  EXPECT_NE(descriptor.find("StreamDepth"), std::string::npos);
+  server->Shutdown();
 }
 
 grpc::health::v1::HealthCheckResponse::ServingStatus Health(grpc::Channel* channel,
@@ -487,10 +558,13 @@ TEST(ServiceLifecycle, HealthGoesNotServingToServingAndNotServingAtShutdown) {
 }
 
 TEST(ServiceLifecycle, SigtermStopsTheServerProcessGracefullyWithExitZero) {
-  const std::string log = MakeTempDir("sigterm") + "/server.log";
+  const std::string dir = MakeTempDir("sigterm");
+  const std::string log = dir + "/server.log";
+  // Flags from a config file, with the same keys.
+  WriteFileBytes(dir + "/server.toml", "random-weights = \"tiny\"\nmax-batch-size = 3\n");
   const std::string binary = BinaryDir() + "/sm4depth-server";
-  std::vector<std::string> args = {binary, "--random-weights", "tiny", "--listen",
-                                   "127.0.0.1:0", "--max-batch-size", "2"};
+  std::vector<std::string> args = {binary, "--config", dir + "/server.toml", "--listen",
+                                   "127.0.0.1:0"};
   std::vector<char*> argv;
   for (auto& a : args) argv.push_back(a.data());
   argv.push_back(nullptr);
@@ -511,12 +585,14 @@ TEST(ServiceLifecycle, SigtermStopsTheServerProcessGracefullyWithExitZero) {
   const std::string text = ReadFileBytes(log);
   EXPECT_NE(text.find("received SIGTERM"), std::string::npos) << text;
   EXPECT_NE(text.find("stopped"), std::string::npos) << text;
+  EXPECT_NE(text.find("warming up batch sizes 1..3"), std::string::npos) << text;
 }
 
 TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
   for (const std::string args : {"--random-weights huge07", "--checkpoint /etc/hostname",
                                  "--random-weights tiny --drop-policy sometimes",
-                                 "--random-weights tiny --max-batch-size 0", ""}) {
+                                 "--random-weights tiny --max-batch-size 0", "",
+                                 "--config /nonexistent.toml"}) {
     std::string out;
     int rc = RunCommand(BinaryDir() + "/sm4depth-server --listen 127.0.0.1:0 " + args, &out);
     EXPECT_EQ(rc, 2) << args << ": " << out;

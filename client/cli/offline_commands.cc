@@ -161,6 +161,7 @@ struct InferFlags {
   std::string json;
   std::string colorize;
   std::string colorize_range = "0.5:80";
+  std::string mask;
   int64_t max_frame_pixels = kDefaultMaxFramePixels;
 };
 
@@ -218,6 +219,16 @@ int RunInfer(const InferFlags& f) {
     }
     if (absl::Status st = WriteText(f.colorize, std::string(bytes.begin(), bytes.end()));
         !st.ok()) {
+      return Fail(st);
+    }
+  }
+  if (!f.mask.empty()) {
+    cv::Mat mask = original ? ValidityMask(*alignment) : AlignedValidityMask(*alignment);
+    std::vector<uchar> bytes;
+    if (!cv::imencode(".png", mask, bytes)) {
+      return Fail(absl::InternalError("PNG encoding of the mask failed"));
+    }
+    if (absl::Status st = WriteText(f.mask, std::string(bytes.begin(), bytes.end())); !st.ok()) {
       return Fail(st);
     }
   }
@@ -312,6 +323,8 @@ std::function<int()> AddInferCommand(CLI::App& app) {
   cmd->add_option("--json", flags->json,
                   "also write range-domain probabilities, bin centres, alignment and timings");
   cmd->add_option("--colorize", flags->colorize, "also write a colour-mapped preview PNG");
+  cmd->add_option("--mask", flags->mask,
+                  "also write the validity mask as PNG (255 where depth comes from the image)");
   cmd->add_option("--colorize-range", flags->colorize_range,
                   "MIN:MAX metres of the preview's colour scale (fixed, not per image)")
       ->capture_default_str();

@@ -27,8 +27,9 @@ struct CheckpointSummary {
   bool stripped_module_prefix = false;
 };
 
-// Reads and checks a checkpoint (either format) without building the network; the tensor data
-// is not touched. Errors are one line, naming the file and the problem.
+// Reads and checks a checkpoint (either format): the architecture from its shapes, then every
+// key and shape against that network. The tensor data is not read. Errors are one line, naming
+// the file and the problem.
 absl::StatusOr<CheckpointSummary> InspectCheckpoint(const std::string& path);
 
 // Writes the checkpoint's model weights (keys without "module.") as safetensors. Checks that

@@ -88,6 +88,9 @@ absl::StatusOr<cv::Mat> AlignImage(const cv::Mat& image, PixelOrder order,
 cv::Mat MapToOriginal(const cv::Mat& aligned_depth, const FovAlignment& alignment);
 // 255 inside valid_region(), 0 elsewhere (CV_8U, image size).
 cv::Mat ValidityMask(const FovAlignment& alignment);
+// The same in the aligned frame (CV_8U, aligned size): 255 where the aligned pixel is at least
+// half image, 0 where it is white padding.
+cv::Mat AlignedValidityMask(const FovAlignment& alignment);
 
 }  // namespace sm4depth
 
