@@ -1,8 +1,10 @@
 // The base07 forward at 424 x 564 on the CPU, random weights built in memory, all cores.
 //   build/bin/bench_forward --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
-// Reports seconds per frame (batch 1 and 2) as the counter "s_per_frame".
+// One network pass per repetition; reports the median, min and max of seconds per frame
+// (batch 1 and 2) as "s_per_frame". SM4DEPTH_BENCH_VARIANT picks another variant (e.g. tiny).
 #include <benchmark/benchmark.h>
 
+#include <algorithm>
 #include <cstdlib>
 #include <iostream>
 #include <memory>
@@ -48,7 +50,19 @@ void BM_Forward(benchmark::State& state) {
                                       benchmark::Counter::kInvert);
   state.counters["threads"] = model->info().threads;
 }
-BENCHMARK(BM_Forward)->Arg(1)->Arg(2)->Unit(benchmark::kSecond)->UseRealTime()->Iterations(3);
+BENCHMARK(BM_Forward)
+    ->Arg(1)
+    ->Arg(2)
+    ->Unit(benchmark::kSecond)
+    ->UseRealTime()
+    ->Iterations(1)
+    ->ComputeStatistics("min",
+                        [](const std::vector<double>& v) {
+                          return *std::min_element(v.begin(), v.end());
+                        })
+    ->ComputeStatistics("max", [](const std::vector<double>& v) {
+      return *std::max_element(v.begin(), v.end());
+    });
 
 }  // namespace
 

@@ -2,6 +2,7 @@
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
+#include <ATen/record_function.h>
 
 #include <algorithm>
 #include <cmath>
@@ -45,6 +46,8 @@ at::Tensor AtenWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, in
 
 at::Tensor FusedWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, int heads,
                                 double scale) {
+  // Named in profiles (LibTorch's profiler lists it beside the aten ops).
+  RECORD_FUNCTION("sm4depth::fused_window_attention", std::vector<c10::IValue>());
 #ifndef SM4DEPTH_HAVE_SGEMM
   return AtenWindowAttention(qkv, bias, heads, scale);
 #else
@@ -57,42 +60,37 @@ at::Tensor FusedWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, i
   const int64_t hd = c / heads, groups = b.size(0);
   TORCH_CHECK(bw % groups == 0 && b.size(1) == heads && b.size(2) == n && b.size(3) == n,
               "bias must be (G, heads, N, N)");
-  at::Tensor out = at::empty({bw, n, c}, qkv.options());
   const float* q_base = qkv.data_ptr<float>();
-  const float* bias_base = b.data_ptr<float>();
-  float* out_base = out.data_ptr<float>();
   const int in = static_cast<int>(n), ihd = static_cast<int>(hd), ld_qkv = static_cast<int>(c3),
             ld_out = static_cast<int>(c);
   const float alpha = static_cast<float>(scale), one = 1.0f, zero = 0.0f;
-  at::parallel_for(0, bw * heads, 1, [&](int64_t begin, int64_t end) {
-    std::vector<float> s(static_cast<size_t>(n * n));
+  // 1. Scores: one small GEMM per (window, head), straight from the qkv layout.
+  at::Tensor attn = at::empty({bw, heads, n, n}, qkv.options());
+  float* attn_base = attn.data_ptr<float>();
+  at::parallel_for(0, bw * heads, 16, [&](int64_t begin, int64_t end) {
     for (int64_t job = begin; job < end; ++job) {
       const int64_t w = job / heads, h = job % heads;
       const float* q = q_base + w * n * c3 + h * hd;
-      const float* k = q + c;
-      const float* v = q + 2 * c;
       // Row-major S = scale * Q K^T (column-major: S^T = K Q^T).
-      sgemm_("T", "N", &in, &in, &ihd, &alpha, k, &ld_qkv, q, &ld_qkv, &zero, s.data(), &in);
-      const float* bias_wh = bias_base + ((w % groups) * heads + h) * n * n;
-      for (int64_t i = 0; i < n; ++i) {
-        float* row = s.data() + i * n;
-        const float* brow = bias_wh + i * n;
-        float mx = -std::numeric_limits<float>::infinity();
-        for (int64_t j = 0; j < n; ++j) {
-          row[j] += brow[j];
-          mx = std::max(mx, row[j]);
-        }
-        float sum = 0;
-        for (int64_t j = 0; j < n; ++j) {
-          row[j] = std::exp(row[j] - mx);
-          sum += row[j];
-        }
-        const float inv = 1.0f / sum;
-        for (int64_t j = 0; j < n; ++j) row[j] *= inv;
-      }
-      // Row-major O = P V (column-major: O^T = V^T P^T), written at its head's columns.
-      float* o = out_base + w * n * c + h * hd;
-      sgemm_("N", "N", &ihd, &in, &in, &one, v, &ld_qkv, s.data(), &in, &zero, o, &ld_out);
+      sgemm_("T", "N", &in, &in, &ihd, &alpha, q + c, &ld_qkv, q, &ld_qkv, &zero,
+             attn_base + job * n * n, &in);
+    }
+  });
+  // 2. Bias (and shift mask), softmax: ATen's vectorised kernels (a scalar exp here cost
+  //    more than all the products together).
+  attn = at::softmax(attn.view({bw / groups, groups, heads, n, n}).add_(b.unsqueeze(0)), -1)
+             .view({bw, heads, n, n});
+  const float* p_base = attn.data_ptr<float>();
+  // 3. Output: O = P V per (window, head), written at its head's columns.
+  at::Tensor out = at::empty({bw, n, c}, qkv.options());
+  float* out_base = out.data_ptr<float>();
+  at::parallel_for(0, bw * heads, 16, [&](int64_t begin, int64_t end) {
+    for (int64_t job = begin; job < end; ++job) {
+      const int64_t w = job / heads, h = job % heads;
+      const float* v = q_base + w * n * c3 + 2 * c + h * hd;
+      // Row-major O = P V (column-major: O^T = V^T P^T).
+      sgemm_("N", "N", &ihd, &in, &in, &one, v, &ld_qkv, p_base + job * n * n, &in, &zero,
+             out_base + w * n * c + h * hd, &ld_out);
     }
   });
   return out;

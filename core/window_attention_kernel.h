@@ -1,7 +1,8 @@
-// Fused window attention for the Swin blocks: softmax(scale * q k^T + bias) v for every window
-// and head, one small GEMM pair per (window, head), run in parallel with a per-thread scratch
-// matrix. at::bmm on CPU loops over the batch calling BLAS once per matrix through select() on
-// the whole batch; on the base07 network that loop alone took about a second per frame.
+// Window attention for the Swin blocks: softmax(scale * q k^T + bias) v for every window and
+// head, with one small BLAS GEMM per (window, head) run in parallel and ATen's vectorised
+// softmax between them. at::bmm on CPU loops over the batch calling BLAS once per matrix
+// through select() on the whole batch; on the base07 network that loop alone took about a
+// second per frame.
 #ifndef SM4DEPTH_CORE_WINDOW_ATTENTION_KERNEL_H_
 #define SM4DEPTH_CORE_WINDOW_ATTENTION_KERNEL_H_
 
