@@ -244,8 +244,10 @@ void ServiceCore::Stop() {
 class StreamReactor;
 
 // The state of one stream, shared with its frames (they hold it weakly). Reactions arrive on
-// gRPC threads, completions on worker threads; everything is under mu_, and no gRPC operation is
-// started with mu_ held.
+// gRPC threads, completions on worker threads; the stream's state is under mu_. gRPC operations
+// are started under ops_mu_ only (never mu_: a reaction may run inline inside Start*/Finish),
+// which also makes "no operation after Finish" and "no operation after OnDone" hold: lock order
+// is ops_mu_ then mu_.
 class StreamState : public FrameOwner, public std::enable_shared_from_this<StreamState> {
  public:
   StreamState(ServiceCore* core, StreamReactor* reactor, std::optional<SteadyTime> deadline)
@@ -271,9 +273,18 @@ class StreamState : public FrameOwner, public std::enable_shared_from_this<Strea
   void StartNextRead();
   void Advance();  // write the next answer in order, or finish
   void FinishCancelled();
+  // Removes the answered frames nobody will write any more (the stream has finished).
+  std::vector<std::shared_ptr<FrameState>> TakeDoneFramesLocked();
+
+  // Runs op on the reactor unless Finish was called or the reactor is gone; true if it ran.
+  template <typename Op>
+  bool WithReactor(Op op);
+  void CallFinish(const grpc::Status& status);
 
   ServiceCore* core_;
-  StreamReactor* reactor_;  // valid until finished_ (no operation is started after Finish)
+  std::recursive_mutex ops_mu_;
+  StreamReactor* reactor_;  // guarded by ops_mu_; null after OnDone
+  bool finish_called_ = false;  // guarded by ops_mu_
   const uint64_t id_;
   const std::optional<SteadyTime> call_deadline_;
   std::mutex mu_;
@@ -305,6 +316,21 @@ class StreamReactor : public grpc::ServerBidiReactor<v1::DepthRequest, v1::Depth
   std::shared_ptr<StreamState> state_;
 };
 
+template <typename Op>
+bool StreamState::WithReactor(Op op) {
+  std::lock_guard<std::recursive_mutex> lock(ops_mu_);
+  if (reactor_ == nullptr || finish_called_) return false;
+  op(reactor_);
+  return true;
+}
+
+void StreamState::CallFinish(const grpc::Status& status) {
+  std::lock_guard<std::recursive_mutex> lock(ops_mu_);
+  if (reactor_ == nullptr || finish_called_) return;
+  finish_called_ = true;
+  reactor_->Finish(status);
+}
+
 void StreamState::StartNextRead() {
   v1::DepthRequest* buffer;
   {
@@ -313,7 +339,7 @@ void StreamState::StartNextRead() {
     read_outstanding_ = true;
     buffer = &read_buffer_;
   }
-  reactor_->StartRead(buffer);
+  WithReactor([buffer](StreamReactor* r) { r->StartRead(buffer); });
 }
 
 void StreamState::OnReadDone(bool ok) {
@@ -376,8 +402,18 @@ void StreamState::Advance() {
       action = kFinish;
     }
   }
-  if (action == kWrite) reactor_->StartWrite(&write_buffer_);
-  if (action == kFinish) reactor_->Finish(grpc::Status::OK);
+  if (action == kWrite &&
+      !WithReactor([this](StreamReactor* r) { r->StartWrite(&write_buffer_); })) {
+    // Cancelled meanwhile: the answer will never be written.
+    std::shared_ptr<FrameState> unwritten;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      unwritten = std::move(writing_);
+      writing_.reset();
+    }
+    if (unwritten) core_->Release(unwritten);
+  }
+  if (action == kFinish) CallFinish(grpc::Status::OK);
 }
 
 void StreamState::OnWriteDone(bool ok) {
@@ -399,6 +435,19 @@ void StreamState::OnWriteDone(bool ok) {
 
 void StreamState::OnCancel() { FinishCancelled(); }
 
+std::vector<std::shared_ptr<FrameState>> StreamState::TakeDoneFramesLocked() {
+  std::vector<std::shared_ptr<FrameState>> done;
+  for (auto it = pending_.begin(); it != pending_.end();) {
+    if ((*it)->done) {
+      done.push_back(std::move(*it));
+      it = pending_.erase(it);
+    } else {
+      ++it;
+    }
+  }
+  return done;
+}
+
 void StreamState::FinishCancelled() {
   std::vector<std::shared_ptr<FrameState>> done;
   bool finish = false;
@@ -410,35 +459,24 @@ void StreamState::FinishCancelled() {
       finished_ = true;
       finish = true;
     }
-    for (auto it = pending_.begin(); it != pending_.end();) {
-      if ((*it)->done) {
-        done.push_back(*it);
-        it = pending_.erase(it);
-      } else {
-        ++it;
-      }
-    }
+    done = TakeDoneFramesLocked();
   }
   // Queued frames end now (CANCELLED); running ones finish with their batch and are dropped.
   core_->CancelStream(id_);
   for (const auto& f : done) core_->Release(f);
-  if (finish) reactor_->Finish(grpc::Status(grpc::StatusCode::CANCELLED, "stream cancelled"));
+  if (finish) CallFinish(grpc::Status(grpc::StatusCode::CANCELLED, "stream cancelled"));
 }
 
 void StreamState::OnDone() {
   std::vector<std::shared_ptr<FrameState>> done;
   {
+    std::lock_guard<std::recursive_mutex> ops(ops_mu_);  // waits for an operation in progress
+    reactor_ = nullptr;
+  }
+  {
     std::lock_guard<std::mutex> lock(mu_);
     finished_ = true;
-    reactor_ = nullptr;
-    for (auto it = pending_.begin(); it != pending_.end();) {
-      if ((*it)->done) {
-        done.push_back(*it);
-        it = pending_.erase(it);
-      } else {
-        ++it;
-      }
-    }
+    done = TakeDoneFramesLocked();
   }
   for (const auto& f : done) core_->Release(f);
 }
