@@ -37,8 +37,7 @@ struct ServerOptions {
   std::string drop_policy = "block";
   std::string metrics_listen;  // empty: no metrics endpoint
   int64_t max_frame_pixels = kDefaultMaxFramePixels;
-  // A 4K float32 depth map is 33.2 MB; the default leaves room for it and a 4K raw frame.
-  int64_t max_message_bytes = 64 << 20;
+  int64_t max_message_bytes = kDefaultMaxMessageBytes;
   bool reflection = false;
   bool warmup = true;
   int64_t shutdown_grace_ms = 30000;

@@ -21,7 +21,7 @@ namespace sm4depth::server {
 
 struct ServiceLimits {
   int64_t max_frame_pixels = kDefaultMaxFramePixels;
-  int64_t max_message_bytes = 64 << 20;
+  int64_t max_message_bytes = kDefaultMaxMessageBytes;
 };
 
 class FrameState;
