@@ -23,12 +23,6 @@ torch::Tensor WindowPartition(const torch::Tensor& x, int w) {
   return x.view({b, h / w, w, wd / w, w, c}).permute({0, 1, 3, 2, 4, 5}).reshape({-1, w * w, c});
 }
 
-// (B * Hp/w * Wp/w, w*w, C) -> (B, Hp, Wp, C)
-torch::Tensor WindowReverse(const torch::Tensor& windows, int w, int64_t b, int64_t h, int64_t wd) {
-  const int64_t c = windows.size(2);
-  return windows.view({b, h / w, wd / w, w, w, c}).permute({0, 1, 3, 2, 4, 5}).reshape({b, h, wd, c});
-}
-
 }  // namespace
 
 WindowAttentionImpl::WindowAttentionImpl(int dim, int heads, int window)
@@ -71,22 +65,65 @@ SwinBlockImpl::SwinBlockImpl(int dim, int heads, int window, int shift)
   fc2_ = mlp->register_module("fc2", torch::nn::Linear(4 * dim, dim));
 }
 
+WindowLayout MakeWindowLayout(int height, int width, int w, int shift,
+                              const torch::Device& device) {
+  const int hp = (height + w - 1) / w * w, wp = (width + w - 1) / w * w;
+  const int64_t slots = static_cast<int64_t>(hp) * wp;
+  std::vector<int64_t> gather(static_cast<size_t>(slots)), padding;
+  std::vector<int64_t> scatter(static_cast<size_t>(height) * width);
+  int64_t slot = 0;
+  for (int wy = 0; wy < hp / w; ++wy) {
+    for (int wx = 0; wx < wp / w; ++wx) {
+      for (int iy = 0; iy < w; ++iy) {
+        for (int ix = 0; ix < w; ++ix, ++slot) {
+          // The rolled padded grid at (y', x') holds the padded grid at (y' + s, x' + s).
+          const int y = (wy * w + iy + shift) % hp, x = (wx * w + ix + shift) % wp;
+          if (y < height && x < width) {
+            gather[slot] = static_cast<int64_t>(y) * width + x;
+            scatter[gather[slot]] = slot;
+          } else {
+            gather[slot] = 0;
+            padding.push_back(slot);
+          }
+        }
+      }
+    }
+  }
+  auto to_tensor = [&](const std::vector<int64_t>& v) {
+    return torch::tensor(v, torch::kInt64).to(device);
+  };
+  WindowLayout layout;
+  layout.gather = to_tensor(gather);
+  layout.padding = to_tensor(padding);
+  layout.scatter = to_tensor(scatter);
+  layout.slots = slots;
+  return layout;
+}
+
+namespace {
+
+// Row indices of a layout for a batch: batch item i's rows are offset by i * rows_per_item.
+torch::Tensor Batched(const torch::Tensor& index, int64_t batch, int64_t rows_per_item) {
+  if (batch == 1) return index;
+  auto offsets = torch::arange(batch, index.options()).mul_(rows_per_item).unsqueeze(1);
+  return (index.unsqueeze(0) + offsets).reshape({-1});
+}
+
+}  // namespace
+
 torch::Tensor SwinBlockImpl::forward(const torch::Tensor& x, int height, int width,
-                                     const torch::Tensor& bias) {
-  const int64_t b = x.size(0), c = x.size(2);
-  const int pad_r = (window_ - width % window_) % window_;
-  const int pad_b = (window_ - height % window_) % window_;
-  auto h = norm1_(x).view({b, height, width, c});
+                                     const torch::Tensor& bias, const WindowLayout& layout) {
+  const int64_t b = x.size(0), c = x.size(2), tokens = static_cast<int64_t>(height) * width;
   // TRAP: zero padding comes after norm1, and the padded zero tokens take part in attention
-  // unmasked; masking them changes the output.
-  if (pad_r > 0 || pad_b > 0) h = F::pad(h, F::PadFuncOptions({0, 0, 0, pad_r, 0, pad_b}));
-  const int64_t hp = height + pad_b, wp = width + pad_r;
-  if (shift_ > 0) h = torch::roll(h, {-shift_, -shift_}, {1, 2});
-  auto windows = attn_(WindowPartition(h, window_), bias);
-  h = WindowReverse(windows, window_, b, hp, wp);
-  if (shift_ > 0) h = torch::roll(h, {shift_, shift_}, {1, 2});
-  if (pad_r > 0 || pad_b > 0) h = h.slice(1, 0, height).slice(2, 0, width);
-  auto y = x + h.reshape({b, static_cast<int64_t>(height) * width, c});
+  // unmasked; masking them changes the output. Here: pad, roll and partition as one gather.
+  auto windows = norm1_(x).reshape({b * tokens, c}).index_select(0, Batched(layout.gather, b, tokens));
+  if (layout.padding.numel() > 0) {
+    windows.index_fill_(0, Batched(layout.padding, b, layout.slots), 0.0);
+  }
+  auto out = attn_(windows.view({-1, window_ * window_, c}), bias);
+  // Reverse, roll back and crop as one gather.
+  auto h = out.reshape({b * layout.slots, c}).index_select(0, Batched(layout.scatter, b, layout.slots));
+  auto y = x + h.view({b, tokens, c});
   // Exact (erf) GELU: the tanh approximation moves the output (TRAP).
   return y + fc2_(torch::gelu(fc1_(norm2_(y))));
 }
@@ -155,21 +192,33 @@ std::vector<torch::Tensor> SwinStageImpl::BlockBiases(int height, int width) {
   return biases;
 }
 
+std::array<WindowLayout, 2> SwinStageImpl::Layouts(int height, int width,
+                                                   const torch::Device& device) const {
+  return {MakeWindowLayout(height, width, window_, 0, device),
+          MakeWindowLayout(height, width, window_, window_ / 2, device)};
+}
+
 void SwinStageImpl::PrepareForGrid(int height, int width) {
   torch::NoGradGuard no_grad;
   prepared_biases_ = BlockBiases(height, width);
+  prepared_layouts_ = Layouts(height, width, prepared_biases_.front().device());
   prepared_grid_ = {height, width};
 }
 
 torch::Tensor SwinStageImpl::forward(torch::Tensor x, int height, int width) {
   std::vector<torch::Tensor> computed;
+  std::array<WindowLayout, 2> computed_layouts;
   const std::vector<torch::Tensor>* biases = &prepared_biases_;
+  const std::array<WindowLayout, 2>* layouts = &prepared_layouts_;
   if (prepared_grid_ != std::make_pair(height, width)) {
     computed = BlockBiases(height, width);
+    computed_layouts = Layouts(height, width, x.device());
     biases = &computed;
+    layouts = &computed_layouts;
   }
   for (size_t i = 0; i < blocks_->size(); ++i) {
-    x = blocks_[i]->as<SwinBlockImpl>()->forward(x, height, width, (*biases)[i]);
+    auto* block = blocks_[i]->as<SwinBlockImpl>();
+    x = block->forward(x, height, width, (*biases)[i], (*layouts)[block->shift() > 0 ? 1 : 0]);
   }
   return x;
 }

@@ -34,11 +34,26 @@ class WindowAttentionImpl : public torch::nn::Module {
 };
 TORCH_MODULE(WindowAttention);
 
+// Where each token of a block's windows comes from, for one grid and shift: zero padding to a
+// multiple of the window, the cyclic shift and the window partition as one gather of rows, and
+// the inverse (partition reverse, shift back, crop) as one more. The three copies each way that
+// pad/roll/permute make cost about 40 ms per base07 frame.
+struct WindowLayout {
+  torch::Tensor gather;    // (nW * w*w): raster token feeding each window slot (0 for padding)
+  torch::Tensor padding;   // window slots that are zero padding
+  torch::Tensor scatter;   // (H * W): window slot holding each raster token
+  int64_t slots = 0;       // nW * w*w
+};
+WindowLayout MakeWindowLayout(int height, int width, int window, int shift,
+                              const torch::Device& device);
+
 class SwinBlockImpl : public torch::nn::Module {
  public:
   SwinBlockImpl(int dim, int heads, int window, int shift);
-  // x: (B, H*W, C). bias: see WindowAttention; built by SwinStage for this block's grid.
-  torch::Tensor forward(const torch::Tensor& x, int height, int width, const torch::Tensor& bias);
+  // x: (B, H*W, C). bias: see WindowAttention; bias and layout are built by SwinStage for this
+  // block's grid.
+  torch::Tensor forward(const torch::Tensor& x, int height, int width, const torch::Tensor& bias,
+                        const WindowLayout& layout);
   int shift() const { return shift_; }
   WindowAttention& attn() { return attn_; }
 
@@ -73,12 +88,15 @@ class SwinStageImpl : public torch::nn::Module {
 
  private:
   std::vector<torch::Tensor> BlockBiases(int height, int width);
+  // Index 0: unshifted blocks, 1: shifted blocks.
+  std::array<WindowLayout, 2> Layouts(int height, int width, const torch::Device& device) const;
 
   int window_;
   torch::nn::ModuleList blocks_;
   PatchMerging downsample_{nullptr};
   std::pair<int, int> prepared_grid_{-1, -1};
   std::vector<torch::Tensor> prepared_biases_;
+  std::array<WindowLayout, 2> prepared_layouts_;
 };
 TORCH_MODULE(SwinStage);
 
