@@ -57,7 +57,12 @@ ResRefineModuleImpl::ResRefineModuleImpl(int in_channels, int hidden, int bins) 
 
 torch::Tensor ResRefineModuleImpl::forward(const torch::Tensor& features,
                                            const torch::Tensor& depth) {
-  auto z = torch::cat({features, Resize(depth, features.size(2), features.size(3))}, 1);
+  // TRAP: ATen's cat of a channels-last map and a one-channel map (which reads as NCHW) is NCHW,
+  // and the whole refine stack would then run in the slow layout (conv_out 17 -> 256 at
+  // 212 x 282: 27 ms instead of 14). Concatenate into a tensor of the features' layout.
+  auto z = torch::empty({features.size(0), features.size(1) + 1, features.size(2), features.size(3)},
+                        features.options().memory_format(features.suggest_memory_format()));
+  torch::cat_out(z, {features, Resize(depth, features.size(2), features.size(3))}, 1);
   auto y = torch::relu(rrm1_(rrm0_(z)));
   y = torch::relu(rrm4_(rrm3_(y)));
   return conv_out_(rrm6_(y) + z);
