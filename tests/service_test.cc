@@ -108,6 +108,29 @@ TEST_F(ServiceTest, ThreeConcurrentStreamsAnswerInOrderBatchedAcrossStreams) {
   EXPECT_LT(single, batches) << "every batch held one frame";
   EXPECT_EQ(m["sm4depth_frames_total{status=\"ok\"}"], 24);
   EXPECT_EQ(m["sm4depth_serving"], 1);
+
+  // Frames that ran in cross-stream batches equal the offline `sm4depth infer` of the frame.
+  const std::string dir = MakeTempDir("svc-streams");
+  for (auto [s, i] : {std::pair{0, 0}, std::pair{1, 4}, std::pair{2, 7}}) {
+    const std::string png = dir + "/f" + std::to_string(s) + std::to_string(i) + ".png";
+    cv::imwrite(png, SyntheticImage(320, 240, s * 10 + i));
+    std::string output;
+    ASSERT_EQ(RunCommand(BinaryDir() + "/sm4depth infer --random-weights " + kTestWeights +
+                             " --image " + png + " --fx 500 --fy 500 --out " + png + ".pfm",
+                         &output),
+              0)
+        << output;
+    auto offline = ReadDepthFile(png + ".pfm");
+    ASSERT_TRUE(offline.ok());
+    const v1::DepthResponse& r = results[s][i];
+    auto served = DecodeDepth(r.depth().data(), r.depth().width(), r.depth().height(),
+                              DepthEncoding::kFloat32);
+    ASSERT_TRUE(served.ok());
+    std::vector<float> ref(offline->begin<float>(), offline->end<float>());
+    auto e = CompareRelative(*served, ref);
+    EXPECT_LE(e.mean, 1e-5) << "stream " << s << " frame " << i << " (batch of "
+                            << r.timings().batch_size() << ")";
+  }
 }
 
 TEST_F(ServiceTest, DepthEqualsOfflineInferForTheSameFrame) {
