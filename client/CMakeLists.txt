@@ -1,5 +1,30 @@
-# The sm4depth CLI. (The client library joins it with the streaming subcommands.)
+# libsm4depth_client: sessions to sm4depth-server over gRPC, calibration files, stereo reference.
+# No LibTorch: a program that only talks to a server links this and the imaging library.
+add_library(sm4depth_client STATIC
+  calibration.cc
+  ordered_session.cc
+  remote_backend.cc
+  stereo.cc
+  wire_conversion.cc)
+target_include_directories(sm4depth_client PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(sm4depth_client
+  PUBLIC sm4depth_imaging sm4depth_proto gRPC::grpc++ opencv_calib3d CLI11::CLI11
+         Threads::Threads)
+
+# The same sessions on the network in this process (the server's pipeline without gRPC).
+add_library(sm4depth_embedded STATIC embedded_backend.cc)
+target_link_libraries(sm4depth_embedded PUBLIC sm4depth_client sm4depth_service)
+
+# The sm4depth CLI: offline commands and the streaming commands (in process or --server).
 add_executable(sm4depth
+  cli/backend_flags.cc
+  cli/depth_outputs.cc
+  cli/frame_source.cc
+  cli/interrupt.cc
   cli/main.cc
-  cli/offline_commands.cc)
-target_link_libraries(sm4depth PRIVATE sm4depth_core CLI11::CLI11 absl::strings absl::str_format)
+  cli/offline_commands.cc
+  cli/progress.cc
+  cli/stream_commands.cc
+  cli/weights_flags.cc)
+target_link_libraries(sm4depth PRIVATE sm4depth_embedded sm4depth_core opencv_videoio
+                      CLI11::CLI11 absl::strings absl::str_format)

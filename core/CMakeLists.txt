@@ -1,14 +1,26 @@
-# libsm4depth_core: the network, weight files, FOV alignment, image decoding and depth encoding.
+# libsm4depth_imaging: FOV alignment, image decoding, depth encodings and files, point clouds,
+# JSON. No LibTorch: the client library and the CLI's file outputs use it without the network.
+add_library(sm4depth_imaging STATIC
+  atomic_file.cc
+  depth_encoding.cc
+  fov_alignment.cc
+  image_decode.cc
+  json.cc
+  point_cloud.cc
+)
+target_include_directories(sm4depth_imaging PUBLIC ${PROJECT_SOURCE_DIR}/include)
+target_link_libraries(sm4depth_imaging
+  PUBLIC absl::status absl::statusor absl::strings absl::str_format absl::span
+         opencv_core opencv_imgproc opencv_imgcodecs)
+target_include_directories(sm4depth_imaging SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
+
+# libsm4depth_core: the network and weight files, on top of the imaging library.
 # LibTorch stays inside this library: its public headers (include/sm4depth) do not include it.
 add_library(sm4depth_core STATIC
   checkpoint.cc
   checkpoint_torch_zip.cc
-  depth_encoding.cc
   depth_model.cc
-  fov_alignment.cc
   hsc_decoder.cc
-  image_decode.cc
-  json.cc
   mapped_file.cc
   network_config.cc
   scene_transformer.cc
@@ -22,11 +34,9 @@ target_include_directories(sm4depth_core
   PUBLIC ${PROJECT_SOURCE_DIR}/include
   PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(sm4depth_core
-  PUBLIC absl::status absl::statusor absl::strings absl::str_format absl::span
-         opencv_core opencv_imgproc opencv_imgcodecs Threads::Threads
+  PUBLIC sm4depth_imaging Threads::Threads
   PRIVATE ${TORCH_LIBRARIES})
 target_include_directories(sm4depth_core SYSTEM PRIVATE ${TORCH_INCLUDE_DIRS})
-target_include_directories(sm4depth_core SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 
 # The fused window attention calls the Fortran BLAS sgemm_ that LibTorch links (Debian's
 # libblas.so.3, provided by libopenblas0-openmp). Without it the kernel falls back to ATen ops.

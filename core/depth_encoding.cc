@@ -4,6 +4,7 @@
 #include <cmath>
 #include <cstring>
 #include <fstream>
+#include <vector>
 
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
@@ -12,6 +13,7 @@
 #include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "sm4depth/atomic_file.h"
 
 namespace sm4depth {
 
@@ -172,14 +174,6 @@ std::string EncodeExr(const cv::Mat& d) {
   return out;
 }
 
-absl::Status WriteBytes(const std::string& path, const std::string& bytes) {
-  std::ofstream f(path, std::ios::binary | std::ios::trunc);
-  f.write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
-  f.close();
-  if (!f) return absl::InvalidArgumentError(absl::StrCat("cannot write ", path));
-  return absl::OkStatus();
-}
-
 // Reads single-part scanline EXRs with one uncompressed FLOAT channel, as EncodeExr writes.
 absl::StatusOr<cv::Mat> DecodeOwnExr(const std::string& path, const std::string& bytes) {
   auto bad = [&](const char* why) {
@@ -241,34 +235,61 @@ bool IsDepthFileExtension(absl::string_view path) {
   return ext == ".pfm" || ext == ".png" || ext == ".exr";
 }
 
-absl::Status WriteDepthFile(const std::string& path, const cv::Mat& depth_m) {
+const char* DepthFileExtension(DepthFileFormat f) {
+  switch (f) {
+    case DepthFileFormat::kPfm: return ".pfm";
+    case DepthFileFormat::kPng256:
+    case DepthFileFormat::kPngMm: return ".png";
+    case DepthFileFormat::kExr: return ".exr";
+  }
+  return "";
+}
+
+absl::StatusOr<std::string> EncodeDepthFile(const cv::Mat& depth_m, DepthFileFormat format) {
   if (depth_m.empty() || depth_m.type() != CV_32F) {
     return absl::InvalidArgumentError("depth map must be a non-empty CV_32F matrix");
   }
-  const std::string ext = Extension(path);
   try {
-    if (ext == ".pfm") {
-      if (!cv::imwrite(path, depth_m)) {
-        return absl::InvalidArgumentError(absl::StrCat("cannot write ", path));
+    std::vector<uchar> bytes;
+    switch (format) {
+      case DepthFileFormat::kExr: return EncodeExr(Continuous32F(depth_m));
+      case DepthFileFormat::kPfm:
+        if (!cv::imencode(".pfm", depth_m, bytes)) break;
+        return std::string(bytes.begin(), bytes.end());
+      case DepthFileFormat::kPng256:
+      case DepthFileFormat::kPngMm: {
+        const bool mm = format == DepthFileFormat::kPngMm;
+        cv::Mat png(depth_m.rows, depth_m.cols, CV_16U);
+        for (int y = 0; y < depth_m.rows; ++y) {
+          const float* s = depth_m.ptr<float>(y);
+          uint16_t* d = png.ptr<uint16_t>(y);
+          for (int x = 0; x < depth_m.cols; ++x) d[x] = mm ? ToMillimetres(s[x]) : ToPng256(s[x]);
+        }
+        if (!cv::imencode(".png", png, bytes)) break;
+        return std::string(bytes.begin(), bytes.end());
       }
-      return absl::OkStatus();
     }
-    if (ext == ".png") {
-      cv::Mat png(depth_m.rows, depth_m.cols, CV_16U);
-      for (int y = 0; y < depth_m.rows; ++y) {
-        const float* s = depth_m.ptr<float>(y);
-        uint16_t* d = png.ptr<uint16_t>(y);
-        for (int x = 0; x < depth_m.cols; ++x) d[x] = ToPng256(s[x]);
-      }
-      if (!cv::imwrite(path, png)) {
-        return absl::InvalidArgumentError(absl::StrCat("cannot write ", path));
-      }
-      return absl::OkStatus();
-    }
-    if (ext == ".exr") return WriteBytes(path, EncodeExr(Continuous32F(depth_m)));
   } catch (const cv::Exception& e) {
-    return absl::InvalidArgumentError(absl::StrCat("cannot write ", path, ": ", e.what()));
+    return absl::InternalError(absl::StrCat("depth file encoding failed: ", e.what()));
   }
+  return absl::InternalError("depth file encoding failed");
+}
+
+absl::Status WriteDepthFile(const std::string& path, const cv::Mat& depth_m,
+                            DepthFileFormat format) {
+  auto bytes = EncodeDepthFile(depth_m, format);
+  if (!bytes.ok()) {
+    return absl::Status(bytes.status().code(),
+                        absl::StrCat("cannot write ", path, ": ", bytes.status().message()));
+  }
+  return WriteFileAtomically(path, *bytes);
+}
+
+absl::Status WriteDepthFile(const std::string& path, const cv::Mat& depth_m) {
+  const std::string ext = Extension(path);
+  if (ext == ".pfm") return WriteDepthFile(path, depth_m, DepthFileFormat::kPfm);
+  if (ext == ".png") return WriteDepthFile(path, depth_m, DepthFileFormat::kPng256);
+  if (ext == ".exr") return WriteDepthFile(path, depth_m, DepthFileFormat::kExr);
   return absl::InvalidArgumentError(absl::StrCat(
       "unsupported depth file extension for ", path, " (use .pfm, .png or .exr)"));
 }

@@ -33,6 +33,18 @@ PixelRect FovAlignment::valid_region() const {
   return source.Intersect(PixelRect{0, 0, image_width, image_height});
 }
 
+PinholeIntrinsics ImageIntrinsics(const FovAlignment& a, const Intrinsics& k) {
+  return PinholeIntrinsics{k.fx, k.fy, k.cx.value_or(a.image_width / 2.0),
+                           k.cy.value_or(a.image_height / 2.0)};
+}
+
+PinholeIntrinsics AlignedFrameIntrinsics(const FovAlignment& a, const Intrinsics& k) {
+  const PinholeIntrinsics image = ImageIntrinsics(a, k);
+  return PinholeIntrinsics{a.aligned_fx(k.fx), a.aligned_fy(k.fy),
+                           (image.cx - a.source.x + 0.5) * a.scale_x() - 0.5,
+                           (image.cy - a.source.y + 0.5) * a.scale_y() - 0.5};
+}
+
 bool FovAlignment::needs_padding() const {
   return !(valid_region() == source);
 }

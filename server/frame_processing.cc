@@ -132,11 +132,10 @@ void FillDepthResponse(const DepthPrediction& prediction, const PreparedFrame& f
   depth->set_encoding(request.depth_encoding());
   depth->set_frame(request.output_frame());
   depth->set_data(EncodeDepth(map, encoding));
-  const double cx = *frame.intrinsics.cx, cy = *frame.intrinsics.cy;
   v1::Intrinsics* k = depth->mutable_intrinsics();
+  PinholeIntrinsics grid;
   if (aligned) {
-    // The image's part of the aligned frame, and the aligned pixel grid's intrinsics
-    // (INTER_LINEAR maps source pixel centres: dst = (src + 0.5) * scale - 0.5).
+    // The image's part of the aligned frame.
     const PixelRect in = a.valid_region();
     const int64_t x0 = static_cast<int64_t>(std::floor((in.x - a.source.x) * a.scale_x()));
     const int64_t y0 = static_cast<int64_t>(std::floor((in.y - a.source.y) * a.scale_y()));
@@ -146,17 +145,15 @@ void FillDepthResponse(const DepthPrediction& prediction, const PreparedFrame& f
     r.width = std::min<int64_t>(a.aligned_width, x1) - r.x;
     r.height = std::min<int64_t>(a.aligned_height, y1) - r.y;
     SetRect(r, depth->mutable_valid_rect());
-    k->set_fx(a.aligned_fx(frame.intrinsics.fx));
-    k->set_fy(a.aligned_fy(frame.intrinsics.fy));
-    k->set_cx((cx - a.source.x + 0.5) * a.scale_x() - 0.5);
-    k->set_cy((cy - a.source.y + 0.5) * a.scale_y() - 0.5);
+    grid = AlignedFrameIntrinsics(a, frame.intrinsics);
   } else {
     SetRect(a.valid_region(), depth->mutable_valid_rect());
-    k->set_fx(frame.intrinsics.fx);
-    k->set_fy(frame.intrinsics.fy);
-    k->set_cx(cx);
-    k->set_cy(cy);
+    grid = ImageIntrinsics(a, frame.intrinsics);
   }
+  k->set_fx(grid.fx);
+  k->set_fy(grid.fy);
+  k->set_cx(grid.cx);
+  k->set_cy(grid.cy);
   for (float p : prediction.range_domain_probabilities) {
     response->add_range_domain_probabilities(p);
   }

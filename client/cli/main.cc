@@ -1,5 +1,6 @@
-// sm4depth: the command-line tool. Offline subcommands run the network in-process; the
-// streaming subcommands (image, video, stereo, pointcloud, bench) talk to sm4depth-server.
+// sm4depth: the command-line tool. The streaming subcommands (video, stereo, image) run the
+// network in process by default or go through sm4depth-server with --server; infer, convert
+// and info work on one image or one checkpoint.
 #include <CLI/CLI.hpp>
 
 #include <functional>
@@ -8,6 +9,7 @@
 
 #include "exit_codes.h"
 #include "offline_commands.h"
+#include "stream_commands.h"
 
 int main(int argc, char** argv) {
   CLI::App app{"sm4depth: monocular metric depth (SM4Depth) from images with intrinsics"};
@@ -18,6 +20,9 @@ int main(int argc, char** argv) {
     auto run = adder(app);
     runners[app.get_subcommands({}).back()] = std::move(run);
   };
+  add(sm4depth::cli::AddVideoCommand);
+  add(sm4depth::cli::AddStereoCommand);
+  add(sm4depth::cli::AddImageCommand);
   add(sm4depth::cli::AddInferCommand);
   add(sm4depth::cli::AddConvertCommand);
   add(sm4depth::cli::AddInfoCommand);

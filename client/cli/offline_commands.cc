@@ -13,92 +13,32 @@
 #include <string>
 #include <vector>
 
+#include "absl/strings/match.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
 #include "exit_codes.h"
+#include "weights_flags.h"
+#include "sm4depth/atomic_file.h"
 #include "sm4depth/checkpoint.h"
 #include "sm4depth/depth_encoding.h"
 #include "sm4depth/depth_model.h"
 #include "sm4depth/fov_alignment.h"
 #include "sm4depth/image_decode.h"
 #include "sm4depth/json.h"
+#include "sm4depth/point_cloud.h"
 
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 
 namespace sm4depth::cli {
 namespace {
 
-constexpr char kDefaultCheckpoint[] = "models/best_ckpt";
-constexpr char kCheckpointHelp[] =
-    "the authors' best_ckpt from github.com/1hao-Liu/SM4Depth (Google Drive or Baidu Netdisk, "
-    "see README)";
-
 double SecondsSince(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
 }
-
-bool FileExists(const std::string& path) {
-  struct stat st;
-  return ::stat(path.c_str(), &st) == 0;
-}
-
-// Where the weights come from, shared by every command that builds the network.
-struct WeightsFlags {
-  std::string checkpoint;
-  std::string random_weights;
-  std::string device = "cpu";
-  std::string precision = "fp32";
-  int threads = 0;
-
-  void Add(CLI::App* cmd) {
-    auto* ckpt = cmd->add_option(
-        "--checkpoint", checkpoint,
-        absl::StrCat("checkpoint (torch.save zip or safetensors); default $SM4DEPTH_CHECKPOINT or ",
-                     kDefaultCheckpoint));
-    cmd->add_option("--random-weights", random_weights,
-                    "VARIANT[:SEED]: an explicitly labelled, randomly initialised network "
-                    "(base07, large07, tiny) instead of a checkpoint")
-        ->excludes(ckpt);
-    cmd->add_option("--device", device, "cpu, cuda or cuda:N")->capture_default_str();
-    cmd->add_option("--precision", precision, "fp32 (fp16 and bf16 are not implemented yet)")
-        ->capture_default_str();
-    cmd->add_option("--threads", threads, "intra-op threads (0: one per core)")
-        ->check(CLI::NonNegativeNumber)
-        ->capture_default_str();
-  }
-
-  absl::StatusOr<std::unique_ptr<DepthModel>> Build() const {
-    ModelOptions options;
-    options.device = device;
-    options.threads = threads;
-    auto p = ParsePrecision(precision);
-    if (!p.ok()) return p.status();
-    options.precision = *p;
-    if (!random_weights.empty()) {
-      auto model = DepthModel::CreateRandom(random_weights, options);
-      if (model.ok()) {
-        std::cerr << "sm4depth: WARNING: randomly initialised network (--random-weights "
-                  << random_weights << "): the depth values are meaningless\n";
-      }
-      return model;
-    }
-    std::string path = checkpoint;
-    if (path.empty()) {
-      const char* env = std::getenv("SM4DEPTH_CHECKPOINT");
-      path = env && *env ? env : kDefaultCheckpoint;
-      if (!FileExists(path)) {
-        return absl::NotFoundError(absl::StrCat(
-            "no checkpoint at ", path, ": put ", kCheckpointHelp,
-            " there, pass --checkpoint or set SM4DEPTH_CHECKPOINT, or run an untrained network "
-            "with --random-weights base07"));
-      }
-    }
-    return DepthModel::Load(path, options);
-  }
-};
 
 JsonValue RectJson(const PixelRect& r) {
   return JsonValue(JsonValue::Array{JsonValue(r.x), JsonValue(r.y), JsonValue(r.width),
@@ -143,11 +83,7 @@ absl::StatusOr<std::pair<double, double>> ParseRange(const std::string& text) {
 }
 
 absl::Status WriteText(const std::string& path, const std::string& text) {
-  std::ofstream f(path, std::ios::trunc);
-  f << text;
-  f.close();
-  if (!f) return absl::InvalidArgumentError(absl::StrCat("cannot write ", path));
-  return absl::OkStatus();
+  return WriteFileAtomically(path, text);
 }
 
 struct InferFlags {
@@ -162,6 +98,7 @@ struct InferFlags {
   std::string colorize;
   std::string colorize_range = "0.5:80";
   std::string mask;
+  std::string pointcloud;
   int64_t max_frame_pixels = kDefaultMaxFramePixels;
 };
 
@@ -170,6 +107,10 @@ int RunInfer(const InferFlags& f) {
   if (!IsDepthFileExtension(f.out)) {
     return Fail(absl::InvalidArgumentError(
         absl::StrCat("--out ", f.out, ": use a .pfm, .png (16-bit, depth x 256) or .exr file")));
+  }
+  if (!f.pointcloud.empty() && !absl::EndsWith(f.pointcloud, ".ply")) {
+    return Fail(absl::InvalidArgumentError(
+        absl::StrCat("--pointcloud ", f.pointcloud, ": use a .ply file")));
   }
   std::pair<double, double> range;
   if (!f.colorize.empty()) {
@@ -232,6 +173,21 @@ int RunInfer(const InferFlags& f) {
       return Fail(st);
     }
   }
+  int64_t points = 0;
+  if (!f.pointcloud.empty()) {
+    // Coloured from the pixels the depth map stands on: the image, or the aligned frame.
+    cv::Mat color = *image;
+    if (!original) {
+      cv::Mat rgb8;
+      aligned->convertTo(rgb8, CV_8UC3, 255.0);
+      cv::cvtColor(rgb8, color, cv::COLOR_RGB2BGR);
+    }
+    const PinholeIntrinsics grid =
+        original ? ImageIntrinsics(*alignment, k) : AlignedFrameIntrinsics(*alignment, k);
+    auto n = WritePointCloudPly(f.pointcloud, depth, color, grid);
+    if (!n.ok()) return Fail(n.status());
+    points = *n;
+  }
   const double post_s = SecondsSince(t0);
 
   const ModelInfo& info = (*model)->info();
@@ -274,6 +230,7 @@ int RunInfer(const InferFlags& f) {
     meta.Set("range_domain_upper_bounds_m", JsonValue::FromVector(info.range_domain_upper_bounds_m));
     meta.Set("bin_centers_m", FloatsJson(p.bin_centers));
     meta.Set("depth", DepthStats(depth));
+    if (!f.pointcloud.empty()) meta.Set("pointcloud_points", points);
     JsonValue t;
     t.Set("decode", decode_s * 1e3);
     t.Set("align", align_s * 1e3);
@@ -325,6 +282,9 @@ std::function<int()> AddInferCommand(CLI::App& app) {
   cmd->add_option("--colorize", flags->colorize, "also write a colour-mapped preview PNG");
   cmd->add_option("--mask", flags->mask,
                   "also write the validity mask as PNG (255 where depth comes from the image)");
+  cmd->add_option("--pointcloud", flags->pointcloud,
+                  "also write a coloured point cloud (binary PLY, metres, camera frame; invalid "
+                  "pixels left out)");
   cmd->add_option("--colorize-range", flags->colorize_range,
                   "MIN:MAX metres of the preview's colour scale (fixed, not per image)")
       ->capture_default_str();

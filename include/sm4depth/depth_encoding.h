@@ -27,11 +27,25 @@ std::string EncodeDepth(const cv::Mat& depth_m, DepthEncoding encoding);
 absl::StatusOr<cv::Mat> DecodeDepth(absl::string_view bytes, int width, int height,
                                     DepthEncoding encoding);
 
-// Files, chosen by extension: .pfm (float32, OpenCV's PFM writer), .png (16-bit, depth x 256:
-// the KITTI convention the authors use; 0 invalid, saturating at 255.996 m), .exr (float32,
-// one channel "Y", uncompressed scanlines). Errors name the path.
+// Depth file formats. 0 marks invalid pixels in all of them.
+enum class DepthFileFormat {
+  kPfm,       // float32 metres (OpenCV's PFM writer)
+  kPng256,    // 16-bit PNG, depth x 256: the KITTI convention the authors use (to 255.996 m)
+  kPngMm,     // 16-bit PNG, millimetres (to 65.535 m)
+  kExr,       // float32 metres, one channel "Y", uncompressed scanlines (OpenEXR 2)
+};
+const char* DepthFileExtension(DepthFileFormat f);  // .pfm, .png, .png, .exr
+// The file's bytes.
+absl::StatusOr<std::string> EncodeDepthFile(const cv::Mat& depth_m, DepthFileFormat format);
+
+// Files, chosen by extension: .pfm, .png (x256), .exr as above. Written atomically (a
+// temporary beside the file, renamed over it): a reader never sees half a file. Errors name
+// the path.
 absl::Status WriteDepthFile(const std::string& path, const cv::Mat& depth_m);
+absl::Status WriteDepthFile(const std::string& path, const cv::Mat& depth_m,
+                            DepthFileFormat format);
 // Reads what WriteDepthFile wrote (.pfm, .png x256; .exr of this writer) back to metres.
+// (Millimetre PNGs read as x256 would be wrong: read those with cv::imread and divide.)
 absl::StatusOr<cv::Mat> ReadDepthFile(const std::string& path);
 bool IsDepthFileExtension(absl::string_view path);
 

@@ -37,6 +37,11 @@ struct Intrinsics {
 // Rejects non-positive or non-finite focal lengths and non-finite principal points.
 absl::Status ValidateIntrinsics(const Intrinsics& k);
 
+// Intrinsics with the principal point resolved: of a depth map's own pixel grid.
+struct PinholeIntrinsics {
+  double fx = 0, fy = 0, cx = 0, cy = 0;
+};
+
 struct PixelRect {
   int64_t x = 0, y = 0, width = 0, height = 0;
   int64_t right() const { return x + width; }
@@ -67,6 +72,11 @@ struct FovAlignment {
   double aligned_fy(double fy) const { return fy * scale_y(); }
   bool needs_padding() const;
 };
+
+// The intrinsics of the image's own grid (principal point defaulting to the centre), and of the
+// aligned frame's grid (INTER_LINEAR maps pixel centres: dst = (src + 0.5) * scale - 0.5).
+PinholeIntrinsics ImageIntrinsics(const FovAlignment& alignment, const Intrinsics& k);
+PinholeIntrinsics AlignedFrameIntrinsics(const FovAlignment& alignment, const Intrinsics& k);
 
 // Computes the rectangle exactly as MODEL.md states. Errors: bad intrinsics, an empty window,
 // or a window of more than max_pixels source pixels (checked before anything is allocated).

@@ -13,6 +13,17 @@ inline constexpr int64_t kDefaultMaxFramePixels = 40'000'000;
 // float32 depth map is 33.2 MB; 64 MiB leaves room for it and for a 4K raw frame.
 inline constexpr int64_t kDefaultMaxMessageBytes = 64 << 20;
 
+// Keepalive, matched between the two sides. Clients ping every kClientKeepaliveTimeMs (also
+// without calls, so a dead server is noticed between videos) and give up after
+// kKeepaliveTimeoutMs without an answer. TRAP: a server that receives pings more often than its
+// minimum interval answers GOAWAY "too_many_pings" and drops the connection, so the server's
+// minimum must stay below the clients' interval.
+inline constexpr int kClientKeepaliveTimeMs = 20'000;
+inline constexpr int kKeepaliveTimeoutMs = 10'000;
+inline constexpr int kServerMinPingIntervalMs = 10'000;
+// The server's own pings, to find clients that vanished without closing their streams.
+inline constexpr int kServerKeepaliveTimeMs = 60'000;
+
 }  // namespace sm4depth
 
 #endif  // SM4DEPTH_LIMITS_H_

@@ -1,0 +1,86 @@
+#include "backend_flags.h"
+
+#include <cmath>
+#include <iostream>
+
+#include "absl/strings/str_cat.h"
+#include "sm4depth/embedded.h"
+
+namespace sm4depth::cli {
+
+void BackendFlags::Add(CLI::App* cmd) {
+  std::vector<CLI::Option*> local = weights.Add(cmd);
+  auto* batch = cmd->add_option("--max-batch-size", max_batch_size,
+                                "in process: frames per network pass")
+                    ->check(CLI::Range(1, 64))
+                    ->capture_default_str();
+  local.push_back(batch);
+  auto* srv = cmd->add_option(
+      "--server", server,
+      "HOST:PORT[,HOST:PORT...] of sm4depth-server (streams spread over the SERVING ones); "
+      "default: run the network in this process");
+  for (CLI::Option* o : local) srv->excludes(o);
+  cmd->add_option("--connect-timeout", connect_timeout_s,
+                  "seconds to wait for a SERVING server (at the start and after losing one)")
+      ->check(CLI::PositiveNumber)
+      ->capture_default_str();
+  cmd->add_option("--window", window, "frames in flight (sent, not yet written)")
+      ->check(CLI::Range(1, 256))
+      ->capture_default_str();
+  cmd->add_option("--transport", transport,
+                  "how frames travel: raw (pixels) or png, both lossless; jpeg changes the pixels")
+      ->check(CLI::IsMember({"raw", "png", "jpeg"}))
+      ->capture_default_str();
+  cmd->add_option("--jpeg-quality", jpeg_quality,
+                  "send frames as JPEG of this quality (1-100), for thin links: lossy")
+      ->check(CLI::Range(1, 100));
+  cmd->add_option("--wire-depth", wire_depth,
+                  "depth encoding on the wire: float32 (exact) or float16 (half the bytes)")
+      ->check(CLI::IsMember({"float32", "float16"}))
+      ->capture_default_str();
+  cmd->add_flag("--flip-tta", flip_tta, "average with the mirrored image (authors' TTA; 2x work)");
+}
+
+absl::Status BackendFlags::Validate() const {
+  if (jpeg_quality != 0 && transport == "png") {
+    return absl::InvalidArgumentError("--jpeg-quality sends JPEG; it cannot go with --transport png");
+  }
+  return absl::OkStatus();
+}
+
+SessionOptions BackendFlags::Session() const {
+  SessionOptions o;
+  o.window = window;
+  FrameRequestOptions& r = o.request;
+  r.transport = *ParseFrameTransport(jpeg_quality != 0 ? "jpeg" : transport);
+  r.jpeg_quality = jpeg_quality != 0 ? jpeg_quality : 95;
+  r.wire_encoding = wire_depth == "float16" ? DepthEncoding::kFloat16 : DepthEncoding::kFloat32;
+  r.flip_tta = flip_tta;
+  r.output_frame = OutputFrame::kOriginal;
+  return o;
+}
+
+absl::StatusOr<std::unique_ptr<DepthBackend>> BackendFlags::Build() const {
+  if (absl::Status st = Validate(); !st.ok()) return st;
+  if (!server.empty()) {
+    ClientOptions o;
+    o.targets = server;
+    o.connect_timeout = std::chrono::milliseconds(static_cast<int64_t>(connect_timeout_s * 1000));
+    auto client = DepthClient::Create(o);
+    if (!client.ok()) return client.status();
+    return std::unique_ptr<DepthBackend>(std::move(*client));
+  }
+  auto model = weights.Build();
+  if (!model.ok()) return model.status();
+  EmbeddedOptions eo;
+  eo.max_batch_size = max_batch_size;
+  return CreateEmbeddedBackend(std::shared_ptr<DepthModel>(std::move(*model)), eo);
+}
+
+std::string DescribeBackend(const BackendInfo& info) {
+  return absl::StrCat(info.where, ": ", info.variant.empty() ? "?" : info.variant,
+                      info.random_weights ? " (RANDOM WEIGHTS: depth values are meaningless)" : "",
+                      " on ", info.device, ", ", info.precision);
+}
+
+}  // namespace sm4depth::cli

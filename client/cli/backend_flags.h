@@ -1,0 +1,42 @@
+// The flags every streaming command shares: where depth comes from (the network in process,
+// by default, or --server HOST:PORT[,HOST:PORT...]) and how frames travel.
+#ifndef SM4DEPTH_CLIENT_CLI_BACKEND_FLAGS_H_
+#define SM4DEPTH_CLIENT_CLI_BACKEND_FLAGS_H_
+
+#include <CLI/CLI.hpp>
+
+#include <memory>
+#include <string>
+
+#include "absl/status/statusor.h"
+#include "sm4depth/client.h"
+#include "weights_flags.h"
+
+namespace sm4depth::cli {
+
+struct BackendFlags {
+  WeightsFlags weights;
+  std::string server;
+  double connect_timeout_s = 20;
+  int max_batch_size = 1;
+  // Session
+  int window = 4;
+  std::string transport = "raw";
+  int jpeg_quality = 0;  // set: JPEG at this quality (an explicit opt-in)
+  std::string wire_depth = "float32";
+  bool flip_tta = false;
+
+  void Add(CLI::App* cmd);
+  // Checks the values (InvalidArgument) without building anything.
+  absl::Status Validate() const;
+  // The server client, or the network loaded in this process.
+  absl::StatusOr<std::unique_ptr<DepthBackend>> Build() const;
+  SessionOptions Session() const;
+};
+
+// "in process: tiny (RANDOM WEIGHTS) on cpu, fp32" and the like.
+std::string DescribeBackend(const BackendInfo& info);
+
+}  // namespace sm4depth::cli
+
+#endif  // SM4DEPTH_CLIENT_CLI_BACKEND_FLAGS_H_

@@ -1,0 +1,282 @@
+#include "depth_outputs.h"
+
+#include <cmath>
+#include <cstdio>
+
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "absl/strings/ascii.h"
+#include "absl/strings/match.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "absl/strings/str_join.h"
+#include "absl/strings/str_split.h"
+#include "sm4depth/atomic_file.h"
+#include "sm4depth/depth_encoding.h"
+#include "sm4depth/point_cloud.h"
+
+namespace sm4depth::cli {
+
+absl::StatusOr<std::pair<double, double>> ParseDepthRange(const std::string& text) {
+  std::vector<std::string> parts = absl::StrSplit(text, ':');
+  double lo, hi;
+  if (parts.size() != 2 || !absl::SimpleAtod(parts[0], &lo) || !absl::SimpleAtod(parts[1], &hi) ||
+      !(lo > 0) || !(hi > lo) || !std::isfinite(hi)) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "--colorize-range must be MIN:MAX metres with 0 < MIN < MAX, got '", text, "'"));
+  }
+  return std::make_pair(lo, hi);
+}
+
+std::string CsvField(const std::string& s) {
+  if (s.find_first_of(",\"\n\r") == std::string::npos) return s;
+  std::string q = "\"";
+  for (char c : s) {
+    if (c == '"') q.push_back('"');
+    q.push_back(c == '\n' || c == '\r' ? ' ' : c);
+  }
+  q.push_back('"');
+  return q;
+}
+
+void OutputFlags::Add(CLI::App* cmd, bool with_preview) {
+  cmd->add_option("--out", out_dir, "output directory (created if missing)")->required();
+  cmd->add_option("--depth-png16", depth_png16,
+                  "16-bit PNG depth in DIR/depth/: mm (millimetres, to 65.5 m) or x256 (metres "
+                  "x 256, the KITTI convention, to 256 m); 0 = invalid")
+      ->check(CLI::IsMember({"mm", "x256"}));
+  cmd->add_flag("--depth-exr", depth_exr, "float32 metres as OpenEXR in DIR/depth/");
+  if (with_preview) {
+    cmd->add_option("--preview", preview,
+                    "a video of the input and its colour-mapped depth side by side (.mp4, H.264), "
+                    "one fixed depth range for the whole video");
+  }
+  cmd->add_option("--colorize-range", colorize_range,
+                  "MIN:MAX metres of the preview's colour scale (inverse depth, turbo)")
+      ->capture_default_str();
+  cmd->add_option("--frames-csv", frames_csv,
+                  "one row per frame: index, timestamp, range-domain probabilities, median depth, "
+                  "timings, status");
+  cmd->add_flag("--mask", mask, "validity masks as PNG in DIR/mask/ (255 = depth from the image)");
+  cmd->add_flag("--pointcloud", pointcloud,
+                "a coloured point cloud per frame (binary PLY, metres) in DIR/pointcloud/");
+}
+
+absl::Status OutputFlags::Validate() const {
+  if (auto r = ParseDepthRange(colorize_range); !r.ok()) return r.status();
+  if (!preview.empty() && !absl::EndsWith(absl::AsciiStrToLower(preview), ".mp4") &&
+      !absl::EndsWith(absl::AsciiStrToLower(preview), ".avi")) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--preview ", preview, ": use an .mp4 (or .avi) file"));
+  }
+  if (depth_png16.empty() && !depth_exr && preview.empty() && frames_csv.empty() && !mask &&
+      !pointcloud) {
+    return absl::InvalidArgumentError(
+        "nothing to write: give any of --depth-png16 mm|x256, --depth-exr, --preview, "
+        "--frames-csv, --mask, --pointcloud");
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::unique_ptr<FrameOutputs>> FrameOutputs::Open(const OutputFlags& flags,
+                                                                 double preview_fps,
+                                                                 std::vector<float> bounds) {
+  if (absl::Status st = flags.Validate(); !st.ok()) return st;
+  std::unique_ptr<FrameOutputs> o(new FrameOutputs());
+  o->flags_ = flags;
+  auto range = ParseDepthRange(flags.colorize_range);
+  o->min_m_ = range->first;
+  o->max_m_ = range->second;
+  o->fps_ = preview_fps > 0 && std::isfinite(preview_fps) ? preview_fps : 10.0;
+  o->bounds_ = std::move(bounds);
+  if (absl::Status st = MakeDirectories(flags.out_dir); !st.ok()) return st;
+  for (auto [wanted, sub] : {std::pair{!flags.depth_png16.empty() || flags.depth_exr, "depth"},
+                             std::pair{flags.mask, "mask"},
+                             std::pair{flags.pointcloud, "pointcloud"}}) {
+    if (!wanted) continue;
+    if (absl::Status st = MakeDirectories(absl::StrCat(flags.out_dir, "/", sub)); !st.ok()) {
+      return st;
+    }
+  }
+  if (!flags.frames_csv.empty()) {
+    o->csv_tmp_ = TemporaryPathFor(flags.frames_csv);
+    o->csv_.open(o->csv_tmp_, std::ios::trunc);
+    if (!o->csv_) return absl::InvalidArgumentError(absl::StrCat("cannot write ", flags.frames_csv));
+    std::vector<std::string> cols = {"frame", "name", "timestamp_s", "status"};
+    for (float b : o->bounds_) cols.push_back(absl::StrFormat("p_le_%gm", b));
+    for (const char* c : {"median_depth_m", "valid_fraction", "preprocess_ms", "queue_ms",
+                          "inference_ms", "postprocess_ms", "server_ms", "round_trip_ms",
+                          "batch_size", "attempts", "error"}) {
+      cols.push_back(c);
+    }
+    o->csv_ << absl::StrJoin(cols, ",") << "\n";
+  }
+  if (!flags.preview.empty()) o->preview_tmp_ = TemporaryPathFor(flags.preview);
+  return o;
+}
+
+FrameOutputs::~FrameOutputs() {
+  if (!closed_) (void)Close();
+}
+
+absl::Status FrameOutputs::WritePreviewFrame(const DepthResult& r) {
+  const cv::Mat& image = r.image;
+  if (image.empty()) return absl::OkStatus();
+  cv::Mat depth_view;
+  if (r.ok() && r.depth.size() == image.size()) {
+    depth_view = ColorizeDepth(r.depth, min_m_, max_m_);
+  } else {
+    depth_view = cv::Mat(image.size(), CV_8UC3, cv::Scalar(40, 40, 40));
+    cv::putText(depth_view, absl::StrCat("no depth: ", absl::StatusCodeToString(r.status.code())),
+                {10, depth_view.rows / 2}, cv::FONT_HERSHEY_SIMPLEX, 0.7, {0, 0, 255}, 2,
+                cv::LINE_AA);
+  }
+  cv::putText(depth_view, absl::StrFormat("%g-%g m", min_m_, max_m_), {8, 20},
+              cv::FONT_HERSHEY_SIMPLEX, 0.5, {255, 255, 255}, 1, cv::LINE_AA);
+  cv::Mat side;
+  cv::hconcat(image, depth_view, side);
+  // H.264 wants even sizes.
+  if (side.cols % 2 || side.rows % 2) {
+    cv::copyMakeBorder(side, side, 0, side.rows % 2, 0, side.cols % 2, cv::BORDER_CONSTANT);
+  }
+  if (!preview_.isOpened()) {
+    preview_size_ = side.size();
+    const bool avi = absl::EndsWith(absl::AsciiStrToLower(flags_.preview), ".avi");
+    for (const char* fourcc : avi ? std::vector<const char*>{"MJPG"}
+                                  : std::vector<const char*>{"avc1", "mp4v"}) {
+      preview_.open(preview_tmp_, cv::CAP_FFMPEG,
+                    cv::VideoWriter::fourcc(fourcc[0], fourcc[1], fourcc[2], fourcc[3]), fps_,
+                    preview_size_);
+      if (preview_.isOpened()) break;
+    }
+    if (!preview_.isOpened()) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("cannot write the preview ", flags_.preview, " (no encoder for it)"));
+    }
+  }
+  if (side.size() != preview_size_) cv::resize(side, side, preview_size_);
+  preview_.write(side);
+  ++counts_.preview_frames;
+  return absl::OkStatus();
+}
+
+absl::Status FrameOutputs::Write(const DepthResult& r, const std::string& name) {
+  ++counts_.frames;
+  if (!r.ok()) ++counts_.failed;
+  const std::string base = flags_.out_dir;
+  if (r.ok()) {
+    if (!flags_.depth_png16.empty()) {
+      const DepthFileFormat f =
+          flags_.depth_png16 == "mm" ? DepthFileFormat::kPngMm : DepthFileFormat::kPng256;
+      if (absl::Status st = WriteDepthFile(absl::StrCat(base, "/depth/", name, ".png"), r.depth, f);
+          !st.ok()) {
+        return st;
+      }
+      ++counts_.depth_png;
+    }
+    if (flags_.depth_exr) {
+      if (absl::Status st = WriteDepthFile(absl::StrCat(base, "/depth/", name, ".exr"), r.depth,
+                                           DepthFileFormat::kExr);
+          !st.ok()) {
+        return st;
+      }
+      ++counts_.depth_exr;
+    }
+    if (flags_.mask) {
+      std::vector<uchar> png;
+      if (!cv::imencode(".png", r.valid_mask, png)) {
+        return absl::InternalError("PNG encoding of a mask failed");
+      }
+      if (absl::Status st = WriteFileAtomically(absl::StrCat(base, "/mask/", name, ".png"),
+                                                absl::string_view(reinterpret_cast<char*>(png.data()),
+                                                                  png.size()));
+          !st.ok()) {
+        return st;
+      }
+      ++counts_.masks;
+    }
+    if (flags_.pointcloud) {
+      const cv::Mat color = r.image.size() == r.depth.size() ? r.image : cv::Mat();
+      auto n = WritePointCloudPly(absl::StrCat(base, "/pointcloud/", name, ".ply"), r.depth, color,
+                                  r.intrinsics);
+      if (!n.ok()) return n.status();
+      ++counts_.pointclouds;
+    }
+  }
+  if (!flags_.preview.empty()) {
+    if (absl::Status st = WritePreviewFrame(r); !st.ok()) return st;
+  }
+  if (csv_.is_open()) {
+    std::vector<std::string> f = {absl::StrCat(r.index), CsvField(name),
+                                  absl::StrFormat("%.6f", r.timestamp_us / 1e6),
+                                  r.ok() ? "ok" : absl::AsciiStrToLower(
+                                                      absl::StatusCodeToString(r.status.code()))};
+    for (size_t k = 0; k < bounds_.size(); ++k) {
+      f.push_back(r.ok() && k < r.range_domain_probabilities.size()
+                      ? absl::StrFormat("%.6f", r.range_domain_probabilities[k])
+                      : "");
+    }
+    if (r.ok()) {
+      const double valid = r.valid_mask.empty()
+                               ? 0.0
+                               : static_cast<double>(cv::countNonZero(r.valid_mask)) /
+                                     r.valid_mask.total();
+      f.push_back(absl::StrFormat("%.4f", r.MedianDepth()));
+      f.push_back(absl::StrFormat("%.4f", valid));
+    } else {
+      f.push_back("");
+      f.push_back("");
+    }
+    const DepthTimings& t = r.timings;
+    for (double ms : {t.preprocess_ms, t.queue_ms, t.inference_ms, t.postprocess_ms, t.server_ms,
+                      t.round_trip_ms}) {
+      f.push_back(absl::StrFormat("%.2f", ms));
+    }
+    f.push_back(absl::StrCat(t.batch_size));
+    f.push_back(absl::StrCat(r.attempts));
+    f.push_back(r.ok() ? "" : CsvField(std::string(r.status.message())));
+    csv_ << absl::StrJoin(f, ",") << "\n";
+    if (!csv_) return absl::InvalidArgumentError(absl::StrCat("cannot write ", flags_.frames_csv));
+    ++counts_.csv_rows;
+  }
+  return absl::OkStatus();
+}
+
+absl::Status FrameOutputs::Close() {
+  if (closed_) return absl::OkStatus();
+  closed_ = true;
+  absl::Status status;
+  if (preview_.isOpened()) {
+    preview_.release();  // writes the trailer: the file plays to its last frame
+    status.Update(CommitTemporary(preview_tmp_, flags_.preview));
+  }
+  if (csv_.is_open()) {
+    csv_.close();
+    if (!csv_) {
+      status.Update(absl::InvalidArgumentError(absl::StrCat("cannot write ", flags_.frames_csv)));
+      std::remove(csv_tmp_.c_str());
+    } else {
+      status.Update(CommitTemporary(csv_tmp_, flags_.frames_csv));
+    }
+  }
+  return status;
+}
+
+std::string FrameOutputs::Summary() const {
+  std::vector<std::string> parts;
+  if (!flags_.depth_png16.empty()) {
+    parts.push_back(absl::StrCat(counts_.depth_png, " depth PNG16 (", flags_.depth_png16, ")"));
+  }
+  if (flags_.depth_exr) parts.push_back(absl::StrCat(counts_.depth_exr, " EXR"));
+  if (flags_.mask) parts.push_back(absl::StrCat(counts_.masks, " masks"));
+  if (flags_.pointcloud) parts.push_back(absl::StrCat(counts_.pointclouds, " point clouds"));
+  if (!flags_.preview.empty()) {
+    parts.push_back(absl::StrCat("preview ", counts_.preview_frames, " frames"));
+  }
+  if (!flags_.frames_csv.empty()) parts.push_back(absl::StrCat("CSV ", counts_.csv_rows, " rows"));
+  return absl::StrJoin(parts, ", ");
+}
+
+}  // namespace sm4depth::cli

@@ -1,0 +1,192 @@
+#include "frame_source.h"
+
+#include <sys/stat.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+
+#include <opencv2/videoio.hpp>
+
+#include "absl/strings/ascii.h"
+#include "absl/strings/match.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "sm4depth/image_decode.h"
+
+namespace sm4depth::cli {
+namespace {
+
+bool Exists(const std::string& path) {
+  struct stat st;
+  return ::stat(path.c_str(), &st) == 0;
+}
+
+class VideoSource : public FrameSource {
+ public:
+  static absl::StatusOr<std::unique_ptr<FrameSource>> OpenFile(const std::string& path) {
+    if (!Exists(path)) return absl::NotFoundError(absl::StrCat("video ", path, ": no such file"));
+    auto s = std::unique_ptr<VideoSource>(new VideoSource());
+    s->name_ = path;
+    try {
+      s->cap_.open(path, cv::CAP_FFMPEG);
+    } catch (const cv::Exception&) {
+    }
+    if (!s->cap_.isOpened()) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("cannot open video ", path, ": not a video FFmpeg can read"));
+    }
+    s->fps_ = s->cap_.get(cv::CAP_PROP_FPS);
+    const double n = s->cap_.get(cv::CAP_PROP_FRAME_COUNT);
+    s->count_ = n > 0 ? static_cast<int64_t>(n) : -1;
+    return std::unique_ptr<FrameSource>(std::move(s));
+  }
+
+  static absl::StatusOr<std::unique_ptr<FrameSource>> OpenCamera(int index) {
+    auto s = std::unique_ptr<VideoSource>(new VideoSource());
+    s->name_ = absl::StrCat("camera ", index);
+    s->live_ = true;
+    try {
+      s->cap_.open(index, cv::CAP_ANY);
+    } catch (const cv::Exception&) {
+    }
+    if (!s->cap_.isOpened()) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("cannot open camera ", index, " (no such device, or it is busy)"));
+    }
+    s->fps_ = s->cap_.get(cv::CAP_PROP_FPS);
+    s->start_ = std::chrono::steady_clock::now();
+    return std::unique_ptr<FrameSource>(std::move(s));
+  }
+
+  absl::StatusOr<std::optional<SourceFrame>> Read() override {
+    SourceFrame f;
+    // A fresh Mat per frame: results keep the frames they were computed from.
+    if (!cap_.read(f.image) || f.image.empty()) return std::optional<SourceFrame>();
+    if (f.image.type() != CV_8UC3) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(name_, ": frame ", next_, " is not 8-bit colour"));
+    }
+    f.index = next_++;
+    const double ms = cap_.get(cv::CAP_PROP_POS_MSEC);
+    if (live_) {
+      f.timestamp_us = std::chrono::duration_cast<std::chrono::microseconds>(
+                           std::chrono::steady_clock::now() - start_)
+                           .count();
+    } else if (ms > 0 || f.index == 0) {
+      f.timestamp_us = static_cast<int64_t>(std::llround(ms * 1000.0));
+    } else if (fps_ > 0) {
+      f.timestamp_us = static_cast<int64_t>(std::llround(f.index * 1e6 / fps_));
+    }
+    return std::optional<SourceFrame>(std::move(f));
+  }
+
+  // grab() moves on without decoding: exact frame numbers, unlike seeking to a key frame.
+  void Skip(int64_t n) override {
+    for (int64_t i = 0; i < n; ++i) {
+      if (!cap_.grab()) return;
+      ++next_;
+    }
+  }
+  double fps() const override { return fps_; }
+  int64_t frame_count() const override { return count_; }
+  bool live() const override { return live_; }
+
+ private:
+  cv::VideoCapture cap_;
+  double fps_ = 0;
+  int64_t count_ = -1;
+  int64_t next_ = 0;
+  bool live_ = false;
+  std::chrono::steady_clock::time_point start_;
+};
+
+// One still image, or a numbered sequence of them, through the one decode path.
+class ImageSource : public FrameSource {
+ public:
+  static absl::StatusOr<std::unique_ptr<FrameSource>> OpenStill(const std::string& path) {
+    if (!Exists(path)) return absl::NotFoundError(absl::StrCat("image ", path, ": no such file"));
+    auto s = std::unique_ptr<ImageSource>(new ImageSource());
+    s->name_ = path;
+    s->paths_ = {path};
+    return std::unique_ptr<FrameSource>(std::move(s));
+  }
+
+  static absl::StatusOr<std::unique_ptr<FrameSource>> OpenSequence(const std::string& pattern) {
+    auto s = std::unique_ptr<ImageSource>(new ImageSource());
+    s->name_ = pattern;
+    // Numbering starts at 0 or 1 and ends at the first missing number.
+    auto at = [&](int i) {
+      char buf[4096];
+      std::snprintf(buf, sizeof(buf), pattern.c_str(), i);
+      return std::string(buf);
+    };
+    int i = Exists(at(0)) ? 0 : 1;
+    for (; Exists(at(i)); ++i) s->paths_.push_back(at(i));
+    if (s->paths_.empty()) {
+      return absl::NotFoundError(
+          absl::StrCat("image sequence ", pattern, ": no file for number 0 or 1"));
+    }
+    return std::unique_ptr<FrameSource>(std::move(s));
+  }
+
+  absl::StatusOr<std::optional<SourceFrame>> Read() override {
+    if (next_ >= static_cast<int64_t>(paths_.size())) return std::optional<SourceFrame>();
+    auto image = ReadImageFile(paths_[next_], kDefaultMaxFramePixels);
+    if (!image.ok()) {
+      return absl::Status(image.status().code(),
+                          absl::StrCat(paths_[next_], ": ", image.status().message()));
+    }
+    SourceFrame f;
+    f.image = std::move(*image);
+    f.index = next_++;
+    return std::optional<SourceFrame>(std::move(f));
+  }
+  void Skip(int64_t n) override { next_ += n; }
+  double fps() const override { return 0; }
+  int64_t frame_count() const override { return static_cast<int64_t>(paths_.size()); }
+
+ private:
+  std::vector<std::string> paths_;
+  int64_t next_ = 0;
+};
+
+}  // namespace
+
+absl::StatusOr<std::unique_ptr<FrameSource>> FrameSource::Open(const std::string& spec) {
+  if (spec.empty()) return absl::InvalidArgumentError("no input given");
+  int camera = 0;
+  if (std::all_of(spec.begin(), spec.end(), [](char c) { return absl::ascii_isdigit(c); }) &&
+      absl::SimpleAtoi(spec, &camera)) {
+    return VideoSource::OpenCamera(camera);
+  }
+  if (absl::StrContains(spec, '%')) return ImageSource::OpenSequence(spec);
+  const std::string lower = absl::AsciiStrToLower(spec);
+  if (absl::EndsWith(lower, ".jpg") || absl::EndsWith(lower, ".jpeg") ||
+      absl::EndsWith(lower, ".png")) {
+    return ImageSource::OpenStill(spec);
+  }
+  return VideoSource::OpenFile(spec);
+}
+
+absl::StatusOr<std::optional<SourceFrame>> SelectedFrames::Next() {
+  if (selection_.max_frames >= 0 && taken_ >= selection_.max_frames) {
+    return std::optional<SourceFrame>();
+  }
+  source_->Skip(taken_ == 0 ? selection_.start : selection_.stride - 1);
+  auto f = source_->Read();
+  if (f.ok() && f->has_value()) ++taken_;
+  return f;
+}
+
+int64_t SelectedFrames::expected() const {
+  const int64_t n = source_->frame_count();
+  int64_t e = -1;
+  if (n >= 0) e = n <= selection_.start ? 0 : (n - selection_.start + selection_.stride - 1) /
+                                                  selection_.stride;
+  if (selection_.max_frames >= 0) e = e < 0 ? selection_.max_frames : std::min(e, selection_.max_frames);
+  return e;
+}
+
+}  // namespace sm4depth::cli

@@ -1,0 +1,68 @@
+// Where the streaming commands read frames: video files (anything OpenCV's FFmpeg backend
+// opens), cameras (a device index), still images (JPEG/PNG, through the project's one decode
+// path) and image sequences (a printf pattern such as left%02d.jpg).
+#ifndef SM4DEPTH_CLIENT_CLI_FRAME_SOURCE_H_
+#define SM4DEPTH_CLIENT_CLI_FRAME_SOURCE_H_
+
+#include <cstdint>
+#include <memory>
+#include <optional>
+#include <string>
+
+#include <opencv2/core/mat.hpp>
+
+#include "absl/status/statusor.h"
+
+namespace sm4depth::cli {
+
+struct SourceFrame {
+  cv::Mat image;         // 8-bit BGR
+  int64_t index = 0;     // position in the source, 0-based
+  int64_t timestamp_us = 0;
+};
+
+class FrameSource {
+ public:
+  // By the spec's form: all digits, a camera; with '%', an image sequence; .jpg/.jpeg/.png, one
+  // still; anything else, a video file. Errors (exit 2): missing, unreadable, not a video.
+  static absl::StatusOr<std::unique_ptr<FrameSource>> Open(const std::string& spec);
+  virtual ~FrameSource() = default;
+
+  // The next frame, or nullopt at the end.
+  virtual absl::StatusOr<std::optional<SourceFrame>> Read() = 0;
+  // Passes over n frames (without decoding where the source allows).
+  virtual void Skip(int64_t n) = 0;
+  virtual double fps() const = 0;            // 0 when unknown
+  virtual int64_t frame_count() const = 0;   // -1 when unknown (cameras)
+  virtual bool live() const { return false; }
+  const std::string& name() const { return name_; }
+
+ protected:
+  std::string name_;
+};
+
+// --start, --stride, --max-frames over a source: the first frame is source frame `start`, then
+// every stride-th; at most max_frames of them (-1: all).
+struct FrameSelection {
+  int64_t start = 0;
+  int64_t stride = 1;
+  int64_t max_frames = -1;
+};
+
+class SelectedFrames {
+ public:
+  SelectedFrames(FrameSource* source, FrameSelection selection)
+      : source_(source), selection_(selection) {}
+  absl::StatusOr<std::optional<SourceFrame>> Next();
+  // Frames this selection will give, when the source's length is known; else -1.
+  int64_t expected() const;
+
+ private:
+  FrameSource* source_;
+  FrameSelection selection_;
+  int64_t taken_ = 0;
+};
+
+}  // namespace sm4depth::cli
+
+#endif  // SM4DEPTH_CLIENT_CLI_FRAME_SOURCE_H_

@@ -1,0 +1,35 @@
+// Progress of a streaming command on stderr: a bar redrawn in place on a terminal, a plain line
+// every few seconds otherwise (logs, CI).
+#ifndef SM4DEPTH_CLIENT_CLI_PROGRESS_H_
+#define SM4DEPTH_CLIENT_CLI_PROGRESS_H_
+
+#include <chrono>
+#include <cstdint>
+#include <mutex>
+#include <string>
+
+namespace sm4depth::cli {
+
+class ProgressReporter {
+ public:
+  // total: frames expected, or -1 when unknown (cameras).
+  ProgressReporter(std::string what, int64_t total);
+  void Update(int64_t done, int64_t failed);
+  // The final state (a newline after the bar).
+  void Finish(int64_t done, int64_t failed);
+
+ private:
+  std::string Line(int64_t done, int64_t failed, double seconds) const;
+
+  const std::string what_;
+  const int64_t total_;
+  const bool tty_;
+  const std::chrono::steady_clock::time_point start_;
+  std::chrono::steady_clock::time_point last_;
+  std::mutex mu_;
+  bool drawn_ = false;
+};
+
+}  // namespace sm4depth::cli
+
+#endif  // SM4DEPTH_CLIENT_CLI_PROGRESS_H_

@@ -1,0 +1,719 @@
+#include "stream_commands.h"
+
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <condition_variable>
+#include <fstream>
+#include <iostream>
+#include <map>
+#include <mutex>
+#include <optional>
+#include <set>
+#include <thread>
+
+#include <opencv2/calib3d.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "absl/strings/ascii.h"
+#include "absl/strings/match.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "absl/strings/str_join.h"
+#include "backend_flags.h"
+#include "depth_outputs.h"
+#include "exit_codes.h"
+#include "frame_source.h"
+#include "interrupt.h"
+#include "progress.h"
+#include "sm4depth/atomic_file.h"
+#include "sm4depth/calibration.h"
+#include "sm4depth/depth_encoding.h"
+#include "sm4depth/image_decode.h"
+#include "sm4depth/stereo.h"
+
+namespace sm4depth::cli {
+namespace {
+
+using SteadyClock = std::chrono::steady_clock;
+
+double SecondsSince(SteadyClock::time_point t0) {
+  return std::chrono::duration<double>(SteadyClock::now() - t0).count();
+}
+
+std::string FrameName(int64_t index) { return absl::StrFormat("%06d", index); }
+
+// ---- Intrinsics ------------------------------------------------------------------------------
+
+// A mono camera as the frames need it: intrinsics of the frames as sent and, when the
+// calibration has lens distortion, the maps that undistort them (same camera matrix).
+struct ResolvedCamera {
+  Intrinsics intrinsics;
+  cv::Mat map_x, map_y;
+  std::string note;
+
+  cv::Mat Prepare(const cv::Mat& frame) const {
+    if (map_x.empty()) return frame;
+    cv::Mat out;
+    cv::remap(frame, out, map_x, map_y, cv::INTER_LINEAR, cv::BORDER_CONSTANT);
+    return out;
+  }
+};
+
+struct IntrinsicsFlags {
+  std::optional<double> fx, fy, cx, cy;
+  std::string calib;
+
+  void Add(CLI::App* cmd) {
+    auto* ofx = cmd->add_option("--fx", fx, "focal length in pixels of the frames");
+    auto* ofy = cmd->add_option("--fy", fy, "focal length in pixels of the frames");
+    auto* ocx = cmd->add_option("--cx", cx, "principal point x in pixels (default: centre)");
+    auto* ocy = cmd->add_option("--cy", cy, "principal point y in pixels (default: centre)");
+    ofx->needs(ofy);
+    ofy->needs(ofx);
+    ocx->needs(ocy);
+    ocy->needs(ocx);
+    ocx->needs(ofx);
+    auto* ocal = cmd->add_option(
+        "--calib", calib,
+        "camera calibration (OpenCV YAML/XML with camera_matrix, M1/K1 or K; distortion is "
+        "undone) instead of --fx/--fy");
+    ocal->excludes(ofx)->excludes(ofy)->excludes(ocx)->excludes(ocy);
+  }
+
+  absl::Status Validate() const {
+    if (!fx && calib.empty()) {
+      return absl::InvalidArgumentError(
+          "no intrinsics: give --fx and --fy (pixels of the frames), or --calib FILE");
+    }
+    if (fx) {
+      Intrinsics k(*fx, *fy);
+      k.cx = cx;
+      k.cy = cy;
+      return ValidateIntrinsics(k);
+    }
+    return ReadCameraCalibration(calib).status();
+  }
+
+  absl::StatusOr<ResolvedCamera> Resolve(cv::Size size) const {
+    ResolvedCamera c;
+    if (fx) {
+      c.intrinsics = Intrinsics(*fx, *fy);
+      c.intrinsics.cx = cx;
+      c.intrinsics.cy = cy;
+      if (absl::Status st = ValidateIntrinsics(c.intrinsics); !st.ok()) return st;
+      return c;
+    }
+    auto cal = ReadCameraCalibration(calib);
+    if (!cal.ok()) return cal.status();
+    auto sized = cal->ForImageSize(size);
+    if (!sized.ok()) return sized.status();
+    c.intrinsics = sized->intrinsics();
+    if (sized->image_size != cal->image_size) {
+      c.note = absl::StrFormat("calibration for %dx%d scaled to the %dx%d frames",
+                               cal->image_size.width, cal->image_size.height, size.width,
+                               size.height);
+    }
+    if (sized->has_distortion()) {
+      cv::initUndistortRectifyMap(sized->camera_matrix, sized->distortion, cv::Mat(),
+                                  sized->camera_matrix, size, CV_32FC1, c.map_x, c.map_y);
+      c.note = c.note.empty() ? "undistorting the frames with the calibration's lens model"
+                              : absl::StrCat(c.note, "; undistorting the frames");
+    }
+    return c;
+  }
+};
+
+struct SelectionFlags {
+  FrameSelection selection;
+  void Add(CLI::App* cmd) {
+    cmd->add_option("--start", selection.start, "first source frame (0-based)")
+        ->check(CLI::NonNegativeNumber)
+        ->capture_default_str();
+    cmd->add_option("--stride", selection.stride, "every K-th frame from --start")
+        ->check(CLI::PositiveNumber)
+        ->capture_default_str();
+    cmd->add_option("--max-frames", selection.max_frames,
+                    "frames processed (after the stride); default: all")
+        ->check(CLI::PositiveNumber);
+  }
+};
+
+// ---- One session over a run of frames ---------------------------------------------------------
+
+struct FrameToSend {
+  DepthFrame frame;
+};
+// The next frame to send, or nullopt at the end; an error stops reading.
+using Producer = std::function<absl::StatusOr<std::optional<FrameToSend>>()>;
+// Handles one result (in order, on the session's delivery thread).
+using Consumer = std::function<absl::Status(const DepthResult&)>;
+// Called after each Send (e.g. work that overlaps the network).
+using AfterSend = std::function<void(const DepthFrame&)>;
+
+struct RunOutcome {
+  int64_t sent = 0;
+  int64_t done = 0;
+  int64_t failed = 0;
+  DepthResult first_failure;
+  bool interrupted = false;
+  absl::Status read_status;     // reading or preparing frames
+  absl::Status write_status;    // writing outputs
+  absl::Status session_status;  // the session (lost server, ...)
+  double seconds = 0;
+};
+
+RunOutcome RunSession(DepthBackend& backend, SessionOptions options, const Producer& next,
+                      const Consumer& consume, ProgressReporter& progress,
+                      const AfterSend& after_send = nullptr) {
+  RunOutcome out;
+  const auto t0 = SteadyClock::now();
+  std::mutex mu;
+  std::atomic<bool> write_failed{false};
+  options.on_result = [&](DepthResult r) {
+    absl::Status st = write_failed.load() ? absl::OkStatus() : consume(r);
+    std::lock_guard<std::mutex> lock(mu);
+    if (!st.ok() && out.write_status.ok()) {
+      out.write_status = st;
+      write_failed.store(true);
+    }
+    ++out.done;
+    if (!r.ok()) {
+      if (out.failed++ == 0) out.first_failure = r;
+    }
+    progress.Update(out.done, out.failed);
+  };
+  auto session = backend.OpenSession(options);
+  if (!session.ok()) {
+    out.session_status = session.status();
+    return out;
+  }
+  DepthSession& s = **session;
+  while (true) {
+    if (InterruptCount() > 0) break;
+    if (write_failed.load()) break;
+    auto f = next();
+    if (!f.ok()) {
+      out.read_status = f.status();
+      break;
+    }
+    if (!f->has_value()) break;
+    auto sent = s.Send((*f)->frame);
+    if (!sent.ok()) {
+      // An ended session says why in Close(); anything else is this frame's fault.
+      if (!absl::IsUnavailable(sent.status()) && !absl::IsCancelled(sent.status())) {
+        out.read_status = sent.status();
+      }
+      break;
+    }
+    ++out.sent;
+    if (after_send) after_send((*f)->frame);
+  }
+  // A second Ctrl-C, or a failed write, cancels what is still in flight.
+  std::atomic<bool> closed{false};
+  std::thread watcher([&] {
+    while (!closed.load()) {
+      if (InterruptCount() >= 2 || write_failed.load()) {
+        s.Cancel();
+        return;
+      }
+      std::this_thread::sleep_for(std::chrono::milliseconds(50));
+    }
+  });
+  absl::Status st = s.Close();
+  closed.store(true);
+  watcher.join();
+  out.interrupted = InterruptCount() > 0;
+  if (!st.ok() && !(absl::IsCancelled(st) && (out.interrupted || write_failed.load()))) {
+    out.session_status = st;
+  }
+  session->reset();
+  out.seconds = SecondsSince(t0);
+  progress.Finish(out.done, out.failed);
+  return out;
+}
+
+// Closes the outputs, prints what was written, and turns the outcome into the exit code.
+int Conclude(const RunOutcome& run, FrameOutputs& outputs, const std::string& extra_summary,
+             const std::string& dir, const std::string& backend) {
+  absl::Status close = outputs.Close();
+  std::string summary = outputs.Summary();
+  if (!extra_summary.empty()) summary = absl::StrCat(summary, ", ", extra_summary);
+  const double fps = run.seconds > 0 ? run.done / run.seconds : 0;
+  std::cout << absl::StrFormat("wrote %d frames to %s: %s; %.1f s, %.2f fps (%s)\n",
+                               run.done - run.failed, dir, summary, run.seconds, fps, backend);
+  std::cout.flush();
+  if (!run.write_status.ok()) return Fail(run.write_status);
+  if (!close.ok()) return Fail(close);
+  if (!run.session_status.ok()) return Fail(run.session_status);
+  if (run.interrupted) {
+    std::cerr << absl::StrFormat("sm4depth: interrupted: wrote %d frames (%d read and sent)\n",
+                                 run.done - run.failed, run.sent);
+    return kExitInterrupted;
+  }
+  if (!run.read_status.ok()) return Fail(run.read_status);
+  if (run.failed > 0) {
+    const DepthResult& f = run.first_failure;
+    return Fail(absl::Status(f.status.code(),
+                             absl::StrFormat("%d of %d frames have no depth (first: frame %d: %s)",
+                                             run.failed, run.done, f.index, f.status.message())));
+  }
+  return kExitOk;
+}
+
+// The backend, described once it answers (a server: once it is SERVING).
+absl::StatusOr<std::pair<std::unique_ptr<DepthBackend>, BackendInfo>> StartBackend(
+    const BackendFlags& flags) {
+  auto backend = flags.Build();
+  if (!backend.ok()) return backend.status();
+  auto info = (*backend)->Describe();
+  if (!info.ok()) return info.status();
+  std::cerr << "sm4depth: " << DescribeBackend(*info) << "\n";
+  return std::make_pair(std::move(*backend), std::move(*info));
+}
+
+// ---- video ---------------------------------------------------------------------------------
+
+struct VideoFlags {
+  std::string input;
+  IntrinsicsFlags intrinsics;
+  SelectionFlags selection;
+  BackendFlags backend;
+  OutputFlags outputs;
+};
+
+int RunVideo(const VideoFlags& f) {
+  if (absl::Status st = f.outputs.Validate(); !st.ok()) return Fail(st);
+  if (absl::Status st = f.backend.Validate(); !st.ok()) return Fail(st);
+  if (absl::Status st = f.intrinsics.Validate(); !st.ok()) return Fail(st);
+  auto source = FrameSource::Open(f.input);
+  if (!source.ok()) return Fail(source.status());
+  SelectedFrames frames(source->get(), f.selection.selection);
+  auto first = frames.Next();
+  if (!first.ok()) return Fail(first.status());
+  if (!first->has_value()) {
+    return Fail(absl::InvalidArgumentError(absl::StrCat(
+        f.input, ": no frames", f.selection.selection.start > 0 ? " from --start on" : "")));
+  }
+  auto camera = f.intrinsics.Resolve((*first)->image.size());
+  if (!camera.ok()) return Fail(camera.status());
+  if (!camera->note.empty()) std::cerr << "sm4depth: " << camera->note << "\n";
+
+  auto backend = StartBackend(f.backend);
+  if (!backend.ok()) return Fail(backend.status());
+  const double fps = (*source)->fps() > 0 ? (*source)->fps() / f.selection.selection.stride : 0;
+  auto outputs = FrameOutputs::Open(f.outputs, fps, backend->second.range_domain_upper_bounds_m);
+  if (!outputs.ok()) return Fail(outputs.status());
+
+  InstallInterruptHandlers();
+  std::optional<SourceFrame> pending = std::move(**first);
+  Producer next = [&]() -> absl::StatusOr<std::optional<FrameToSend>> {
+    std::optional<SourceFrame> frame;
+    if (pending) {
+      frame = std::move(pending);
+      pending.reset();
+    } else {
+      auto r = frames.Next();
+      if (!r.ok()) return r.status();
+      frame = std::move(*r);
+    }
+    if (!frame) return std::optional<FrameToSend>();
+    if (frame->image.size() != camera->map_x.size() && !camera->map_x.empty()) {
+      return absl::InvalidArgumentError(absl::StrCat(f.input, ": frame ", frame->index,
+                                                     " changes size"));
+    }
+    FrameToSend s;
+    s.frame.image = camera->Prepare(frame->image);
+    s.frame.intrinsics = camera->intrinsics;
+    s.frame.index = frame->index;
+    s.frame.timestamp_us = frame->timestamp_us;
+    return std::optional<FrameToSend>(std::move(s));
+  };
+  FrameOutputs& out = **outputs;
+  Consumer consume = [&](const DepthResult& r) { return out.Write(r, FrameName(r.index)); };
+  ProgressReporter progress("video", frames.expected());
+  RunOutcome run =
+      RunSession(*backend->first, f.backend.Session(), next, consume, progress);
+  return Conclude(run, out, "", f.outputs.out_dir, backend->second.where);
+}
+
+// ---- image ---------------------------------------------------------------------------------
+
+struct ImageFlags {
+  std::vector<std::string> images;
+  IntrinsicsFlags intrinsics;
+  BackendFlags backend;
+  OutputFlags outputs;
+};
+
+std::string Stem(const std::string& path) {
+  std::string name = path.substr(path.rfind('/') == std::string::npos ? 0 : path.rfind('/') + 1);
+  const size_t dot = name.rfind('.');
+  return dot == std::string::npos || dot == 0 ? name : name.substr(0, dot);
+}
+
+int RunImage(const ImageFlags& f) {
+  if (absl::Status st = f.outputs.Validate(); !st.ok()) return Fail(st);
+  if (absl::Status st = f.backend.Validate(); !st.ok()) return Fail(st);
+  if (absl::Status st = f.intrinsics.Validate(); !st.ok()) return Fail(st);
+  std::vector<std::string> names;
+  std::set<std::string> seen;
+  for (const std::string& path : f.images) {
+    std::ifstream probe(path, std::ios::binary);
+    if (!probe) return Fail(absl::NotFoundError(absl::StrCat("image ", path, ": cannot read it")));
+    names.push_back(Stem(path));
+    if (!seen.insert(names.back()).second) {
+      return Fail(absl::InvalidArgumentError(absl::StrCat(
+          "two images are named ", names.back(), ": their outputs would collide")));
+    }
+  }
+  auto backend = StartBackend(f.backend);
+  if (!backend.ok()) return Fail(backend.status());
+  auto outputs = FrameOutputs::Open(f.outputs, 1.0, backend->second.range_domain_upper_bounds_m);
+  if (!outputs.ok()) return Fail(outputs.status());
+
+  InstallInterruptHandlers();
+  size_t at = 0;
+  int64_t bad_inputs = 0;
+  absl::Status first_bad;
+  Producer next = [&]() -> absl::StatusOr<std::optional<FrameToSend>> {
+    while (at < f.images.size()) {
+      const size_t i = at++;
+      // A bad image fails alone: reported, and the others go on.
+      absl::Status bad;
+      auto image = ReadImageFile(f.images[i], kDefaultMaxFramePixels);
+      std::optional<ResolvedCamera> camera;
+      if (!image.ok()) {
+        bad = image.status();
+      } else if (auto c = f.intrinsics.Resolve(image->size()); !c.ok()) {
+        bad = c.status();
+      } else {
+        camera = std::move(*c);
+      }
+      if (!bad.ok()) {
+        std::cerr << "sm4depth: " << f.images[i] << ": " << bad.message() << "\n";
+        if (bad_inputs++ == 0) first_bad = bad;
+        continue;
+      }
+      FrameToSend s;
+      s.frame.image = camera->Prepare(*image);
+      s.frame.intrinsics = camera->intrinsics;
+      s.frame.index = static_cast<int64_t>(i);
+      return std::optional<FrameToSend>(std::move(s));
+    }
+    return std::optional<FrameToSend>();
+  };
+  FrameOutputs& out = **outputs;
+  Consumer consume = [&](const DepthResult& r) {
+    return out.Write(r, names[static_cast<size_t>(r.index)]);
+  };
+  ProgressReporter progress("image", static_cast<int64_t>(f.images.size()));
+  RunOutcome run = RunSession(*backend->first, f.backend.Session(), next, consume, progress);
+  const int code = Conclude(run, out, "", f.outputs.out_dir, backend->second.where);
+  if (code != kExitOk) return code;
+  if (bad_inputs > 0) {
+    return Fail(absl::Status(first_bad.code(),
+                             absl::StrFormat("%d of %d images could not be read (first: %s)",
+                                             bad_inputs, f.images.size(), first_bad.message())));
+  }
+  return kExitOk;
+}
+
+// ---- stereo --------------------------------------------------------------------------------
+
+struct StereoFlags {
+  std::string left, right, sbs;
+  std::string calib, extrinsics;
+  std::string translation_unit = "m";
+  std::string reference = "none";
+  SgbmOptions sgbm;
+  SelectionFlags selection;
+  BackendFlags backend;
+  OutputFlags outputs;
+};
+
+// Left and right frames, from two sources or one side-by-side stream.
+class StereoPairs {
+ public:
+  static absl::StatusOr<StereoPairs> Open(const StereoFlags& f) {
+    StereoPairs p;
+    if (!f.sbs.empty()) {
+      auto s = FrameSource::Open(f.sbs);
+      if (!s.ok()) return s.status();
+      p.sbs_ = std::move(*s);
+      p.left_frames_.emplace(p.sbs_.get(), f.selection.selection);
+      return p;
+    }
+    auto l = FrameSource::Open(f.left);
+    if (!l.ok()) return l.status();
+    auto r = FrameSource::Open(f.right);
+    if (!r.ok()) return r.status();
+    p.left_ = std::move(*l);
+    p.right_ = std::move(*r);
+    p.left_frames_.emplace(p.left_.get(), f.selection.selection);
+    p.right_frames_.emplace(p.right_.get(), f.selection.selection);
+    return p;
+  }
+
+  // The next pair, or nullopt when either side ends.
+  absl::StatusOr<std::optional<std::pair<SourceFrame, cv::Mat>>> Next() {
+    auto l = left_frames_->Next();
+    if (!l.ok()) return l.status();
+    if (!l->has_value()) return std::optional<std::pair<SourceFrame, cv::Mat>>();
+    SourceFrame left = std::move(**l);
+    cv::Mat right;
+    if (sbs_) {
+      if (left.image.cols % 2 != 0) {
+        return absl::InvalidArgumentError(absl::StrCat(
+            "side-by-side frames must have an even width (left | right), got ", left.image.cols));
+      }
+      const int w = left.image.cols / 2;
+      right = left.image(cv::Rect(w, 0, w, left.image.rows)).clone();
+      left.image = left.image(cv::Rect(0, 0, w, left.image.rows)).clone();
+    } else {
+      auto r = right_frames_->Next();
+      if (!r.ok()) return r.status();
+      if (!r->has_value()) return std::optional<std::pair<SourceFrame, cv::Mat>>();
+      right = std::move((*r)->image);
+      if (right.size() != left.image.size()) {
+        return absl::InvalidArgumentError(absl::StrFormat(
+            "left and right frames differ in size (%dx%d and %dx%d)", left.image.cols,
+            left.image.rows, right.cols, right.rows));
+      }
+    }
+    return std::optional<std::pair<SourceFrame, cv::Mat>>(
+        std::make_pair(std::move(left), std::move(right)));
+  }
+
+  double fps() const { return (sbs_ ? sbs_ : left_)->fps(); }
+  int64_t expected() const { return left_frames_->expected(); }
+
+ private:
+  std::unique_ptr<FrameSource> sbs_, left_, right_;
+  std::optional<SelectedFrames> left_frames_, right_frames_;
+};
+
+absl::StatusOr<StereoCalibration> LoadStereoCalibration(const StereoFlags& f, cv::Size eye) {
+  if (absl::EndsWith(absl::AsciiStrToLower(f.calib), ".conf")) {
+    return ReadZedCalibration(f.calib, eye);
+  }
+  const double unit = f.translation_unit == "mm" ? 1e-3 : f.translation_unit == "cm" ? 1e-2 : 1.0;
+  return ReadStereoCalibration(f.calib, f.extrinsics, unit);
+}
+
+int RunStereo(const StereoFlags& f) {
+  if (absl::Status st = f.outputs.Validate(); !st.ok()) return Fail(st);
+  if (absl::Status st = f.backend.Validate(); !st.ok()) return Fail(st);
+  if (f.sbs.empty() == (f.left.empty() || f.right.empty())) {
+    return Fail(absl::InvalidArgumentError(
+        "give --left and --right, or one side-by-side stream with --sbs"));
+  }
+  if (f.calib.empty()) {
+    return Fail(absl::InvalidArgumentError(
+        "no stereo calibration: give --calib (OpenCV M1 D1 M2 D2 R T, with --extrinsics when R "
+        "and T are in their own file, or a ZED SN<serial>.conf)"));
+  }
+  auto pairs = StereoPairs::Open(f);
+  if (!pairs.ok()) return Fail(pairs.status());
+  auto first = pairs->Next();
+  if (!first.ok()) return Fail(first.status());
+  if (!first->has_value()) return Fail(absl::InvalidArgumentError("no stereo frames to read"));
+  const cv::Size eye = (*first)->first.image.size();
+  auto calibration = LoadStereoCalibration(f, eye);
+  if (!calibration.ok()) return Fail(calibration.status());
+  auto rectifier = StereoRectifier::Create(*calibration, eye);
+  if (!rectifier.ok()) return Fail(rectifier.status());
+  const Intrinsics rectified = rectifier->left_intrinsics();
+  const bool reference = f.reference == "sgbm";
+
+  auto backend = StartBackend(f.backend);
+  if (!backend.ok()) return Fail(backend.status());
+  const double fps = pairs->fps() > 0 ? pairs->fps() / f.selection.selection.stride : 0;
+  auto outputs = FrameOutputs::Open(f.outputs, fps, backend->second.range_domain_upper_bounds_m);
+  if (!outputs.ok()) return Fail(outputs.status());
+  const std::string dir = f.outputs.out_dir;
+  if (reference) {
+    if (absl::Status st = MakeDirectories(dir + "/reference"); !st.ok()) return Fail(st);
+  }
+
+  // SGBM runs on the reading thread after each Send, overlapping the network; the results'
+  // thread waits for the frame's reference before comparing.
+  std::mutex ref_mu;
+  std::condition_variable ref_cv;
+  std::map<int64_t, absl::StatusOr<cv::Mat>> references;
+  std::map<int64_t, cv::Mat> right_views;
+
+  InstallInterruptHandlers();
+  std::optional<std::pair<SourceFrame, cv::Mat>> pending = std::move(**first);
+  Producer next = [&]() -> absl::StatusOr<std::optional<FrameToSend>> {
+    std::optional<std::pair<SourceFrame, cv::Mat>> pair;
+    if (pending) {
+      pair = std::move(pending);
+      pending.reset();
+    } else {
+      auto p = pairs->Next();
+      if (!p.ok()) return p.status();
+      pair = std::move(*p);
+    }
+    if (!pair) return std::optional<FrameToSend>();
+    if (pair->first.image.size() != eye) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("stereo frame ", pair->first.index, " changes size"));
+    }
+    cv::Mat left_rect, right_rect;
+    rectifier->Rectify(pair->first.image, pair->second, &left_rect, &right_rect);
+    if (reference) {
+      std::lock_guard<std::mutex> lock(ref_mu);
+      right_views[pair->first.index] = right_rect;
+    }
+    FrameToSend s;
+    s.frame.image = left_rect;
+    s.frame.intrinsics = rectified;
+    s.frame.index = pair->first.index;
+    s.frame.timestamp_us = pair->first.timestamp_us;
+    return std::optional<FrameToSend>(std::move(s));
+  };
+  AfterSend after_send = [&](const DepthFrame& frame) {
+    if (!reference) return;
+    cv::Mat right;
+    {
+      std::lock_guard<std::mutex> lock(ref_mu);
+      right = right_views[frame.index];
+      right_views.erase(frame.index);
+    }
+    auto depth = SgbmDepth(frame.image, right, rectified.fx, rectifier->baseline_m(), f.sgbm);
+    {
+      std::lock_guard<std::mutex> lock(ref_mu);
+      references.emplace(frame.index, std::move(depth));
+    }
+    ref_cv.notify_all();
+  };
+
+  struct MetricsRow {
+    int64_t index;
+    DepthAgreement a;
+  };
+  std::vector<MetricsRow> rows;
+  FrameOutputs& out = **outputs;
+  Consumer consume = [&](const DepthResult& r) -> absl::Status {
+    if (absl::Status st = out.Write(r, FrameName(r.index)); !st.ok()) return st;
+    if (!reference) return absl::OkStatus();
+    absl::StatusOr<cv::Mat> ref = absl::UnknownError("");
+    {
+      std::unique_lock<std::mutex> lock(ref_mu);
+      ref_cv.wait(lock, [&] { return references.count(r.index) > 0; });
+      ref = std::move(references.at(r.index));
+      references.erase(r.index);
+    }
+    if (!ref.ok()) return ref.status();
+    if (absl::Status st = WriteDepthFile(absl::StrCat(dir, "/reference/", FrameName(r.index),
+                                                      ".exr"),
+                                         *ref, DepthFileFormat::kExr);
+        !st.ok()) {
+      return st;
+    }
+    if (r.ok()) rows.push_back({r.index, CompareDepth(r.depth, *ref, f.sgbm.max_depth_m)});
+    return absl::OkStatus();
+  };
+  ProgressReporter progress("stereo", pairs->expected());
+  RunOutcome run = RunSession(*backend->first, f.backend.Session(), next, consume, progress,
+                              after_send);
+
+  std::string extra;
+  if (reference) {
+    std::string csv = "frame,delta1,abs_rel,rmse,scale_ratio,valid_fraction\n";
+    std::vector<int64_t> xs;
+    std::vector<double> ys;
+    for (const MetricsRow& m : rows) {
+      absl::StrAppendFormat(&csv, "%d,%.6f,%.6f,%.6f,%.6f,%.6f\n", m.index, m.a.delta1,
+                            m.a.abs_rel, m.a.rmse, m.a.scale_ratio, m.a.valid_fraction);
+      xs.push_back(m.index);
+      ys.push_back(m.a.valid_pixels > 0 ? m.a.rmse : NAN);
+    }
+    absl::Status st = WriteFileAtomically(dir + "/metrics.csv", csv);
+    cv::Mat plot = PlotSeries(xs, ys, "Monocular depth against stereo (SGBM): RMSE per frame",
+                              "frame", "RMSE (m)");
+    std::vector<uchar> png;
+    if (st.ok() && cv::imencode(".png", plot, png)) {
+      st = WriteFileAtomically(dir + "/rmse.png",
+                               absl::string_view(reinterpret_cast<char*>(png.data()), png.size()));
+    }
+    if (!st.ok()) return Fail(st);
+    extra = absl::StrCat("metrics.csv ", rows.size(), " rows, rmse.png");
+  }
+  return Conclude(run, out, extra, dir, backend->second.where);
+}
+
+}  // namespace
+
+std::function<int()> AddVideoCommand(CLI::App& app) {
+  auto f = std::make_shared<VideoFlags>();
+  CLI::App* cmd = app.add_subcommand(
+      "video", "metric depth for every frame of a video file or camera, in order");
+  cmd->add_option("IN", f->input, "video file (anything FFmpeg reads) or camera index")
+      ->required();
+  f->intrinsics.Add(cmd);
+  f->selection.Add(cmd);
+  f->outputs.Add(cmd, /*with_preview=*/true);
+  f->backend.Add(cmd);
+  return [f] { return RunVideo(*f); };
+}
+
+std::function<int()> AddImageCommand(CLI::App& app) {
+  auto f = std::make_shared<ImageFlags>();
+  CLI::App* cmd =
+      app.add_subcommand("image", "metric depth for many still images through one session");
+  cmd->add_option("IMG", f->images, "JPEG or PNG images")->required();
+  f->intrinsics.Add(cmd);
+  f->outputs.Add(cmd, /*with_preview=*/false);
+  f->backend.Add(cmd);
+  return [f] { return RunImage(*f); };
+}
+
+std::function<int()> AddStereoCommand(CLI::App& app) {
+  auto f = std::make_shared<StereoFlags>();
+  CLI::App* cmd = app.add_subcommand(
+      "stereo",
+      "metric depth for a stereo pair or camera: rectifies, sends the left view, and optionally "
+      "compares with stereo depth (SGBM)");
+  auto* l = cmd->add_option("--left", f->left, "left input: file, image sequence (%d) or camera");
+  auto* r = cmd->add_option("--right", f->right, "right input, as --left");
+  auto* sbs = cmd->add_option("--sbs", f->sbs,
+                              "one side-by-side input (left | right halves, as ZED-style UVC "
+                              "cameras deliver)");
+  sbs->excludes(l)->excludes(r);
+  l->needs(r);
+  r->needs(l);
+  cmd->add_option("--calib", f->calib,
+                  "stereo calibration: OpenCV YAML/XML with M1 D1 M2 D2 (and R T), or a ZED "
+                  "SN<serial>.conf");
+  cmd->add_option("--extrinsics", f->extrinsics,
+                  "R and T in their own file (OpenCV stereo_calib's extrinsics.yml)");
+  cmd->add_option("--t-unit", f->translation_unit,
+                  "unit of T in OpenCV files: m, cm or mm (ZED files say mm themselves)")
+      ->check(CLI::IsMember({"m", "cm", "mm"}))
+      ->capture_default_str();
+  cmd->add_option("--reference", f->reference,
+                  "sgbm: also compute stereo depth (OpenCV StereoSGBM) and compare: "
+                  "DIR/metrics.csv, DIR/rmse.png, DIR/reference/NNNNNN.exr")
+      ->check(CLI::IsMember({"none", "sgbm"}))
+      ->capture_default_str();
+  cmd->add_option("--sgbm-disparities", f->sgbm.num_disparities,
+                  "SGBM disparity range, a multiple of 16 (0: a quarter of the width)")
+      ->check(CLI::NonNegativeNumber)
+      ->capture_default_str();
+  cmd->add_option("--sgbm-block", f->sgbm.block_size, "SGBM block size (odd)")
+      ->check(CLI::PositiveNumber)
+      ->capture_default_str();
+  cmd->add_option("--max-depth", f->sgbm.max_depth_m,
+                  "stereo depth beyond this (metres) is left out of the comparison")
+      ->check(CLI::PositiveNumber)
+      ->capture_default_str();
+  f->selection.Add(cmd);
+  f->outputs.Add(cmd, /*with_preview=*/true);
+  f->backend.Add(cmd);
+  return [f] { return RunStereo(*f); };
+}
+
+}  // namespace sm4depth::cli

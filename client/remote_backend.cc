@@ -1,0 +1,579 @@
+// DepthClient: sessions and unary calls to sm4depth-server over gRPC.
+//
+// A remote session is one driver thread that runs "attempts": a StreamDepth call whose writer
+// (the driver) sends every frame without an answer, oldest first, and whose reader thread hands
+// answers to the ordered session. The server answers in arrival order, so an answer must be for
+// the oldest unanswered frame. An attempt ends when the stream breaks (server killed: UNAVAILABLE),
+// when the server says a frame is UNAVAILABLE (it is draining or not serving: the stream is
+// given up at once), or when the session is done. Then, after a backoff, a new attempt re-sends
+// what is still unanswered; gRPC's round_robin, with client-side health checking, puts the new
+// stream on a server that is SERVING. Nothing is answered twice: an attempt's reader is joined
+// before the next attempt starts.
+#include <arpa/inet.h>
+#include <netdb.h>
+#include <sys/socket.h>
+
+#include <grpcpp/grpcpp.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <functional>
+#include <random>
+#include <set>
+#include <thread>
+
+#include "absl/strings/ascii.h"
+#include "absl/strings/match.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
+#include "absl/strings/str_split.h"
+#include "grpc/health/v1/health.grpc.pb.h"
+#include "ordered_session.h"
+#include "sm4depth/client.h"
+#include "sm4depth/v1/depth_service.grpc.pb.h"
+
+namespace sm4depth {
+
+namespace {
+
+using client_internal::Clock;
+using client_internal::OrderedSession;
+
+constexpr char kHealthServiceName[] = "sm4depth.v1.DepthService";
+
+absl::Status FromGrpc(const grpc::Status& s) {
+  if (s.ok()) return absl::OkStatus();
+  return absl::Status(static_cast<absl::StatusCode>(s.error_code()), s.error_message());
+}
+
+// Failures worth another stream: the server went away, drained, or the transport broke.
+// Anything else (bad request, message too large, unauthenticated, ...) would fail again.
+bool Retriable(const absl::Status& s) {
+  switch (s.code()) {
+    case absl::StatusCode::kUnavailable:
+    case absl::StatusCode::kAborted:
+    case absl::StatusCode::kCancelled:  // a server shutting down cancels its calls
+    case absl::StatusCode::kUnknown:    // "Stream removed" and the like
+    case absl::StatusCode::kInternal:   // RST_STREAM, protocol errors
+    case absl::StatusCode::kDeadlineExceeded:
+      return true;
+    default:
+      return false;
+  }
+}
+
+std::string Describe(const absl::Status& s) {
+  return absl::StrCat(absl::StatusCodeToString(s.code()), ": ", s.message());
+}
+
+// "host:port" with a numeric port; IPv6 literals in brackets.
+absl::Status SplitHostPort(const std::string& target, std::string* host, std::string* port) {
+  size_t colon = target.rfind(':');
+  if (colon == std::string::npos || colon == 0 || colon + 1 == target.size()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("server address '", target, "' is not HOST:PORT"));
+  }
+  *host = target.substr(0, colon);
+  *port = target.substr(colon + 1);
+  if (host->size() > 2 && host->front() == '[' && host->back() == ']') {
+    *host = host->substr(1, host->size() - 2);
+  }
+  int p = 0;
+  if (!absl::SimpleAtoi(*port, &p) || p < 1 || p > 65535) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("server address '", target, "' has no valid port (1..65535)"));
+  }
+  return absl::OkStatus();
+}
+
+// One target as given; several HOST:PORTs become one ipv4:/ipv6: address list, so that gRPC's
+// own round_robin balances over them (names are resolved once, here; for a set of servers that
+// changes, give one DNS name that resolves to all of them, e.g. a headless Kubernetes service).
+absl::StatusOr<std::string> ChannelTarget(const std::string& targets) {
+  std::vector<std::string> parts;
+  for (absl::string_view p : absl::StrSplit(targets, ',', absl::SkipWhitespace())) {
+    parts.emplace_back(absl::StripAsciiWhitespace(p));
+  }
+  if (parts.empty()) return absl::InvalidArgumentError("no server address given (HOST:PORT)");
+  if (parts.size() == 1) {
+    if (absl::StrContains(parts[0], "://") || absl::StartsWith(parts[0], "dns:") ||
+        absl::StartsWith(parts[0], "ipv4:") || absl::StartsWith(parts[0], "ipv6:") ||
+        absl::StartsWith(parts[0], "unix:")) {
+      return parts[0];
+    }
+    std::string host, port;
+    if (absl::Status st = SplitHostPort(parts[0], &host, &port); !st.ok()) return st;
+    return parts[0];
+  }
+  std::vector<std::string> v4, v6;
+  std::set<std::string> seen;
+  for (const std::string& t : parts) {
+    std::string host, port;
+    if (absl::Status st = SplitHostPort(t, &host, &port); !st.ok()) return st;
+    addrinfo hints{};
+    hints.ai_family = AF_UNSPEC;
+    hints.ai_socktype = SOCK_STREAM;
+    addrinfo* found = nullptr;
+    if (int rc = ::getaddrinfo(host.c_str(), port.c_str(), &hints, &found); rc != 0) {
+      return absl::UnavailableError(
+          absl::StrCat("cannot resolve server '", host, "': ", ::gai_strerror(rc)));
+    }
+    std::vector<std::string> host_v4, host_v6;
+    for (addrinfo* a = found; a != nullptr; a = a->ai_next) {
+      char text[INET6_ADDRSTRLEN] = {0};
+      if (a->ai_family == AF_INET) {
+        ::inet_ntop(AF_INET, &reinterpret_cast<sockaddr_in*>(a->ai_addr)->sin_addr, text,
+                    sizeof(text));
+        host_v4.push_back(absl::StrCat(text, ":", port));
+      } else if (a->ai_family == AF_INET6) {
+        ::inet_ntop(AF_INET6, &reinterpret_cast<sockaddr_in6*>(a->ai_addr)->sin6_addr, text,
+                    sizeof(text));
+        host_v6.push_back(absl::StrCat("[", text, "]:", port));
+      }
+    }
+    ::freeaddrinfo(found);
+    // IPv4 where a name has both (localhost): one address per server, not two.
+    for (const std::string& a : host_v4.empty() ? host_v6 : host_v4) {
+      if (!seen.insert(a).second) continue;
+      (host_v4.empty() ? v6 : v4).push_back(a);
+    }
+  }
+  if (!v4.empty() && !v6.empty()) {
+    return absl::InvalidArgumentError(
+        "server addresses mix IPv4 and IPv6; give one family (or one DNS name)");
+  }
+  return v4.empty() ? absl::StrCat("ipv6:", absl::StrJoin(v6, ","))
+                    : absl::StrCat("ipv4:", absl::StrJoin(v4, ","));
+}
+
+std::chrono::milliseconds Backoff(const RetryPolicy& p, int failures) {
+  double ms = p.initial_backoff.count() * std::pow(p.multiplier, std::max(0, failures - 1));
+  ms = std::min(ms, static_cast<double>(p.max_backoff.count()));
+  // +-20 % jitter, so clients that lost the same server do not come back in step.
+  thread_local std::minstd_rand rng(std::random_device{}());
+  ms *= std::uniform_real_distribution<double>(0.8, 1.2)(rng);
+  return std::chrono::milliseconds(static_cast<int64_t>(ms));
+}
+
+}  // namespace
+
+struct DepthClient::Shared {
+  ClientOptions options;
+  std::string channel_target;
+  std::shared_ptr<grpc::Channel> channel;
+  std::unique_ptr<v1::DepthService::Stub> stub;
+  std::unique_ptr<grpc::health::v1::Health::Stub> health;
+  std::mutex serving_mu;
+  bool seen_serving = false;
+
+  void Prepare(grpc::ClientContext* ctx, std::optional<std::chrono::milliseconds> timeout) const {
+    ctx->set_wait_for_ready(true);
+    if (timeout) ctx->set_deadline(std::chrono::system_clock::now() + *timeout);
+    for (const auto& [key, value] : options.metadata) ctx->AddMetadata(key, value);
+  }
+
+  // Polls Check in slices of at most half a second, so that `stop` (a cancelled session) is
+  // noticed while a server is still unreachable.
+  absl::Status WaitForServing(std::chrono::milliseconds timeout,
+                              const std::function<bool()>& stop = nullptr) {
+    const auto deadline = Clock::now() + timeout;
+    std::string last;  // what the last check said, when it said something
+    while (true) {
+      if (stop && stop()) return absl::CancelledError("the session was cancelled");
+      const auto left =
+          std::chrono::duration_cast<std::chrono::milliseconds>(deadline - Clock::now());
+      if (left.count() <= 0) break;
+      grpc::ClientContext ctx;
+      Prepare(&ctx, std::min(left, std::chrono::milliseconds(500)));
+      grpc::health::v1::HealthCheckRequest req;
+      req.set_service(kHealthServiceName);
+      grpc::health::v1::HealthCheckResponse resp;
+      grpc::Status st = health->Check(&ctx, req, &resp);
+      if (st.ok() && resp.status() == grpc::health::v1::HealthCheckResponse::SERVING) {
+        std::lock_guard<std::mutex> lock(serving_mu);
+        seen_serving = true;
+        return absl::OkStatus();
+      }
+      if (st.error_code() == grpc::StatusCode::UNIMPLEMENTED) return absl::OkStatus();
+      if (st.error_code() == grpc::StatusCode::DEADLINE_EXCEEDED) continue;
+      last = st.ok() ? "NOT_SERVING (still loading the model, or shutting down)"
+                     : absl::StrCat(st.error_message());
+      if (!Retriable(FromGrpc(st)) && !st.ok()) {
+        return absl::Status(static_cast<absl::StatusCode>(st.error_code()),
+                            absl::StrCat("server at ", options.targets, ": ", last));
+      }
+      std::this_thread::sleep_for(std::chrono::milliseconds(200));
+    }
+    return absl::UnavailableError(absl::StrCat(
+        "no sm4depth-server at ", options.targets, " was reachable and SERVING within ",
+        timeout.count() / 1000.0, " s", last.empty() ? "" : absl::StrCat(" (", last, ")")));
+  }
+
+  absl::Status EnsureServing(const std::function<bool()>& stop = nullptr) {
+    if (!options.wait_for_serving) return absl::OkStatus();
+    {
+      std::lock_guard<std::mutex> lock(serving_mu);
+      if (seen_serving) return absl::OkStatus();
+    }
+    return WaitForServing(options.connect_timeout, stop);
+  }
+};
+
+namespace {
+
+class RemoteSession final : public OrderedSession {
+ public:
+  RemoteSession(std::shared_ptr<DepthClient::Shared> client, SessionOptions options)
+      : OrderedSession(std::move(options)), client_(std::move(client)) {
+    driver_ = std::thread([this] { Drive(); });
+  }
+  ~RemoteSession() override {
+    Cancel();
+    driver_.join();
+  }
+
+ private:
+  struct AttemptOutcome {
+    absl::Status status;
+    bool progress = false;  // at least one frame answered
+  };
+
+  absl::Status CheckRequest(const v1::DepthRequest& request) override {
+    const size_t bytes = request.ByteSizeLong();
+    if (bytes > static_cast<size_t>(client_->options.max_message_bytes)) {
+      return absl::ResourceExhaustedError(absl::StrCat(
+          "frame message of ", bytes, " bytes is over the ", client_->options.max_message_bytes,
+          "-byte message limit (send PNG, or raise the limit on both sides)"));
+    }
+    return absl::OkStatus();
+  }
+  void OnFrameAdded(uint64_t, std::shared_ptr<const v1::DepthRequest>) override {
+    cv_.notify_all();
+  }
+  void OnClosing() override { cv_.notify_all(); }
+  void OnCancelled() override {
+    {
+      std::lock_guard<std::mutex> lock(ctx_mu_);
+      if (ctx_) ctx_->TryCancel();
+    }
+    cv_.notify_all();
+  }
+
+  void Drive();
+  AttemptOutcome RunAttempt(Clock::time_point connect_deadline);
+
+  std::shared_ptr<DepthClient::Shared> client_;
+  std::condition_variable cv_;  // with mu_: frames to send, closing, cancelled, reader done
+  std::mutex ctx_mu_;
+  grpc::ClientContext* ctx_ = nullptr;  // the attempt's call, for Cancel
+  std::thread driver_;
+};
+
+void RemoteSession::Drive() {
+  int failures = 0;
+  int attempts = 0;
+  bool in_outage = false;  // since outage_since, no frame was answered
+  Clock::time_point outage_since{};
+  absl::Status last;
+  while (true) {
+    {
+      std::unique_lock<std::mutex> lock(mu_);
+      cv_.wait(lock, [&] {
+        return EndedLocked() || FirstUnansweredLocked() != slots_.end() || closing_;
+      });
+      if (EndedLocked()) return;
+      if (FirstUnansweredLocked() == slots_.end()) return;  // closing, everything answered
+    }
+    if (attempts == 0) {
+      absl::Status st = client_->EnsureServing([this] {
+        std::lock_guard<std::mutex> lock(mu_);
+        return EndedLocked();
+      });
+      if (!st.ok()) {
+        Fail(st);  // no-op when cancelled
+        return;
+      }
+    }
+    const Clock::time_point connect_deadline =
+        (in_outage ? outage_since : Clock::now()) + client_->options.connect_timeout;
+    AttemptOutcome outcome = RunAttempt(connect_deadline);
+    ++attempts;
+    if (outcome.progress) {
+      failures = 0;
+      in_outage = false;
+    }
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (EndedLocked()) return;
+    }
+    if (outcome.status.ok()) continue;
+    last = outcome.status;
+    if (!Retriable(last)) {
+      Fail(absl::Status(last.code(), absl::StrCat("server at ", client_->options.targets,
+                                                  " refused the stream: ", last.message())));
+      return;
+    }
+    if (!in_outage) {
+      in_outage = true;
+      outage_since = Clock::now();
+    }
+    if (++failures > client_->options.retry.max_attempts ||
+        Clock::now() >= outage_since + client_->options.connect_timeout +
+                            client_->options.retry.max_backoff) {
+      Fail(absl::UnavailableError(absl::StrCat(
+          "lost the server at ", client_->options.targets, " and could not resume after ",
+          failures, " attempts: ", Describe(last))));
+      return;
+    }
+    std::unique_lock<std::mutex> lock(mu_);
+    ++stats_.reconnects;
+    cv_.wait_for(lock, Backoff(client_->options.retry, failures), [&] { return EndedLocked(); });
+  }
+}
+
+RemoteSession::AttemptOutcome RemoteSession::RunAttempt(Clock::time_point connect_deadline) {
+  AttemptOutcome outcome;
+  // Wait for a channel that can carry the stream: with client-side health checking it is READY
+  // only while some server is SERVING.
+  while (!client_->channel->WaitForConnected(std::chrono::system_clock::now() +
+                                             std::chrono::milliseconds(250))) {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (EndedLocked()) return outcome;
+    }
+    if (Clock::now() >= connect_deadline) {
+      outcome.status = absl::UnavailableError(
+          absl::StrCat("no server at ", client_->options.targets, " is reachable and SERVING"));
+      return outcome;
+    }
+  }
+  grpc::ClientContext ctx;
+  client_->Prepare(&ctx, std::nullopt);  // a stream lives as long as its video: no deadline
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (EndedLocked()) return outcome;
+  }
+  {
+    std::lock_guard<std::mutex> lock(ctx_mu_);
+    ctx_ = &ctx;
+  }
+  std::unique_ptr<grpc::ClientReaderWriter<v1::DepthRequest, v1::DepthResponse>> stream =
+      client_->stub->StreamDepth(&ctx);
+
+  bool reader_done = false;  // guarded by mu_
+  absl::Status reader_error;
+  std::atomic<bool> progress{false};
+  std::thread reader([&] {
+    v1::DepthResponse response;
+    while (stream->Read(&response)) {
+      uint64_t expected = 0;
+      bool have = false;
+      {
+        std::lock_guard<std::mutex> lock(mu_);
+        auto it = FirstUnansweredLocked();
+        if (it != slots_.end()) {
+          expected = it->first;
+          have = true;
+        }
+      }
+      if (response.status().code() == static_cast<int>(grpc::StatusCode::UNAVAILABLE)) {
+        // The server is draining (or not serving yet): it will refuse every later frame too.
+        reader_error = absl::UnavailableError(
+            absl::StrCat("the server stopped taking frames: ", response.status().message()));
+        ctx.TryCancel();
+        break;
+      }
+      if (have && response.frame_id() != expected) {
+        // Nothing unanswered can be skipped: an answer out of order is a broken server.
+        reader_error = absl::InternalError(
+            absl::StrCat("the server answered frame ", response.frame_id(), " while frame ",
+                         expected, " was the oldest without an answer"));
+        ctx.TryCancel();
+        break;
+      }
+      if (have) {
+        // TRAP: not Answer(response.frame_id(), std::move(response)): the by-value argument may
+        // be moved into before frame_id() is read.
+        if (Answer(expected, std::move(response))) progress.store(true);
+      }
+      response.Clear();
+    }
+    while (stream->Read(&response)) {
+    }  // after a cancel: until the stream says it is over
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      reader_done = true;
+    }
+    cv_.notify_all();
+  });
+
+  // The writer: every unanswered frame, oldest first, then the new ones as they come.
+  uint64_t next = 0;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = FirstUnansweredLocked();
+    next = it == slots_.end() ? 0 : it->first;
+  }
+  bool writes_done = false;
+  while (true) {
+    std::shared_ptr<const v1::DepthRequest> request;
+    bool finish_writes = false;
+    {
+      std::unique_lock<std::mutex> lock(mu_);
+      cv_.wait(lock, [&] {
+        return EndedLocked() || reader_done || FirstUnansweredLocked(next) != slots_.end() ||
+               (closing_ && !writes_done);
+      });
+      if (EndedLocked() || reader_done) break;
+      auto it = FirstUnansweredLocked(next);
+      if (it != slots_.end()) {
+        request = it->second.request;
+        if (++it->second.attempts > 1) ++stats_.resent;
+        next = it->first + 1;
+      } else {
+        finish_writes = true;
+      }
+    }
+    if (request) {
+      if (!stream->Write(*request)) break;  // the stream broke; Finish says why
+      continue;
+    }
+    if (finish_writes) {
+      stream->WritesDone();
+      writes_done = true;
+    }
+  }
+  {
+    std::unique_lock<std::mutex> lock(mu_);
+    if (!reader_done) {
+      lock.unlock();
+      ctx.TryCancel();
+    }
+  }
+  reader.join();
+  {
+    std::lock_guard<std::mutex> lock(ctx_mu_);
+    ctx_ = nullptr;
+  }
+  const grpc::Status finish = stream->Finish();
+  outcome.progress = progress.load();
+  if (!reader_error.ok()) {
+    outcome.status = reader_error;
+  } else if (!finish.ok()) {
+    outcome.status = FromGrpc(finish);
+  } else {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (!EndedLocked() && FirstUnansweredLocked() != slots_.end()) {
+      outcome.status = absl::UnavailableError("the stream ended with frames unanswered");
+    }
+  }
+  return outcome;
+}
+
+}  // namespace
+
+absl::StatusOr<std::unique_ptr<DepthClient>> DepthClient::Create(const ClientOptions& options) {
+  auto target = ChannelTarget(options.targets);
+  if (!target.ok()) return target.status();
+  if (options.max_message_bytes < (1 << 20) || options.max_message_bytes > (int64_t{1} << 31) - 1) {
+    return absl::InvalidArgumentError("max message bytes must be between 1 MiB and 2 GiB");
+  }
+  auto shared = std::make_shared<Shared>();
+  shared->options = options;
+  shared->channel_target = *target;
+  grpc::ChannelArguments args;
+  args.SetMaxReceiveMessageSize(static_cast<int>(options.max_message_bytes));
+  args.SetMaxSendMessageSize(static_cast<int>(options.max_message_bytes));
+  args.SetInt(GRPC_ARG_KEEPALIVE_TIME_MS, options.keepalive_time_ms);
+  args.SetInt(GRPC_ARG_KEEPALIVE_TIMEOUT_MS, options.keepalive_timeout_ms);
+  args.SetInt(GRPC_ARG_KEEPALIVE_PERMIT_WITHOUT_CALLS, 1);
+  args.SetInt(GRPC_ARG_HTTP2_MAX_PINGS_WITHOUT_DATA, 0);
+  // Come back quickly when a server restarts (gRPC's default starts at 1 s and grows to 120 s).
+  args.SetInt(GRPC_ARG_INITIAL_RECONNECT_BACKOFF_MS, 250);
+  args.SetInt(GRPC_ARG_MIN_RECONNECT_BACKOFF_MS, 250);
+  args.SetInt(GRPC_ARG_MAX_RECONNECT_BACKOFF_MS, 2000);
+  // gRPC's own balancer over every address, skipping servers whose health is not SERVING (a
+  // server that drains turns NOT_SERVING before it stops taking frames).
+  args.SetServiceConfigJSON(absl::StrCat(
+      R"({"loadBalancingConfig":[{"round_robin":{}}],)",
+      R"("healthCheckConfig":{"serviceName":")", kHealthServiceName, R"("}})"));
+  std::shared_ptr<grpc::ChannelCredentials> credentials =
+      options.credentials ? options.credentials() : grpc::InsecureChannelCredentials();
+  if (!credentials) return absl::InvalidArgumentError("the credentials hook returned nothing");
+  shared->channel = grpc::CreateCustomChannel(*target, credentials, args);
+  shared->stub = v1::DepthService::NewStub(shared->channel);
+  shared->health = grpc::health::v1::Health::NewStub(shared->channel);
+  return std::unique_ptr<DepthClient>(new DepthClient(std::move(shared)));
+}
+
+DepthClient::DepthClient(std::shared_ptr<Shared> shared) : shared_(std::move(shared)) {}
+DepthClient::~DepthClient() = default;
+
+absl::Status DepthClient::WaitForServing(std::chrono::milliseconds timeout) {
+  return shared_->WaitForServing(timeout);
+}
+
+absl::StatusOr<std::unique_ptr<DepthSession>> DepthClient::OpenSession(
+    const SessionOptions& options) {
+  if (options.window < 1) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("session window must be at least 1, got ", options.window));
+  }
+  return std::unique_ptr<DepthSession>(new RemoteSession(shared_, options));
+}
+
+absl::StatusOr<DepthResult> DepthClient::Estimate(const DepthFrame& frame,
+                                                  const FrameRequestOptions& options) {
+  client_internal::FrameContext context;
+  auto request = client_internal::BuildDepthRequest(frame, options, 0, &context);
+  if (!request.ok()) return request.status();
+  if (absl::Status st = shared_->EnsureServing(); !st.ok()) return st;
+  absl::Status last;
+  for (int attempt = 1;; ++attempt) {
+    grpc::ClientContext ctx;
+    shared_->Prepare(&ctx, shared_->options.call_timeout);
+    v1::DepthResponse response;
+    grpc::Status st = shared_->stub->EstimateDepth(&ctx, *request, &response);
+    if (st.ok() && response.status().code() != static_cast<int>(grpc::StatusCode::UNAVAILABLE)) {
+      DepthResult r = client_internal::ResultFromResponse(std::move(response), context, attempt);
+      if (!r.ok()) return r.status;
+      return r;
+    }
+    last = st.ok() ? client_internal::FromFrameStatus(response.status()) : FromGrpc(st);
+    if (!Retriable(last) || absl::IsDeadlineExceeded(last) ||
+        attempt >= shared_->options.retry.max_attempts) {
+      return absl::Status(last.code(), absl::StrCat("server at ", shared_->options.targets,
+                                                    ": ", last.message()));
+    }
+    std::this_thread::sleep_for(Backoff(shared_->options.retry, attempt));
+  }
+}
+
+absl::StatusOr<BackendInfo> DepthClient::Describe() {
+  if (absl::Status st = shared_->EnsureServing(); !st.ok()) return st;
+  grpc::ClientContext ctx;
+  shared_->Prepare(&ctx, shared_->options.call_timeout);
+  v1::ModelInfo info;
+  grpc::Status st = shared_->stub->GetModelInfo(&ctx, v1::GetModelInfoRequest(), &info);
+  if (!st.ok()) {
+    return absl::Status(static_cast<absl::StatusCode>(st.error_code()),
+                        absl::StrCat("server at ", shared_->options.targets, ": ",
+                                     st.error_message()));
+  }
+  BackendInfo b;
+  b.where = absl::StrCat("server ", shared_->options.targets);
+  b.variant = info.variant();
+  b.random_weights = info.random_weights();
+  b.weights_source = info.weights_source();
+  b.device = info.device();
+  b.precision = info.precision();
+  b.server_version = info.server_version();
+  b.max_inflight_per_stream = static_cast<int>(info.limits().max_inflight_per_stream());
+  b.range_domain_upper_bounds_m.assign(info.range_domain_upper_bounds_m().begin(),
+                                       info.range_domain_upper_bounds_m().end());
+  return b;
+}
+
+}  // namespace sm4depth

@@ -1,0 +1,28 @@
+// Files that appear whole or not at all: written to a temporary beside the target, then renamed
+// over it. An interrupted or crashed run leaves no half-written output under the final name.
+#ifndef SM4DEPTH_ATOMIC_FILE_H_
+#define SM4DEPTH_ATOMIC_FILE_H_
+
+#include <string>
+
+#include "absl/status/status.h"
+#include "absl/strings/string_view.h"
+
+namespace sm4depth {
+
+// A temporary name in the same directory that keeps the extension (so writers that choose the
+// format by extension, like cv::imwrite, still work): DIR/.NAME.partial-PID.EXT
+std::string TemporaryPathFor(const std::string& path);
+
+// Writes bytes to TemporaryPathFor(path) and renames it to path. Errors name the path.
+absl::Status WriteFileAtomically(const std::string& path, absl::string_view bytes);
+
+// Renames a finished temporary over the target (errors name both).
+absl::Status CommitTemporary(const std::string& temporary, const std::string& path);
+
+// Creates a directory and its parents (like mkdir -p); OK if it exists.
+absl::Status MakeDirectories(const std::string& path);
+
+}  // namespace sm4depth
+
+#endif  // SM4DEPTH_ATOMIC_FILE_H_
