@@ -3,6 +3,7 @@
 #include <CLI/CLI.hpp>
 
 #include <cmath>
+#include <fstream>
 #include <map>
 #include <optional>
 
@@ -24,6 +25,10 @@ absl::Status Bad(const std::string& path, const std::string& why) {
 
 // Opens an OpenCV FileStorage file; FileStorage throws on malformed text.
 absl::StatusOr<cv::FileStorage> OpenStorage(const std::string& path) {
+  // Checked here: FileStorage would also print its own error line for a missing file.
+  if (!std::ifstream(path).good()) {
+    return absl::NotFoundError(absl::StrCat("cannot read calibration ", path, ": no such file"));
+  }
   try {
     cv::FileStorage fs(path, cv::FileStorage::READ);
     if (!fs.isOpened()) {
@@ -160,12 +165,15 @@ absl::StatusOr<StereoCalibration> ReadStereoCalibration(const std::string& intri
     std::initializer_list<const char*> d;
     const char* what;
   };
-  for (const Eye& eye : {Eye{&s.left, {"M1", "K1"}, {"D1"}, "the left camera matrix (M1)"},
-                         Eye{&s.right, {"M2", "K2"}, {"D2"}, "the right camera matrix (M2)"}}) {
+  for (const Eye& eye : {Eye{&s.left, {"M1", "K1"}, {"D1"}, "left camera matrix (M1)"},
+                         Eye{&s.right, {"M2", "K2"}, {"D2"}, "right camera matrix (M2)"}}) {
     auto k = ReadMatrix(*fs, intrinsics_path, eye.k);
     if (!k.ok()) return k.status();
     if (!*k) return Bad(intrinsics_path, absl::StrCat("no ", eye.what, ": not a stereo calibration"));
-    if (absl::Status st = CheckCameraMatrix(**k, intrinsics_path, eye.what); !st.ok()) return st;
+    if (absl::Status st = CheckCameraMatrix(**k, intrinsics_path, absl::StrCat("the ", eye.what).c_str());
+        !st.ok()) {
+      return st;
+    }
     auto d = ReadMatrix(*fs, intrinsics_path, eye.d);
     if (!d.ok()) return d.status();
     auto dist = Distortion(*d, intrinsics_path, "the distortion");

@@ -1,5 +1,7 @@
 #include "test_support.h"
 
+#include <thread>
+
 #include <sys/stat.h>
 #include <sys/wait.h>
 
@@ -85,6 +87,15 @@ double MaxAbsDiff(const float* a, const float* b, size_t n) {
 }
 
 std::string BinaryDir() { return SM4DEPTH_BINARY_DIR; }
+
+bool WaitForCondition(const std::function<bool()>& pred, std::chrono::milliseconds timeout) {
+  const auto deadline = std::chrono::steady_clock::now() + timeout;
+  while (!pred()) {
+    if (std::chrono::steady_clock::now() > deadline) return false;
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  }
+  return true;
+}
 
 int RunCommand(const std::string& command, std::string* output) {
   std::string full = command + " 2>&1";

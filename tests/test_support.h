@@ -4,7 +4,9 @@
 
 #include <gtest/gtest.h>
 
+#include <chrono>
 #include <cstdint>
+#include <functional>
 #include <optional>
 #include <string>
 #include <vector>
@@ -41,6 +43,10 @@ RelativeError CompareRelative(const float* a, const float* ref, size_t n, double
 RelativeError CompareRelative(const cv::Mat& a, const std::vector<float>& ref,
                               double floor = 1e-6);
 double MaxAbsDiff(const float* a, const float* b, size_t n);
+
+// Polls until pred() holds (true) or the timeout passes (false).
+bool WaitForCondition(const std::function<bool()>& pred,
+                      std::chrono::milliseconds timeout = std::chrono::seconds(30));
 
 // The directory holding the built binaries (sm4depth, sm4depth-server).
 std::string BinaryDir();

@@ -1,0 +1,210 @@
+// `sm4depth stereo` end to end: the aloe pair with a stereo reference (SGBM), and a side-by-side
+// video made here from opencv-doc's chessboard pairs, calibrated here with cv::stereoCalibrate
+// and passed as OpenCV stereo_calib's intrinsics.yml + extrinsics.yml.
+#include <gtest/gtest.h>
+
+#include <dirent.h>
+
+#include <cmath>
+#include <fstream>
+
+#include <opencv2/calib3d.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <opencv2/videoio.hpp>
+
+#include "sm4depth/depth_encoding.h"
+#include "test_support.h"
+
+namespace sm4depth {
+namespace {
+
+const std::string kData = "/usr/share/doc/opencv-doc/examples/data";
+
+#define REQUIRE_OPENCV_DOC()                                                  \
+  if (!std::ifstream(kData + "/aloeL.jpg").good()) {                          \
+    GTEST_SKIP() << "opencv-doc is not installed (" << kData << " missing)"; \
+  }
+
+int RunCli(const std::string& args, std::string* out) {
+  return testing::RunCommand(
+      "env -u SM4DEPTH_CHECKPOINT " + testing::BinaryDir() + "/sm4depth " + args, out);
+}
+
+std::vector<std::string> Lines(const std::string& path) {
+  std::vector<std::string> lines;
+  std::stringstream ss(testing::ReadFileBytes(path));
+  std::string line;
+  while (std::getline(ss, line)) lines.push_back(line);
+  return lines;
+}
+
+// The reference depth is finite wherever it is valid; returns the valid fraction.
+double CheckReference(const std::string& path) {
+  auto depth = ReadDepthFile(path);
+  EXPECT_TRUE(depth.ok()) << path << ": " << depth.status();
+  if (!depth.ok()) return 0;
+  int valid = 0;
+  for (int y = 0; y < depth->rows; ++y) {
+    for (int x = 0; x < depth->cols; ++x) {
+      const float d = depth->at<float>(y, x);
+      EXPECT_TRUE(std::isfinite(d)) << path << " at " << x << "," << y;
+      if (!std::isfinite(d)) return 0;
+      EXPECT_GE(d, 0.0f);
+      valid += d > 0;
+    }
+  }
+  return static_cast<double>(valid) / depth->total();
+}
+
+void CheckMetrics(const std::string& dir, size_t frames) {
+  auto lines = Lines(dir + "/metrics.csv");
+  ASSERT_EQ(lines.size(), frames + 1) << testing::ReadFileBytes(dir + "/metrics.csv");
+  EXPECT_EQ(lines[0], "frame,delta1,abs_rel,rmse,scale_ratio,valid_fraction");
+  for (size_t i = 1; i < lines.size(); ++i) {
+    std::stringstream ls(lines[i]);
+    std::string cell;
+    std::vector<double> v;
+    while (std::getline(ls, cell, ',')) v.push_back(std::stod(cell));
+    ASSERT_EQ(v.size(), 6u) << lines[i];
+    for (double x : v) EXPECT_TRUE(std::isfinite(x)) << lines[i];
+    EXPECT_GE(v[1], 0);
+    EXPECT_LE(v[1], 1);
+    EXPECT_GT(v[5], 0) << "some pixels compared";
+  }
+  cv::Mat plot = cv::imread(dir + "/rmse.png");
+  ASSERT_FALSE(plot.empty());
+  EXPECT_EQ(plot.size(), cv::Size(800, 480));
+}
+
+TEST(StereoCommand, AloePairWithAnSgbmReference) {
+  REQUIRE_OPENCV_DOC();
+  const std::string dir = testing::MakeTempDir("stereo-aloe");
+  {
+    // Middlebury 2006 full size: rectified already, f = 3740 px, baseline 160 mm.
+    cv::FileStorage fs(dir + "/aloe.yml", cv::FileStorage::WRITE);
+    cv::Mat k = (cv::Mat_<double>(3, 3) << 3740, 0, 641, 0, 3740, 555, 0, 0, 1);
+    fs << "M1" << k << "D1" << cv::Mat::zeros(1, 5, CV_64F) << "M2" << k << "D2"
+       << cv::Mat::zeros(1, 5, CV_64F) << "R" << cv::Mat::eye(3, 3, CV_64F) << "T"
+       << (cv::Mat_<double>(3, 1) << -160, 0, 0);
+  }
+  std::string out;
+  ASSERT_EQ(RunCli("stereo --left " + kData + "/aloeL.jpg --right " + kData +
+                    "/aloeR.jpg --calib " + dir + "/aloe.yml --t-unit mm --reference sgbm "
+                    "--random-weights tiny --out " + dir + "/o --depth-exr --frames-csv " + dir +
+                    "/o/frames.csv --pointcloud",
+                &out),
+            0)
+      << out;
+  EXPECT_NE(out.find("metrics.csv 1 rows"), std::string::npos) << out;
+  auto depth = ReadDepthFile(dir + "/o/depth/000000.exr");
+  ASSERT_TRUE(depth.ok());
+  EXPECT_EQ(depth->size(), cv::Size(1282, 1110));
+  EXPECT_GT(CheckReference(dir + "/o/reference/000000.exr"), 0.4);
+  CheckMetrics(dir + "/o", 1);
+  EXPECT_EQ(Lines(dir + "/o/frames.csv").size(), 2u);
+}
+
+TEST(StereoCommand, SideBySideVideoWithCalibrationFromTheChessboardPairs) {
+  REQUIRE_OPENCV_DOC();
+  const std::string dir = testing::MakeTempDir("stereo-sbs");
+  // R and T from the chessboard pairs, with the intrinsics of opencv-doc's intrinsics.yml.
+  cv::FileStorage in(kData + "/intrinsics.yml", cv::FileStorage::READ);
+  cv::Mat m1, d1, m2, d2;
+  in["M1"] >> m1;
+  in["D1"] >> d1;
+  in["M2"] >> m2;
+  in["D2"] >> d2;
+  const cv::Size board(9, 6);
+  const double square_m = 0.025;
+  std::vector<std::vector<cv::Point3f>> object;
+  std::vector<std::vector<cv::Point2f>> left_points, right_points;
+  std::vector<std::pair<cv::Mat, cv::Mat>> pairs;
+  for (int i : {1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13, 14}) {
+    char l[64], r[64];
+    std::snprintf(l, sizeof(l), "/left%02d.jpg", i);
+    std::snprintf(r, sizeof(r), "/right%02d.jpg", i);
+    cv::Mat left = cv::imread(kData + l, cv::IMREAD_GRAYSCALE);
+    cv::Mat right = cv::imread(kData + r, cv::IMREAD_GRAYSCALE);
+    ASSERT_FALSE(left.empty() || right.empty());
+    std::vector<cv::Point2f> cl, cr;
+    if (!cv::findChessboardCorners(left, board, cl) || !cv::findChessboardCorners(right, board, cr)) {
+      continue;
+    }
+    cv::cornerSubPix(left, cl, {11, 11}, {-1, -1}, {cv::TermCriteria::EPS + cv::TermCriteria::COUNT, 30, 0.01});
+    cv::cornerSubPix(right, cr, {11, 11}, {-1, -1}, {cv::TermCriteria::EPS + cv::TermCriteria::COUNT, 30, 0.01});
+    std::vector<cv::Point3f> obj;
+    for (int y = 0; y < board.height; ++y) {
+      for (int x = 0; x < board.width; ++x) obj.emplace_back(x * square_m, y * square_m, 0);
+    }
+    object.push_back(obj);
+    left_points.push_back(cl);
+    right_points.push_back(cr);
+    pairs.emplace_back(left, right);
+  }
+  ASSERT_GE(pairs.size(), 8u);
+  cv::Mat R, T, E, F;
+  const double rms = cv::stereoCalibrate(object, left_points, right_points, m1, d1, m2, d2,
+                                         cv::Size(640, 480), R, T, E, F,
+                                         cv::CALIB_FIX_INTRINSIC);
+  EXPECT_LT(rms, 2.0);
+  EXPECT_LT(T.at<double>(0), 0) << "the right camera is to the right";
+  {
+    cv::FileStorage fs(dir + "/extrinsics.yml", cv::FileStorage::WRITE);
+    fs << "R" << R << "T" << T;
+  }
+  // A side-by-side video (left | right) of four pairs.
+  const std::string video = dir + "/sbs.avi";
+  {
+    cv::VideoWriter w(video, cv::CAP_FFMPEG, cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 2,
+                      cv::Size(1280, 480));
+    ASSERT_TRUE(w.isOpened());
+    for (size_t i = 0; i < 4; ++i) {
+      cv::Mat l, r, sbs;
+      cv::cvtColor(pairs[i].first, l, cv::COLOR_GRAY2BGR);
+      cv::cvtColor(pairs[i].second, r, cv::COLOR_GRAY2BGR);
+      cv::hconcat(l, r, sbs);
+      w.write(sbs);
+    }
+  }
+  std::string out;
+  ASSERT_EQ(RunCli("stereo --sbs " + video + " --calib " + kData + "/intrinsics.yml --extrinsics " +
+                    dir + "/extrinsics.yml --reference sgbm --sgbm-disparities 64 "
+                    "--random-weights tiny --out " + dir + "/o --depth-png16 mm --preview " +
+                    dir + "/o/preview.mp4 --frames-csv " + dir + "/o/frames.csv",
+                &out),
+            0)
+      << out;
+  CheckMetrics(dir + "/o", 4);
+  for (int i = 0; i < 4; ++i) {
+    char name[64];
+    std::snprintf(name, sizeof(name), "/o/reference/%06d.exr", i);
+    EXPECT_GT(CheckReference(dir + name), 0.02) << name;
+    std::snprintf(name, sizeof(name), "/o/depth/%06d.png", i);
+    cv::Mat png = cv::imread(dir + name, cv::IMREAD_UNCHANGED);
+    EXPECT_EQ(png.size(), cv::Size(640, 480)) << name;
+  }
+  cv::VideoCapture preview(dir + "/o/preview.mp4", cv::CAP_FFMPEG);
+  int frames = 0;
+  cv::Mat f;
+  cv::Size size;
+  while (preview.read(f)) {
+    ++frames;
+    size = f.size();
+  }
+  EXPECT_EQ(frames, 4);
+  EXPECT_EQ(size, cv::Size(1280, 480)) << "rectified left | depth";
+  // An odd-width side-by-side frame cannot be split.
+  ASSERT_TRUE(cv::imwrite(dir + "/odd.png", cv::Mat(480, 1281, CV_8UC3, cv::Scalar(90, 90, 90))));
+  std::string bad;
+  EXPECT_EQ(RunCli("stereo --sbs " + dir + "/odd.png --calib " + kData + "/intrinsics.yml "
+                "--extrinsics " + dir + "/extrinsics.yml --random-weights tiny --out " + dir +
+                "/odd --depth-exr",
+                &bad),
+            2)
+      << bad;
+  EXPECT_NE(bad.find("even width"), std::string::npos) << bad;
+}
+
+}  // namespace
+}  // namespace sm4depth

@@ -1,0 +1,349 @@
+// `sm4depth video` and `sm4depth image` end to end on opencv-doc's vtest.avi: through a server
+// and in process (the same files), offline parity, frame selection, Ctrl-C, and a one-line
+// error with its exit code for every kind of bad argument or input.
+#include <gtest/gtest.h>
+
+#include <fstream>
+
+#include <dirent.h>
+#include <fcntl.h>
+#include <signal.h>
+#include <spawn.h>
+#include <sys/wait.h>
+
+#include <regex>
+
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/videoio.hpp>
+
+#include "server_process.h"
+#include "sm4depth/depth_encoding.h"
+#include "test_support.h"
+
+extern char** environ;
+
+namespace sm4depth {
+namespace {
+
+using testing::RunCommand;
+
+const std::string kData = "/usr/share/doc/opencv-doc/examples/data";
+const std::string kVideo = kData + "/vtest.avi";
+constexpr char kWeights[] = "tiny:11";
+
+#define REQUIRE_VTEST()                                                             \
+  if (!std::ifstream(kVideo).good()) {                                              \
+    GTEST_SKIP() << kVideo << " not found (Debian's opencv-doc): video tests skipped"; \
+  }
+
+std::string Cli() { return "env -u SM4DEPTH_CHECKPOINT " + testing::BinaryDir() + "/sm4depth"; }
+
+struct Result {
+  int code;
+  std::string output;
+};
+Result RunCli(const std::string& args) {
+  Result r;
+  r.code = RunCommand(Cli() + " " + args, &r.output);
+  return r;
+}
+
+std::vector<std::string> List(const std::string& dir) {
+  std::vector<std::string> names;
+  if (DIR* d = ::opendir(dir.c_str())) {
+    while (dirent* e = ::readdir(d)) {
+      if (e->d_name[0] != '.') names.push_back(e->d_name);
+    }
+    ::closedir(d);
+  }
+  std::sort(names.begin(), names.end());
+  return names;
+}
+
+// Anything under dir with ".partial" in its name (hidden temporaries included).
+int PartialFiles(const std::string& dir) {
+  int n = 0;
+  for (const std::string& sub : {std::string(""), std::string("/depth")}) {
+    if (DIR* d = ::opendir((dir + sub).c_str())) {
+      while (dirent* e = ::readdir(d)) n += std::string(e->d_name).find(".partial") != std::string::npos;
+      ::closedir(d);
+    }
+  }
+  return n;
+}
+
+int CountVideoFrames(const std::string& path) {
+  cv::VideoCapture cap(path, cv::CAP_FFMPEG);
+  if (!cap.isOpened()) return -1;
+  int n = 0;
+  cv::Mat f;
+  while (cap.read(f)) ++n;
+  return n;
+}
+
+std::vector<std::vector<std::string>> ReadCsv(const std::string& path) {
+  std::vector<std::vector<std::string>> rows;
+  std::stringstream ss(testing::ReadFileBytes(path));
+  std::string line;
+  while (std::getline(ss, line)) {
+    std::vector<std::string> cells;
+    std::stringstream ls(line);
+    std::string cell;
+    while (std::getline(ls, cell, ',')) cells.push_back(cell);
+    if (!line.empty() && line.back() == ',') cells.push_back("");
+    rows.push_back(cells);
+  }
+  return rows;
+}
+
+std::vector<float> Floats(const cv::Mat& m) { return {m.begin<float>(), m.end<float>()}; }
+
+std::string Outputs(const std::string& dir) {
+  return " --out " + dir + " --depth-png16 mm --depth-exr --preview " + dir +
+         "/preview.mp4 --frames-csv " + dir + "/frames.csv";
+}
+
+void ExpectCompleteOutputs(const std::string& dir, int frames) {
+  std::vector<std::string> files = List(dir + "/depth");
+  ASSERT_EQ(files.size(), static_cast<size_t>(2 * frames)) << dir;
+  for (int i = 0; i < frames; ++i) {
+    char name[16];
+    std::snprintf(name, sizeof(name), "%06d", i);
+    EXPECT_EQ(files[2 * i], std::string(name) + ".exr");
+    EXPECT_EQ(files[2 * i + 1], std::string(name) + ".png");
+  }
+  EXPECT_EQ(CountVideoFrames(dir + "/preview.mp4"), frames);
+  auto csv = ReadCsv(dir + "/frames.csv");
+  ASSERT_EQ(csv.size(), static_cast<size_t>(frames + 1));
+  const std::vector<std::string> head = {"frame", "name", "timestamp_s", "status", "p_le_8m",
+                                         "p_le_24m", "p_le_48m", "p_le_80m", "median_depth_m"};
+  for (size_t k = 0; k < head.size(); ++k) EXPECT_EQ(csv[0][k], head[k]);
+  for (int i = 0; i < frames; ++i) {
+    EXPECT_EQ(csv[i + 1][0], std::to_string(i)) << "in order";
+    EXPECT_EQ(csv[i + 1][3], "ok");
+    double sum = 0;
+    for (int k = 4; k < 8; ++k) sum += std::stod(csv[i + 1][k]);
+    EXPECT_NEAR(sum, 1.0, 1e-4);
+    EXPECT_GT(std::stod(csv[i + 1][8]), 0);
+  }
+  EXPECT_EQ(PartialFiles(dir), 0);
+}
+
+TEST(VideoCommand, ThroughAServerAndInProcessWriteTheSameCompleteFilesAsOfflineInfer) {
+  REQUIRE_VTEST();
+  testing::ServerProcess server({"--random-weights", kWeights}, "video");
+  ASSERT_TRUE(server.ok()) << server.log();
+  const std::string root = testing::MakeTempDir("video");
+  const std::string remote = root + "/remote", local = root + "/local";
+  Result r = RunCli("video " + kVideo + " --fx 700 --fy 700 --max-frames 24 --server " +
+                 server.address() + Outputs(remote));
+  ASSERT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find("wrote 24 frames"), std::string::npos) << r.output;
+  ExpectCompleteOutputs(remote, 24);
+
+  // Frames 0 and 23 equal `sm4depth infer` on the same decoded frames.
+  cv::VideoCapture cap(kVideo, cv::CAP_FFMPEG);
+  cv::Mat frame;
+  for (int i = 0; i < 24; ++i) {
+    ASSERT_TRUE(cap.read(frame));
+    if (i != 0 && i != 23) continue;
+    const std::string png = root + "/frame" + std::to_string(i) + ".png";
+    ASSERT_TRUE(cv::imwrite(png, frame));
+    Result off = RunCli("infer --random-weights " + std::string(kWeights) + " --image " + png +
+                     " --fx 700 --fy 700 --out " + png + ".exr");
+    ASSERT_EQ(off.code, 0) << off.output;
+    auto offline = ReadDepthFile(png + ".exr");
+    auto served = ReadDepthFile(remote + "/depth/0000" + (i ? "23" : "00") + ".exr");
+    ASSERT_TRUE(offline.ok() && served.ok());
+    auto e = testing::CompareRelative(*served, Floats(*offline));
+    EXPECT_LE(e.mean, 1e-4) << "frame " << i;
+  }
+
+  // The same command in process gives the same files.
+  r = RunCli("video " + kVideo + " --fx 700 --fy 700 --max-frames 24 --random-weights " +
+          kWeights + Outputs(local));
+  ASSERT_EQ(r.code, 0) << r.output;
+  ExpectCompleteOutputs(local, 24);
+  for (int i = 0; i < 24; ++i) {
+    char name[16];
+    std::snprintf(name, sizeof(name), "/depth/%06d", i);
+    auto a = ReadDepthFile(remote + name + ".exr"), b = ReadDepthFile(local + name + ".exr");
+    ASSERT_TRUE(a.ok() && b.ok());
+    EXPECT_LE(testing::CompareRelative(*a, Floats(*b)).mean, 1e-5) << i;
+    cv::Mat pa = cv::imread(remote + name + ".png", cv::IMREAD_UNCHANGED);
+    cv::Mat pb = cv::imread(local + name + ".png", cv::IMREAD_UNCHANGED);
+    ASSERT_EQ(pa.type(), CV_16U);
+    double diff = cv::norm(pa, pb, cv::NORM_INF);
+    EXPECT_LE(diff, 1.0) << "millimetres, frame " << i;
+    // Millimetres: the EXR's metres x 1000.
+    EXPECT_NEAR(pa.at<uint16_t>(288, 384), std::round(a->at<float>(288, 384) * 1000), 1.0);
+  }
+  auto ca = ReadCsv(remote + "/frames.csv"), cb = ReadCsv(local + "/frames.csv");
+  ASSERT_EQ(ca.size(), cb.size());
+  for (size_t i = 1; i < ca.size(); ++i) {
+    EXPECT_EQ(ca[i][2], cb[i][2]) << "timestamps";
+    for (int k = 4; k < 8; ++k) EXPECT_NEAR(std::stod(ca[i][k]), std::stod(cb[i][k]), 1e-4);
+  }
+}
+
+TEST(VideoCommand, StartStrideAndMaxFramesNameFilesBySourceFrame) {
+  REQUIRE_VTEST();
+  const std::string dir = testing::MakeTempDir("video-select");
+  Result r = RunCli("video " + kVideo + " --fx 700 --fy 700 --start 10 --stride 5 --max-frames 3 "
+                 "--random-weights tiny --out " + dir + " --depth-exr --mask --pointcloud "
+                 "--frames-csv " + dir + "/f.csv");
+  ASSERT_EQ(r.code, 0) << r.output;
+  EXPECT_EQ(List(dir + "/depth"),
+            (std::vector<std::string>{"000010.exr", "000015.exr", "000020.exr"}));
+  EXPECT_EQ(List(dir + "/mask").size(), 3u);
+  EXPECT_EQ(List(dir + "/pointcloud"),
+            (std::vector<std::string>{"000010.ply", "000015.ply", "000020.ply"}));
+  auto csv = ReadCsv(dir + "/f.csv");
+  ASSERT_EQ(csv.size(), 4u);
+  EXPECT_EQ(csv[1][0], "10");
+  EXPECT_EQ(csv[3][0], "20");
+  EXPECT_NEAR(std::stod(csv[2][2]), 1.5, 1e-6) << "vtest.avi runs at 10 fps";
+  // The 10th frame's depth equals offline infer on it (the selection skipped exactly).
+  cv::VideoCapture cap(kVideo, cv::CAP_FFMPEG);
+  cv::Mat frame;
+  for (int i = 0; i <= 10; ++i) ASSERT_TRUE(cap.read(frame));
+  ASSERT_TRUE(cv::imwrite(dir + "/f10.png", frame));
+  ASSERT_EQ(RunCli("infer --random-weights tiny --image " + dir + "/f10.png --fx 700 --fy 700 "
+                "--out " + dir + "/f10.exr").code, 0);
+  auto a = ReadDepthFile(dir + "/depth/000010.exr"), b = ReadDepthFile(dir + "/f10.exr");
+  ASSERT_TRUE(a.ok() && b.ok());
+  EXPECT_LE(testing::CompareRelative(*a, Floats(*b)).mean, 1e-5);
+}
+
+TEST(VideoCommand, CalibrationFileIsScaledToTheFramesAndUndistorts) {
+  REQUIRE_VTEST();
+  const std::string dir = testing::MakeTempDir("video-calib");
+  // left_intrinsics.yml is for 640x480 frames; vtest.avi is 768x576, the same aspect.
+  Result r = RunCli("video " + kVideo + " --calib " + kData + "/left_intrinsics.yml "
+                 "--max-frames 2 --random-weights tiny --out " + dir + " --depth-exr");
+  ASSERT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find("scaled to the 768x576 frames"), std::string::npos) << r.output;
+  EXPECT_NE(r.output.find("undistorting"), std::string::npos) << r.output;
+  EXPECT_EQ(List(dir + "/depth").size(), 2u);
+}
+
+TEST(VideoCommand, SigintFinishesTheFramesInFlightAndClosesEveryFile) {
+  REQUIRE_VTEST();
+  const std::string dir = testing::MakeTempDir("video-sigint");
+  const std::string log = dir + "/log.txt";
+  const std::string binary = testing::BinaryDir() + "/sm4depth";
+  std::vector<std::string> args = {binary, "video", kVideo, "--fx", "700", "--fy", "700",
+                                   "--max-frames", "500", "--random-weights", kWeights,
+                                   "--out", dir, "--depth-png16", "x256", "--preview",
+                                   dir + "/preview.mp4", "--frames-csv", dir + "/frames.csv"};
+  std::vector<char*> argv;
+  for (auto& a : args) argv.push_back(a.data());
+  argv.push_back(nullptr);
+  posix_spawn_file_actions_t actions;
+  posix_spawn_file_actions_init(&actions);
+  posix_spawn_file_actions_addopen(&actions, 1, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  posix_spawn_file_actions_adddup2(&actions, 1, 2);
+  pid_t pid = 0;
+  ASSERT_EQ(posix_spawn(&pid, binary.c_str(), &actions, nullptr, argv.data(), environ), 0);
+  posix_spawn_file_actions_destroy(&actions);
+  ASSERT_TRUE(testing::WaitForCondition([&] { return List(dir + "/depth").size() >= 4; },
+                                        std::chrono::seconds(120)))
+      << testing::ReadFileBytes(log);
+  ::kill(pid, SIGINT);
+  int status = 0;
+  ASSERT_EQ(::waitpid(pid, &status, 0), pid);
+  ASSERT_TRUE(WIFEXITED(status)) << "killed by signal " << WTERMSIG(status);
+  EXPECT_EQ(WEXITSTATUS(status), 130);
+  const std::string text = testing::ReadFileBytes(log);
+  std::smatch m;
+  ASSERT_TRUE(std::regex_search(text, m, std::regex(R"(interrupted: wrote (\d+) frames)"))) << text;
+  const int n = std::stoi(m[1]);
+  EXPECT_GE(n, 4);
+  EXPECT_LT(n, 500);
+  EXPECT_EQ(List(dir + "/depth").size(), static_cast<size_t>(n));
+  EXPECT_EQ(CountVideoFrames(dir + "/preview.mp4"), n) << "the preview plays to its last frame";
+  EXPECT_EQ(ReadCsv(dir + "/frames.csv").size(), static_cast<size_t>(n + 1));
+  EXPECT_EQ(PartialFiles(dir), 0) << "nothing half-written";
+  for (const std::string& f : List(dir + "/depth")) {
+    cv::Mat png = cv::imread(dir + "/depth/" + f, cv::IMREAD_UNCHANGED);
+    EXPECT_EQ(png.type(), CV_16U) << f;
+  }
+}
+
+TEST(StreamingCommands, BadArgumentsAndInputsGiveOneLineAndTheirExitCode) {
+  REQUIRE_VTEST();
+  const std::string dir = testing::MakeTempDir("video-bad");
+  testing::WriteFileBytes(dir + "/not_a_video.avi", "hello, this is text");
+  testing::WriteFileBytes(dir + "/nomatrix.yml", "%YAML:1.0\nimage_width: 640\n");
+  const std::string out = " --out " + dir + "/o --depth-exr";
+  const std::string v = "video " + kVideo;
+  struct Case {
+    std::string args;
+    int code;
+    std::string says;
+  };
+  const std::vector<Case> cases = {
+      {v + " --random-weights tiny" + out, 2, "no intrinsics"},
+      {"video /nonexistent/clip.mp4 --fx 500 --fy 500 --random-weights tiny" + out, 2,
+       "no such file"},
+      {"video " + dir + "/not_a_video.avi --fx 500 --fy 500 --random-weights tiny" + out, 2,
+       "cannot open video"},
+      {v + " --calib " + dir + "/nomatrix.yml --random-weights tiny" + out, 2, "no camera matrix"},
+      {v + " --calib " + dir + "/absent.yml --random-weights tiny" + out, 2, "absent.yml"},
+      {v + " --fx 500 --fy 500 --server 127.0.0.1:1 --connect-timeout 1" + out, 1,
+       "no sm4depth-server at 127.0.0.1:1"},
+      {v + " --fx 500 --fy 500 --random-weights tiny --out " + dir + "/o", 2, "nothing to write"},
+      {v + " --fx 500 --fy 500 --random-weights tiny --colorize-range 5:1" + out, 2,
+       "--colorize-range"},
+      {v + " --fx -5 --fy 500 --random-weights tiny" + out, 2, "focal lengths"},
+      {v + " --fx 500 --random-weights tiny" + out, 2, "--fy"},
+      {v + " --fx 500 --fy 500 --server 127.0.0.1:1 --random-weights tiny" + out, 2, "excludes"},
+      {v + " --fx 500 --fy 500 --server nonsense --connect-timeout 1" + out, 2, "HOST:PORT"},
+      {v + " --fx 500 --fy 500 --random-weights huge07" + out, 2, "huge07"},
+      {v + " --fx 500 --fy 500 --start 100000 --random-weights tiny" + out, 2, "no frames"},
+      {"image /nonexistent.png --fx 5 --fy 5 --random-weights tiny" + out, 2, "cannot read"},
+      {"stereo --left " + kData + "/aloeL.jpg --right " + kData +
+           "/aloeR.jpg --random-weights tiny" + out,
+       2, "no stereo calibration"},
+      {"stereo --left " + kData + "/aloeL.jpg --right " + kData + "/aloeR.jpg --calib " + kData +
+           "/left_intrinsics.yml --random-weights tiny" + out,
+       2, "not a stereo calibration"},
+  };
+  for (const Case& c : cases) {
+    Result r = RunCli(c.args);
+    EXPECT_EQ(r.code, c.code) << c.args << "\n" << r.output;
+    EXPECT_NE(r.output.find(c.says), std::string::npos) << c.args << "\n" << r.output;
+    EXPECT_EQ(std::count(r.output.begin(), r.output.end(), '\n'), 1)
+        << "one line: " << c.args << "\n" << r.output;
+  }
+}
+
+TEST(ImageCommand, StillsNamedByTheirStemAndABadOneFailsAlone) {
+  const std::string dir = testing::MakeTempDir("image");
+  cv::Mat a(240, 320, CV_8UC3), b(300, 400, CV_8UC3);
+  cv::randu(a, 0, 255);
+  cv::randu(b, 0, 255);
+  ASSERT_TRUE(cv::imwrite(dir + "/first.png", a));
+  ASSERT_TRUE(cv::imwrite(dir + "/second.jpg", b));
+  testing::WriteFileBytes(dir + "/broken.png", "\x89PNG\r\n\x1a\n not really");
+  Result r = RunCli("image " + dir + "/first.png " + dir + "/broken.png " + dir +
+                 "/second.jpg --fx 300 --fy 300 --random-weights tiny --out " + dir +
+                 "/o --depth-exr --pointcloud --frames-csv " + dir + "/o/f.csv");
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("broken.png"), std::string::npos) << r.output;
+  EXPECT_NE(r.output.find("1 of 3 images could not be read"), std::string::npos) << r.output;
+  EXPECT_EQ(List(dir + "/o/depth"), (std::vector<std::string>{"first.exr", "second.exr"}));
+  EXPECT_EQ(List(dir + "/o/pointcloud").size(), 2u);
+  auto csv = ReadCsv(dir + "/o/f.csv");
+  ASSERT_EQ(csv.size(), 3u);
+  EXPECT_EQ(csv[1][1], "first");
+  EXPECT_EQ(csv[2][1], "second");
+  ASSERT_EQ(RunCli("infer --random-weights tiny --image " + dir + "/second.jpg --fx 300 --fy 300 "
+                "--out " + dir + "/second.exr").code, 0);
+  auto x = ReadDepthFile(dir + "/o/depth/second.exr"), y = ReadDepthFile(dir + "/second.exr");
+  ASSERT_TRUE(x.ok() && y.ok());
+  EXPECT_LE(testing::CompareRelative(*x, Floats(*y)).mean, 1e-5);
+}
+
+}  // namespace
+}  // namespace sm4depth
