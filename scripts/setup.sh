@@ -1,14 +1,13 @@
 #!/usr/bin/env bash
-# Set-up on a fresh Debian 12 machine: installs the dependencies, builds, and runs the main job
-# (`sm4depth infer`) on a real sample, the Middlebury "aloe" frame from Debian's opencv-doc.
+# Set-up on a fresh Debian 12 machine: installs the dependencies, builds, and runs the main job,
+# `sm4depth video` on 24 frames of vtest.avi from Debian's opencv-doc, in process.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install-deps.sh
 bash scripts/build.sh
 
-sample=/usr/share/doc/opencv-doc/examples/data/aloeL.jpg
+sample=/usr/share/doc/opencv-doc/examples/data/vtest.avi
 checkpoint="${SM4DEPTH_CHECKPOINT:-models/best_ckpt}"
-mkdir -p out
 if [ -f "$checkpoint" ]; then
   weights=(--checkpoint "$checkpoint")
 else
@@ -16,7 +15,11 @@ else
        "running the same path with --random-weights base07, an untrained network"
   weights=(--random-weights base07)
 fi
-# Middlebury 2006 full-size frames: focal length 3740 px, principal point at the centre.
-build/bin/sm4depth infer "${weights[@]}" --image "$sample" --fx 3740 --fy 3740 \
-  --out out/aloeL_depth.pfm --json out/aloeL_depth.json --colorize out/aloeL_depth_preview.png
-echo "setup: done; depth in out/aloeL_depth.pfm, metadata in out/aloeL_depth.json"
+# vtest.avi (768 x 576) comes without a calibration; fx = fy = 700 px is a plausible ~58 degree
+# horizontal field of view for it.
+rm -rf out/vtest
+build/bin/sm4depth video "$sample" "${weights[@]}" --fx 700 --fy 700 --max-frames 24 \
+  --out out/vtest --depth-png16 mm --preview out/vtest/preview.mp4 \
+  --frames-csv out/vtest/frames.csv
+echo "setup: done; depth in out/vtest/depth/, preview out/vtest/preview.mp4," \
+     "per-frame CSV out/vtest/frames.csv"

@@ -205,7 +205,8 @@ absl::Status FrameOutputs::Write(const DepthResult& r, const std::string& name) 
       ++counts_.pointclouds;
     }
   }
-  if (!flags_.preview.empty()) {
+  // Frames cancelled by a second Ctrl-C stay out of the preview: it shows what was computed.
+  if (!flags_.preview.empty() && !absl::IsCancelled(r.status)) {
     if (absl::Status st = WritePreviewFrame(r); !st.ok()) return st;
   }
   if (csv_.is_open()) {

@@ -19,6 +19,7 @@
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
+#include "depth_outputs.h"
 #include "exit_codes.h"
 #include "weights_flags.h"
 #include "sm4depth/atomic_file.h"
@@ -71,17 +72,6 @@ JsonValue DepthStats(const cv::Mat& depth) {
   return s;
 }
 
-absl::StatusOr<std::pair<double, double>> ParseRange(const std::string& text) {
-  std::vector<std::string> parts = absl::StrSplit(text, ':');
-  double lo, hi;
-  if (parts.size() != 2 || !absl::SimpleAtod(parts[0], &lo) || !absl::SimpleAtod(parts[1], &hi) ||
-      !(lo > 0) || !(hi > lo) || !std::isfinite(hi)) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "--colorize-range must be MIN:MAX metres with 0 < MIN < MAX, got '", text, "'"));
-  }
-  return std::make_pair(lo, hi);
-}
-
 absl::Status WriteText(const std::string& path, const std::string& text) {
   return WriteFileAtomically(path, text);
 }
@@ -114,7 +104,7 @@ int RunInfer(const InferFlags& f) {
   }
   std::pair<double, double> range;
   if (!f.colorize.empty()) {
-    auto r = ParseRange(f.colorize_range);
+    auto r = ParseDepthRange(f.colorize_range);
     if (!r.ok()) return Fail(r.status());
     range = *r;
   }
