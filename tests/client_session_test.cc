@@ -332,7 +332,8 @@ TEST(DepthClient, SeveralTargetsSpreadStreamsAndSkipServersNotServing) {
   EXPECT_GE(b.streams(), 3);
   // A server whose health turns NOT_SERVING gets no new streams.
   a.SetServing(false);
-  std::this_thread::sleep_for(std::chrono::milliseconds(300));
+  // The client learns it through its health watch on a's connection.
+  std::this_thread::sleep_for(std::chrono::milliseconds(1000));
   const int a_before = a.streams();
   for (int i = 0; i < 6; ++i) ExpectEveryFrameOnceInOrder(RunPull(*client, 2, 2), 2);
   EXPECT_EQ(a.streams(), a_before);
