@@ -551,9 +551,11 @@ TEST(ServiceLifecycle, HealthGoesNotServingToServingAndNotServingAtShutdown) {
   // Shut down while a stream has frames in flight: health turns NOT_SERVING first, in-flight
   // frames are answered, and nothing leaks.
   ClientContext ctx;
+  const double before = server->metrics().frame_states_created.value();
   auto stream = stub->StreamDepth(&ctx);
   for (int i = 0; i < 4; ++i) ASSERT_TRUE(stream->Write(GoodRequest(i, SyntheticImage(640, 480, i))));
-  ASSERT_TRUE(WaitFor([&] { return server->metrics().frames_in_flight.value() >= 3; },
+  // All four received (a frame still on the wire at shutdown is answered UNAVAILABLE, rightly).
+  ASSERT_TRUE(WaitFor([&] { return server->metrics().frame_states_created.value() >= before + 4; },
                       std::chrono::seconds(10)));
   std::thread stopper([&] { server->Shutdown(); });
   bool saw_not_serving = false;

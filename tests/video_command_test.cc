@@ -302,6 +302,10 @@ TEST(StreamingCommands, BadArgumentsAndInputsGiveOneLineAndTheirExitCode) {
       {v + " --fx 500 --fy 500 --random-weights huge07" + out, 2, "huge07"},
       {v + " --fx 500 --fy 500 --start 100000 --random-weights tiny" + out, 2, "no frames"},
       {"image /nonexistent.png --fx 5 --fy 5 --random-weights tiny" + out, 2, "cannot read"},
+      {"video 7 --fx 500 --fy 500 --random-weights tiny" + out, 2, "cannot open camera 7"},
+      {"stereo --left " + dir + "/x%s.png --right " + dir + "/y%d.png --calib " + kData +
+           "/intrinsics.yml --random-weights tiny" + out,
+       2, "number field"},
       {"stereo --left " + kData + "/aloeL.jpg --right " + kData +
            "/aloeR.jpg --random-weights tiny" + out,
        2, "no stereo calibration"},

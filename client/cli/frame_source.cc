@@ -48,7 +48,7 @@ class VideoSource : public FrameSource {
     s->name_ = absl::StrCat("camera ", index);
     s->live_ = true;
     try {
-      s->cap_.open(index, cv::CAP_ANY);
+      s->cap_.open(index, cv::CAP_V4L2);
     } catch (const cv::Exception&) {
     }
     if (!s->cap_.isOpened()) {
@@ -114,6 +114,28 @@ class ImageSource : public FrameSource {
   }
 
   static absl::StatusOr<std::unique_ptr<FrameSource>> OpenSequence(const std::string& pattern) {
+    // The pattern goes to snprintf: exactly one integer conversion (%d, %04d, ...), nothing else.
+    int conversions = 0;
+    for (size_t i = 0; i < pattern.size(); ++i) {
+      if (pattern[i] != '%') continue;
+      if (i + 1 < pattern.size() && pattern[i + 1] == '%') {
+        ++i;
+        continue;
+      }
+      size_t j = i + 1;
+      while (j < pattern.size() && absl::ascii_isdigit(pattern[j])) ++j;
+      if (j >= pattern.size() || (pattern[j] != 'd' && pattern[j] != 'i' && pattern[j] != 'u') ||
+          j - i > 4) {
+        return absl::InvalidArgumentError(absl::StrCat(
+            "image sequence ", pattern, ": use one number field such as %d or %04d"));
+      }
+      ++conversions;
+      i = j;
+    }
+    if (conversions != 1) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "image sequence ", pattern, ": use exactly one number field such as %d or %04d"));
+    }
     auto s = std::unique_ptr<ImageSource>(new ImageSource());
     s->name_ = pattern;
     // Numbering starts at 0 or 1 and ends at the first missing number.

@@ -3,15 +3,24 @@
 // and info work on one image or one checkpoint.
 #include <CLI/CLI.hpp>
 
+#include <cstdlib>
+
 #include <functional>
 #include <iostream>
 #include <map>
+
+#include <opencv2/core/utils/logger.hpp>
 
 #include "exit_codes.h"
 #include "offline_commands.h"
 #include "stream_commands.h"
 
 int main(int argc, char** argv) {
+  // OpenCV's own warnings (camera probing, GStreamer, FileStorage) would break the one-line
+  // errors; every failure is reported here. OPENCV_LOG_LEVEL still applies when set.
+  if (std::getenv("OPENCV_LOG_LEVEL") == nullptr) {
+    cv::utils::logging::setLogLevel(cv::utils::logging::LOG_LEVEL_SILENT);
+  }
   CLI::App app{"sm4depth: monocular metric depth (SM4Depth) from images with intrinsics"};
   app.require_subcommand(1);
   app.set_version_flag("--version", "sm4depth 0.1.0");
