@@ -227,6 +227,24 @@ TEST(VideoCommand, CalibrationFileIsScaledToTheFramesAndUndistorts) {
   EXPECT_EQ(List(dir + "/depth").size(), 2u);
 }
 
+TEST(VideoCommand, ProgressIsABarOnATerminalAndPlainLinesOtherwise) {
+  REQUIRE_VTEST();
+  if (RunCommand("command -v script", nullptr) != 0) GTEST_SKIP() << "no script(1) for a tty";
+  const std::string dir = testing::MakeTempDir("video-progress");
+  const std::string cmd = testing::BinaryDir() + "/sm4depth video " + kVideo +
+                          " --fx 700 --fy 700 --max-frames 8 --random-weights tiny --out " + dir +
+                          " --depth-exr";
+  std::string tty;
+  ASSERT_EQ(RunCommand("script -qec '" + cmd + "' /dev/null", &tty), 0) << tty;
+  EXPECT_NE(tty.find("\r\033[K["), std::string::npos) << "redrawn in place: " << tty;
+  EXPECT_NE(tty.find("] video: 8/8 frames"), std::string::npos) << tty;
+  EXPECT_NE(tty.find(" fps"), std::string::npos);
+  std::string plain;
+  ASSERT_EQ(RunCommand(cmd + " 2>&1 | cat", &plain), 0) << plain;
+  EXPECT_EQ(plain.find('\r'), std::string::npos) << "no carriage returns in logs";
+  EXPECT_NE(plain.find("video: 8/8 frames"), std::string::npos) << plain;
+}
+
 TEST(VideoCommand, SigintFinishesTheFramesInFlightAndClosesEveryFile) {
   REQUIRE_VTEST();
   const std::string dir = testing::MakeTempDir("video-sigint");
