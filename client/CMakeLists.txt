@@ -28,3 +28,19 @@ add_executable(sm4depth
   cli/weights_flags.cc)
 target_link_libraries(sm4depth PRIVATE sm4depth_embedded sm4depth_core opencv_videoio
                       CLI11::CLI11 absl::strings absl::str_format)
+
+# The frei0r filter (FFmpeg -vf frei0r, MLT frei0r.sm4depth): build/lib/frei0r-1/sm4depth.so.
+# Only the f0r_* entry points are exported; everything else stays inside the module.
+find_path(FREI0R_INCLUDE_DIR frei0r.h REQUIRED)
+add_library(sm4depth_frei0r MODULE frei0r/sm4depth_frei0r.cc frei0r/depth_matte.cc)
+set_target_properties(sm4depth_frei0r PROPERTIES
+  OUTPUT_NAME sm4depth PREFIX ""
+  LIBRARY_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/lib/frei0r-1
+  CXX_VISIBILITY_PRESET hidden VISIBILITY_INLINES_HIDDEN ON)
+target_include_directories(sm4depth_frei0r PRIVATE ${FREI0R_INCLUDE_DIR})
+target_link_libraries(sm4depth_frei0r PRIVATE sm4depth_embedded)
+target_link_options(sm4depth_frei0r PRIVATE -Wl,--no-undefined -Wl,--exclude-libs,ALL)
+# The matte mapping on its own, for the tests.
+add_library(sm4depth_depth_matte STATIC frei0r/depth_matte.cc)
+target_include_directories(sm4depth_depth_matte PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/frei0r)
+target_link_libraries(sm4depth_depth_matte PUBLIC sm4depth_imaging)

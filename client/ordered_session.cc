@@ -142,9 +142,18 @@ bool OrderedSession::DrainedLocked() const {
 }
 
 std::optional<DepthResult> OrderedSession::Next() {
+  return Next(std::chrono::milliseconds::max());
+}
+
+std::optional<DepthResult> OrderedSession::Next(std::chrono::milliseconds timeout) {
   if (options_.on_result) return std::nullopt;  // results go to the callback
   std::unique_lock<std::mutex> lock(mu_);
-  cv_.wait(lock, [&] { return !ready_.empty() || DrainedLocked(); });
+  auto ready = [&] { return !ready_.empty() || DrainedLocked(); };
+  if (timeout == std::chrono::milliseconds::max()) {
+    cv_.wait(lock, ready);
+  } else if (!cv_.wait_for(lock, timeout, ready)) {
+    return std::nullopt;
+  }
   if (ready_.empty()) return std::nullopt;
   DepthResult r = std::move(ready_.front());
   ready_.pop_front();

@@ -27,6 +27,7 @@ class OrderedSession : public DepthSession {
 
   absl::StatusOr<uint64_t> Send(const DepthFrame& frame, SendMode mode) final;
   std::optional<DepthResult> Next() final;
+  std::optional<DepthResult> Next(std::chrono::milliseconds timeout) final;
   absl::Status Close() final;
   void Cancel() final;
   SessionStats stats() const final;

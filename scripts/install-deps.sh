@@ -14,4 +14,5 @@ $SUDO apt-get install -y -qq --no-install-recommends >/dev/null \
   libgrpc++-dev libprotobuf-dev protobuf-compiler protobuf-compiler-grpc \
   libabsl-dev libspdlog-dev libfmt-dev libcli11-dev \
   libgtest-dev libgmock-dev libbenchmark-dev \
+  frei0r-plugins-dev ffmpeg melt \
   opencv-doc

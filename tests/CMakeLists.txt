@@ -63,3 +63,17 @@ add_dependencies(video_command_test sm4depth sm4depth-server)
 sm4depth_test(stereo_command_test stereo_command_test.cc)
 target_link_libraries(stereo_command_test PRIVATE sm4depth_client_test_support opencv_videoio)
 add_dependencies(stereo_command_test sm4depth)
+
+# The frei0r filter: loaded with dlopen, and run by FFmpeg and melt.
+sm4depth_test(frei0r_plugin_test frei0r_plugin_test.cc)
+target_link_libraries(frei0r_plugin_test PRIVATE sm4depth_depth_matte ${CMAKE_DL_LIBS})
+target_include_directories(frei0r_plugin_test PRIVATE ${FREI0R_INCLUDE_DIR})
+target_compile_definitions(frei0r_plugin_test PRIVATE
+  SM4DEPTH_FREI0R_DIR="${PROJECT_BINARY_DIR}/lib/frei0r-1")
+add_dependencies(frei0r_plugin_test sm4depth_frei0r sm4depth)
+sm4depth_test(frei0r_host_test frei0r_host_test.cc)
+target_link_libraries(frei0r_host_test PRIVATE sm4depth_client_test_support
+                      sm4depth_service_test_support opencv_videoio)
+target_compile_definitions(frei0r_host_test PRIVATE
+  SM4DEPTH_FREI0R_DIR="${PROJECT_BINARY_DIR}/lib/frei0r-1")
+add_dependencies(frei0r_host_test sm4depth_frei0r sm4depth sm4depth-server)

@@ -153,7 +153,9 @@ TEST(RemoteSession, ResendsEveryUnansweredFrameWhenTheStreamBreaks) {
   for (const DepthResult& r : results) {
     ASSERT_TRUE(r.ok()) << r.sequence << ": " << r.status;
     EXPECT_EQ(r.depth.at<float>(0, 0), static_cast<float>(r.sequence + 1));
-    if (r.sequence < resumed) EXPECT_EQ(r.attempts, 1) << r.sequence;
+    if (r.sequence < resumed) {
+      EXPECT_EQ(r.attempts, 1) << r.sequence;
+    }
     if (r.sequence >= resumed && r.sequence <= received[0].back()) {
       EXPECT_EQ(r.attempts, 2) << r.sequence;
     }

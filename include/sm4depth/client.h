@@ -138,6 +138,8 @@ class DepthSession {
   // Pull mode: the next result in send order, waiting for it; nullopt once the session has
   // ended and every result has been returned.
   virtual std::optional<DepthResult> Next() = 0;
+  // The same, waiting at most `timeout`: nullopt also when no result came in time.
+  virtual std::optional<DepthResult> Next(std::chrono::milliseconds timeout) = 0;
   // No more frames: waits until every frame is answered (with a callback: until every callback
   // has returned) and returns the session's status (OK, or why it could not go on).
   virtual absl::Status Close() = 0;

@@ -1,0 +1,257 @@
+// The frei0r filter in the hosts it is for: FFmpeg (-vf frei0r) through a live server and in
+// process, its grey matte against offline infer on the frame as FFmpeg decodes it, melt (MLT:
+// Kdenlive's and Shotcut's engine), and a server that dies mid-render.
+#include <dirent.h>
+#include <fcntl.h>
+#include <gtest/gtest.h>
+#include <signal.h>
+#include <spawn.h>
+#include <sys/wait.h>
+
+#include <chrono>
+#include <cmath>
+#include <fstream>
+#include <thread>
+
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <opencv2/videoio.hpp>
+
+#include "server_process.h"
+#include "service_test_support.h"
+#include "sm4depth/depth_encoding.h"
+#include "test_support.h"
+
+extern char** environ;
+
+namespace sm4depth {
+namespace {
+
+const std::string kVideo = "/usr/share/doc/opencv-doc/examples/data/vtest.avi";
+
+#define REQUIRE_HOST(binary)                                                         \
+  if (testing::RunCommand("command -v " binary, nullptr) != 0) {                     \
+    GTEST_SKIP() << binary " is not installed (scripts/install-deps.sh installs it)"; \
+  }                                                                                  \
+  if (!std::ifstream(kVideo).good()) GTEST_SKIP() << kVideo << " missing (opencv-doc)"
+
+// frei0r parameters for FFmpeg: '|' between them; ':' escaped twice (once for the filter graph,
+// once for the filter's options).
+std::string FilterParams(const std::string& server, const std::string& weights) {
+  auto escape = [](std::string s) {
+    std::string out;
+    for (char c : s) {
+      if (c == ':') out += "\\\\\\:";
+      else out += c;
+    }
+    return out;
+  };
+  return "frei0r=filter_name=sm4depth:filter_params=" + escape(server) + "|" + escape(weights) +
+         "|0.2857142857142857|0.05|0.4|grey|n";
+}
+
+std::string Ffmpeg(const std::string& args) {
+  return "env FREI0R_PATH=" + std::string(SM4DEPTH_FREI0R_DIR) +
+         " ffmpeg -nostdin -hide_banner -loglevel error -y " + args;
+}
+
+std::vector<std::string> Pngs(const std::string& dir) {
+  std::vector<std::string> names;
+  if (DIR* d = ::opendir(dir.c_str())) {
+    while (dirent* e = ::readdir(d)) {
+      std::string n = e->d_name;
+      if (n.size() > 4 && n.substr(n.size() - 4) == ".png") names.push_back(dir + "/" + n);
+    }
+    ::closedir(d);
+  }
+  std::sort(names.begin(), names.end());
+  return names;
+}
+
+double OkFrames(int metrics_port) {
+  return testing::ScrapeMetrics(metrics_port)["sm4depth_frames_total{status=\"ok\"}"];
+}
+
+TEST(Frei0rFFmpeg, WritesEveryFrameThroughALiveServerAndInProcess) {
+  REQUIRE_HOST("ffmpeg");
+  testing::ServerProcess server({"--random-weights", "tiny:11"}, "frei0r");
+  ASSERT_TRUE(server.ok()) << server.log();
+  const std::string dir = testing::MakeTempDir("ffmpeg-frei0r");
+  std::string out;
+  ASSERT_EQ(testing::RunCommand(Ffmpeg("-i " + kVideo + " -frames:v 6 -vf '" +
+                                       FilterParams(server.address(), "") +
+                                       "' -fps_mode passthrough -pix_fmt rgba " + dir +
+                                       "/s%03d.png"),
+                                &out),
+            0)
+      << out;
+  EXPECT_EQ(Pngs(dir).size(), 6u);
+  EXPECT_EQ(OkFrames(server.metrics_port()), 6) << "the server computed every frame";
+  for (const std::string& png : Pngs(dir)) {
+    cv::Mat m = cv::imread(png, cv::IMREAD_UNCHANGED);
+    ASSERT_EQ(m.type(), CV_8UC4) << png;
+    std::vector<cv::Mat> ch;
+    cv::split(m, ch);
+    EXPECT_GT(cv::countNonZero(ch[3]), m.total() / 4) << png << " has depth";
+  }
+  const std::string local = dir + "/local";
+  ASSERT_EQ(testing::RunCommand("mkdir -p " + local, nullptr), 0);
+  ASSERT_EQ(testing::RunCommand(Ffmpeg("-i " + kVideo + " -frames:v 6 -vf '" +
+                                       FilterParams("", "random:tiny:11") +
+                                       "' -fps_mode passthrough -pix_fmt rgba " + local +
+                                       "/l%03d.png"),
+                                &out),
+            0)
+      << out;
+  ASSERT_EQ(Pngs(local).size(), 6u);
+  EXPECT_EQ(OkFrames(server.metrics_port()), 6) << "in process: the server saw nothing more";
+  // The same weights give the same mattes either way.
+  cv::Mat a = cv::imread(Pngs(dir)[5], cv::IMREAD_UNCHANGED);
+  cv::Mat b = cv::imread(Pngs(local)[5], cv::IMREAD_UNCHANGED);
+  cv::Mat diff;
+  cv::absdiff(a, b, diff);
+  double max_level = 0;
+  cv::minMaxLoc(diff.reshape(1), nullptr, &max_level);
+  EXPECT_LE(max_level, 1);
+}
+
+TEST(Frei0rFFmpeg, GreyMatteIsTheMappingOfOfflineInferOnTheDecodedFrame) {
+  REQUIRE_HOST("ffmpeg");
+  const std::string dir = testing::MakeTempDir("ffmpeg-grey");
+  std::string out;
+  // The frames as FFmpeg decodes them (passthrough: no duplicated or dropped frames), and the
+  // filter's output for the same frames.
+  ASSERT_EQ(testing::RunCommand(Ffmpeg("-i " + kVideo + " -frames:v 4 -fps_mode passthrough "
+                                       "-pix_fmt rgba " + dir + "/in%03d.png"),
+                                &out),
+            0)
+      << out;
+  ASSERT_EQ(testing::RunCommand(Ffmpeg("-i " + kVideo + " -frames:v 4 -vf '" +
+                                       FilterParams("", "random:tiny:11") +
+                                       "' -fps_mode passthrough -pix_fmt rgba " + dir +
+                                       "/out%03d.png"),
+                                &out),
+            0)
+      << out;
+  const double f = 768 / 2.0 / std::tan(60.0 / 2 * M_PI / 180);  // hfov 60 degrees
+  const double near_m = 0.5, far_m = 80;
+  for (const char* n : {"001", "004"}) {
+    cv::Mat rgba = cv::imread(dir + "/in" + n + ".png", cv::IMREAD_UNCHANGED);
+    ASSERT_FALSE(rgba.empty());
+    cv::Mat bgr;
+    cv::cvtColor(rgba, bgr, cv::COLOR_BGRA2BGR);  // imread gives BGRA
+    ASSERT_TRUE(cv::imwrite(dir + "/rgb" + n + ".png", bgr));
+    ASSERT_EQ(testing::RunCommand(testing::BinaryDir() + "/sm4depth infer --random-weights "
+                                  "tiny:11 --image " + dir + "/rgb" + n + ".png --fx " +
+                                  std::to_string(f) + " --fy " + std::to_string(f) + " --out " +
+                                  dir + "/d" + n + ".exr",
+                                  &out),
+              0)
+        << out;
+    auto depth = ReadDepthFile(dir + "/d" + n + ".exr");
+    ASSERT_TRUE(depth.ok());
+    cv::Mat matte = cv::imread(dir + "/out" + n + ".png", cv::IMREAD_UNCHANGED);
+    ASSERT_EQ(matte.size(), depth->size());
+    double sum = 0;
+    int64_t count = 0, alpha_mismatch = 0;
+    for (int y = 0; y < matte.rows; ++y) {
+      for (int x = 0; x < matte.cols; ++x) {
+        const float d = depth->at<float>(y, x);
+        const cv::Vec4b px = matte.at<cv::Vec4b>(y, x);
+        if (!(d > 0)) {
+          alpha_mismatch += px != cv::Vec4b(0, 0, 0, 0);
+          continue;
+        }
+        const double t = (1.0 / d - 1.0 / far_m) / (1.0 / near_m - 1.0 / far_m);
+        const double level = std::round(255 * std::clamp(t, 0.0, 1.0));
+        alpha_mismatch += px[3] != 255 || px[0] != px[1] || px[1] != px[2];
+        sum += std::abs(px[0] - level);
+        ++count;
+      }
+    }
+    ASSERT_GT(count, 0);
+    EXPECT_LE(sum / count, 1.0) << "mean absolute difference in levels, frame " << n;
+    EXPECT_EQ(alpha_mismatch, 0) << "transparent exactly where there is no depth";
+  }
+}
+
+TEST(Frei0rMelt, RendersNFramesToAFile) {
+  REQUIRE_HOST("melt");
+  const std::string dir = testing::MakeTempDir("melt");
+  std::string out;
+  ASSERT_EQ(testing::RunCommand("env FREI0R_PATH=" + std::string(SM4DEPTH_FREI0R_DIR) +
+                                    " melt -quiet " + kVideo +
+                                    " out=7 -filter frei0r.sm4depth weights=random:tiny:11 "
+                                    "output=colour -consumer avformat:" + dir +
+                                    "/melt.mp4 vcodec=libx264",
+                                &out),
+            0)
+      << out;
+  cv::VideoCapture cap(dir + "/melt.mp4", cv::CAP_FFMPEG);
+  ASSERT_TRUE(cap.isOpened()) << out;
+  int frames = 0;
+  cv::Mat f;
+  while (cap.read(f)) ++frames;
+  EXPECT_EQ(frames, 8) << "out=7: frames 0..7";
+}
+
+TEST(Frei0rFFmpeg, ServerKilledMidRenderStillFinishesWithBlackFramesAndExitsZero) {
+  REQUIRE_HOST("ffmpeg");
+  testing::ServerProcess server({"--random-weights", "tiny:11"}, "frei0r-kill");
+  ASSERT_TRUE(server.ok()) << server.log();
+  const std::string dir = testing::MakeTempDir("ffmpeg-kill");
+  const std::string log = dir + "/ffmpeg.log";
+  std::vector<std::string> args = {"ffmpeg", "-nostdin", "-hide_banner", "-loglevel", "error",
+                                   "-i", kVideo, "-frames:v", "10", "-vf",
+                                   FilterParams(server.address(), ""), "-fps_mode",
+                                   "passthrough", "-pix_fmt", "rgba", dir + "/k%03d.png"};
+  // No shell here: the filter string reaches FFmpeg as the single-quoted one above does.
+  std::vector<char*> argv;
+  for (auto& a : args) argv.push_back(a.data());
+  argv.push_back(nullptr);
+  std::vector<std::string> env_strings = {"FREI0R_PATH=" + std::string(SM4DEPTH_FREI0R_DIR),
+                                          "SM4DEPTH_FREI0R_CONNECT_TIMEOUT_MS=1000",
+                                          "SM4DEPTH_FREI0R_TIMEOUT_MS=10000"};
+  for (char** e = environ; *e; ++e) env_strings.push_back(*e);
+  std::vector<char*> envp;
+  for (auto& e : env_strings) envp.push_back(e.data());
+  envp.push_back(nullptr);
+  posix_spawn_file_actions_t actions;
+  posix_spawn_file_actions_init(&actions);
+  posix_spawn_file_actions_addopen(&actions, 2, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  pid_t pid = 0;
+  ASSERT_EQ(posix_spawnp(&pid, "ffmpeg", &actions, nullptr, argv.data(), envp.data()), 0);
+  posix_spawn_file_actions_destroy(&actions);
+  ASSERT_TRUE(testing::WaitForCondition([&] { return Pngs(dir).size() >= 3; },
+                                        std::chrono::seconds(60)))
+      << testing::ReadFileBytes(log);
+  server.Stop(SIGKILL);
+  const auto t0 = std::chrono::steady_clock::now();
+  int status = 0;
+  bool exited = testing::WaitForCondition(
+      [&] { return ::waitpid(pid, &status, WNOHANG) == pid; }, std::chrono::seconds(150));
+  if (!exited) {
+    ::kill(pid, SIGKILL);
+    ::waitpid(pid, &status, 0);
+  }
+  ASSERT_TRUE(exited) << "FFmpeg hung after the server died";
+  ASSERT_TRUE(WIFEXITED(status)) << "FFmpeg crashed: signal " << WTERMSIG(status);
+  EXPECT_EQ(WEXITSTATUS(status), 0) << testing::ReadFileBytes(log);
+  EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(10 * 10))
+      << "no frame waits past its deadline";
+  const auto pngs = Pngs(dir);
+  ASSERT_EQ(pngs.size(), 10u);
+  cv::Mat last = cv::imread(pngs.back(), cv::IMREAD_UNCHANGED);
+  ASSERT_EQ(last.type(), CV_8UC4);
+  EXPECT_EQ(cv::countNonZero(last.reshape(1)), 0) << "transparent black without depth";
+  const std::string text = testing::ReadFileBytes(log);
+  size_t bursts = 0;
+  for (size_t at = text.find("no depth from"); at != std::string::npos;
+       at = text.find("no depth from", at + 1)) {
+    ++bursts;
+  }
+  EXPECT_EQ(bursts, 1u) << "one line per failure burst:\n" << text;
+}
+
+}  // namespace
+}  // namespace sm4depth
