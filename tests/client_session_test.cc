@@ -10,6 +10,8 @@
 
 #include <opencv2/core.hpp>
 
+#include <grpcpp/security/credentials.h>
+
 #include "fake_depth_server.h"
 #include "sm4depth/client.h"
 #include "test_support.h"
@@ -339,6 +341,27 @@ TEST(DepthClient, SeveralTargetsSpreadStreamsAndSkipServersNotServing) {
   const int a_before = a.streams();
   for (int i = 0; i < 6; ++i) ExpectEveryFrameOnceInOrder(RunPull(*client, 2, 2), 2);
   EXPECT_EQ(a.streams(), a_before);
+}
+
+TEST(ClientOptions, CredentialsHookAndMetadataReachTheServer) {
+  FakeDepthServer server;
+  ClientOptions o;
+  o.targets = server.address();
+  int made = 0;
+  o.credentials = [&made] {
+    ++made;
+    return grpc::InsecureChannelCredentials();
+  };
+  o.metadata = {{"authorization", "Bearer test-token"}};
+  auto client = DepthClient::Create(o);
+  ASSERT_TRUE(client.ok());
+  EXPECT_EQ(made, 1);
+  ExpectEveryFrameOnceInOrder(RunPull(**client, 2, 2), 2);
+  ASSERT_EQ(server.authorizations().size(), 1u);
+  EXPECT_EQ(server.authorizations()[0], "Bearer test-token");
+  ClientOptions none = o;
+  none.credentials = [] { return std::shared_ptr<grpc::ChannelCredentials>(); };
+  EXPECT_FALSE(DepthClient::Create(none).ok());
 }
 
 TEST(ClientOptions, BadTargetsAreRefusedAtCreate) {

@@ -19,6 +19,10 @@ class FakeDepthServer::Service final : public v1::DepthService::Service {
       std::lock_guard<std::mutex> lock(mu_);
       index = static_cast<int>(received_.size());
       received_.emplace_back();
+      auto auth = context->client_metadata().find("authorization");
+      authorizations_.push_back(auth == context->client_metadata().end()
+                                    ? ""
+                                    : std::string(auth->second.data(), auth->second.size()));
     }
     v1::DepthRequest request;
     int answered = 0;
@@ -71,6 +75,7 @@ class FakeDepthServer::Service final : public v1::DepthService::Service {
   mutable std::mutex mu_;
   std::condition_variable cv_;
   std::vector<std::vector<uint64_t>> received_;
+  std::vector<std::string> authorizations_;
   int permits_ = 0;
   bool shutdown_ = false;
 };
@@ -136,6 +141,11 @@ void FakeDepthServer::Release(int answers) {
 std::vector<std::vector<uint64_t>> FakeDepthServer::received() const {
   std::lock_guard<std::mutex> lock(service_->mu_);
   return service_->received_;
+}
+
+std::vector<std::string> FakeDepthServer::authorizations() const {
+  std::lock_guard<std::mutex> lock(service_->mu_);
+  return service_->authorizations_;
 }
 
 int FakeDepthServer::streams() const {

@@ -38,6 +38,8 @@ class FakeDepthServer {
   // Frame ids in arrival order, one list per stream.
   std::vector<std::vector<uint64_t>> received() const;
   int streams() const;
+  // The "authorization" metadata each stream arrived with.
+  std::vector<std::string> authorizations() const;
   void Shutdown();
 
   // The answer the fake gives a request.

@@ -215,6 +215,23 @@ TEST(VideoCommand, StartStrideAndMaxFramesNameFilesBySourceFrame) {
   EXPECT_LE(testing::CompareRelative(*a, Floats(*b)).mean, 1e-5);
 }
 
+TEST(VideoCommand, JpegOnTheWireIsAnExplicitOptIn) {
+  REQUIRE_VTEST();
+  const std::string dir = testing::MakeTempDir("video-jpeg");
+  for (const std::string mode : {"raw", "png", "jpeg"}) {
+    const std::string flag = mode == "jpeg" ? " --jpeg-quality 40" : " --transport " + mode;
+    Result r = RunCli("video " + kVideo + " --fx 700 --fy 700 --max-frames 1 --random-weights tiny" +
+                      flag + " --out " + dir + "/" + mode + " --depth-exr");
+    ASSERT_EQ(r.code, 0) << r.output;
+  }
+  auto raw = ReadDepthFile(dir + "/raw/depth/000000.exr");
+  auto png = ReadDepthFile(dir + "/png/depth/000000.exr");
+  auto jpeg = ReadDepthFile(dir + "/jpeg/depth/000000.exr");
+  ASSERT_TRUE(raw.ok() && png.ok() && jpeg.ok());
+  EXPECT_EQ(testing::CompareRelative(*png, Floats(*raw)).max, 0) << "PNG is lossless";
+  EXPECT_GT(testing::CompareRelative(*jpeg, Floats(*raw)).mean, 0) << "JPEG changes the pixels";
+}
+
 TEST(VideoCommand, CalibrationFileIsScaledToTheFramesAndUndistorts) {
   REQUIRE_VTEST();
   const std::string dir = testing::MakeTempDir("video-calib");
