@@ -1,3 +1,5 @@
 find_package(benchmark REQUIRED)
 add_executable(bench_forward bench_forward.cc)
 target_link_libraries(bench_forward PRIVATE sm4depth_core benchmark::benchmark)
+add_executable(bench_frame_processing bench_frame_processing.cc)
+target_link_libraries(bench_frame_processing PRIVATE sm4depth_service benchmark::benchmark)

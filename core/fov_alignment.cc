@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <vector>
 
 #include <opencv2/imgproc.hpp>
 
@@ -98,6 +99,46 @@ absl::StatusOr<FovAlignment> ComputeFovAlignment(int image_width, int image_heig
   return a;
 }
 
+namespace {
+
+// One output position of cv::resize's INTER_LINEAR along an axis: the two source samples and
+// their weights, computed as OpenCV computes them (resize.cpp: fx = (float)((dx + 0.5) * scale
+// - 0.5), floor, clamped at both ends with the fraction set to 0), so that sampling directly
+// gives the numbers resizing the whole canvas gave.
+struct LinearTap {
+  int i0, i1;
+  float w0, w1;
+};
+
+std::vector<LinearTap> LinearTaps(int64_t src_len, int dst_len) {
+  std::vector<LinearTap> taps(static_cast<size_t>(dst_len));
+  const double inv_scale = static_cast<double>(dst_len) / static_cast<double>(src_len);
+  const double scale = 1.0 / inv_scale;
+  for (int d = 0; d < dst_len; ++d) {
+    float f = static_cast<float>((d + 0.5) * scale - 0.5);
+    int s = static_cast<int>(std::floor(f));
+    f -= static_cast<float>(s);
+    if (s < 0) {
+      f = 0;
+      s = 0;
+    }
+    if (s >= src_len - 1) {
+      f = 0;
+      s = static_cast<int>(src_len - 1);
+    }
+    taps[d] = LinearTap{s, static_cast<int>(std::min<int64_t>(s + 1, src_len - 1)), 1.f - f, f};
+  }
+  return taps;
+}
+
+}  // namespace
+
+// TRAP (speed): the window of a narrow field of view is many times the image (aloe at
+// fx = 3740: a 3675 x 2762 canvas for a 1282 x 1110 image); cutting, padding, converting and
+// resizing that canvas cost 0.35-0.6 s a frame. INTER_LINEAR reads two samples per axis per
+// output pixel, so sampling them straight from the 8-bit image (white outside it) gives the
+// same numbers for 564 x 424 x 4 reads: horizontal pass, then vertical, in float, as OpenCV
+// does (HResizeLinear, VResizeLinear).
 absl::StatusOr<cv::Mat> AlignImage(const cv::Mat& image, PixelOrder order,
                                    const FovAlignment& a) {
   if (image.empty() || image.type() != CV_8UC3) {
@@ -109,48 +150,105 @@ absl::StatusOr<cv::Mat> AlignImage(const cv::Mat& image, PixelOrder order,
         a.image_width, "x", a.image_height));
   }
   const PixelRect& src = a.source;
-  const PixelRect in = a.valid_region();
-  // Cut and pad in 8 bits (white = 255, which converts to exactly 1.0), then convert: the same
-  // floats as converting first, at a quarter of the memory.
-  cv::Mat cut;
-  cv::Rect inside(static_cast<int>(in.x), static_cast<int>(in.y), static_cast<int>(in.width),
-                  static_cast<int>(in.height));
-  if (in == src) {
-    cut = image(inside);
-  } else {
-    cut.create(static_cast<int>(src.height), static_cast<int>(src.width), CV_8UC3);
-    cut.setTo(cv::Scalar(255, 255, 255));
-    image(inside).copyTo(cut(cv::Rect(static_cast<int>(in.x - src.x),
-                                      static_cast<int>(in.y - src.y), inside.width,
-                                      inside.height)));
+  const std::vector<LinearTap> tx = LinearTaps(src.width, a.aligned_width);
+  const std::vector<LinearTap> ty = LinearTaps(src.height, a.aligned_height);
+  // u8 -> float as convertTo(CV_32F, 1 / 255.) computes it: x * (float)(1 / 255.).
+  float unit[256];
+  const float scale = static_cast<float>(1.0 / 255.0);
+  for (int v = 0; v < 256; ++v) unit[v] = static_cast<float>(v) * scale;
+  const float white = unit[255];
+  // Source channel of each output channel (RGB out).
+  const int ch[3] = {order == PixelOrder::kBgr ? 2 : 0, 1, order == PixelOrder::kBgr ? 0 : 2};
+  // Image column of each tap's samples, or -1 outside the image (white).
+  std::vector<int> col0(tx.size()), col1(tx.size());
+  for (size_t d = 0; d < tx.size(); ++d) {
+    const int64_t c0 = src.x + tx[d].i0, c1 = src.x + tx[d].i1;
+    col0[d] = c0 >= 0 && c0 < image.cols ? static_cast<int>(c0) : -1;
+    col1[d] = c1 >= 0 && c1 < image.cols ? static_cast<int>(c1) : -1;
   }
-  cv::Mat rgb;
-  if (order == PixelOrder::kBgr) {
-    cv::cvtColor(cut, rgb, cv::COLOR_BGR2RGB);
-  } else {
-    rgb = cut;
+  cv::Mat out(a.aligned_height, a.aligned_width, CV_32FC3);
+  std::vector<float> row0(static_cast<size_t>(a.aligned_width) * 3),
+      row1(static_cast<size_t>(a.aligned_width) * 3);
+  // The horizontal pass of one canvas row into buf.
+  auto horizontal = [&](int64_t canvas_row, std::vector<float>* buf) {
+    const int64_t r = src.y + canvas_row;
+    float* b = buf->data();
+    if (r < 0 || r >= image.rows) {
+      for (size_t d = 0; d < tx.size(); ++d) {
+        for (int k = 0; k < 3; ++k) b[d * 3 + k] = white * tx[d].w0 + white * tx[d].w1;
+      }
+      return;
+    }
+    const uint8_t* p = image.ptr<uint8_t>(static_cast<int>(r));
+    for (size_t d = 0; d < tx.size(); ++d) {
+      for (int k = 0; k < 3; ++k) {
+        const float s0 = col0[d] >= 0 ? unit[p[col0[d] * 3 + ch[k]]] : white;
+        const float s1 = col1[d] >= 0 ? unit[p[col1[d] * 3 + ch[k]]] : white;
+        b[d * 3 + k] = s0 * tx[d].w0 + s1 * tx[d].w1;
+      }
+    }
+  };
+  int64_t have0 = -1, have1 = -1;
+  for (int y = 0; y < a.aligned_height; ++y) {
+    const LinearTap& t = ty[y];
+    if (have0 != t.i0) {
+      if (have1 == t.i0) {
+        std::swap(row0, row1);
+        std::swap(have0, have1);
+      } else {
+        horizontal(t.i0, &row0);
+        have0 = t.i0;
+      }
+    }
+    if (have1 != t.i1) {
+      horizontal(t.i1, &row1);
+      have1 = t.i1;
+    }
+    float* o = out.ptr<float>(y);
+    for (size_t i = 0; i < row0.size(); ++i) o[i] = row0[i] * t.w0 + row1[i] * t.w1;
   }
-  cv::Mat f;
-  rgb.convertTo(f, CV_32FC3, 1.0 / 255.0);
-  cv::Mat out;
-  cv::resize(f, out, cv::Size(a.aligned_width, a.aligned_height), 0, 0, cv::INTER_LINEAR);
   return out;
 }
 
+// The same direct sampling the other way: only the image's valid region of the resized map is
+// computed, never the whole window.
 cv::Mat MapToOriginal(const cv::Mat& aligned_depth, const FovAlignment& a) {
   cv::Mat out = cv::Mat::zeros(a.image_height, a.image_width, CV_32F);
   const PixelRect& src = a.source;
   const PixelRect in = a.valid_region();
   if (in.empty()) return out;
-  cv::Mat resized;
-  cv::resize(aligned_depth, resized, cv::Size(static_cast<int>(src.width),
-                                              static_cast<int>(src.height)),
-             0, 0, cv::INTER_LINEAR);
-  cv::Rect inside(static_cast<int>(in.x), static_cast<int>(in.y), static_cast<int>(in.width),
-                  static_cast<int>(in.height));
-  resized(cv::Rect(static_cast<int>(in.x - src.x), static_cast<int>(in.y - src.y), inside.width,
-                   inside.height))
-      .copyTo(out(inside));
+  CV_Assert(aligned_depth.type() == CV_32F);
+  const std::vector<LinearTap> tx = LinearTaps(aligned_depth.cols, static_cast<int>(src.width));
+  const std::vector<LinearTap> ty = LinearTaps(aligned_depth.rows, static_cast<int>(src.height));
+  const int64_t u0 = in.x - src.x, v0 = in.y - src.y;  // the valid region in canvas pixels
+  const int w = static_cast<int>(in.width);
+  std::vector<float> row0(w), row1(w);
+  auto horizontal = [&](int r, std::vector<float>* buf) {
+    const float* p = aligned_depth.ptr<float>(r);
+    for (int i = 0; i < w; ++i) {
+      const LinearTap& t = tx[static_cast<size_t>(u0 + i)];
+      (*buf)[i] = p[t.i0] * t.w0 + p[t.i1] * t.w1;
+    }
+  };
+  int have0 = -1, have1 = -1;
+  for (int j = 0; j < in.height; ++j) {
+    const LinearTap& t = ty[static_cast<size_t>(v0 + j)];
+    if (have0 != t.i0) {
+      if (have1 == t.i0) {
+        std::swap(row0, row1);
+        std::swap(have0, have1);
+      } else {
+        horizontal(t.i0, &row0);
+        have0 = t.i0;
+      }
+    }
+    if (have1 != t.i1) {
+      horizontal(t.i1, &row1);
+      have1 = t.i1;
+    }
+    float* o = out.ptr<float>(static_cast<int>(in.y + j)) + in.x;
+    for (int i = 0; i < w; ++i) o[i] = row0[i] * t.w0 + row1[i] * t.w1;
+  }
   return out;
 }
 

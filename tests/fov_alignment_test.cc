@@ -2,6 +2,8 @@
 
 #include <gtest/gtest.h>
 
+#include <opencv2/imgproc.hpp>
+
 #include <cmath>
 #include <limits>
 
@@ -165,6 +167,88 @@ TEST(FovAlignment, AlignImageRejectsMismatchedImage) {
   EXPECT_FALSE(AlignImage(cv::Mat(479, 640, CV_8UC3), PixelOrder::kBgr, *a).ok());
   EXPECT_FALSE(AlignImage(cv::Mat(480, 640, CV_8UC1), PixelOrder::kBgr, *a).ok());
   EXPECT_FALSE(AlignImage(cv::Mat(), PixelOrder::kBgr, *a).ok());
+}
+
+}  // namespace
+}  // namespace sm4depth
+
+namespace sm4depth {
+namespace {
+
+// The straightforward alignment the direct sampler replaced: cut the whole window (white
+// padding), convert to float, resize. Kept here as the definition the fast one must equal.
+cv::Mat CanvasAlign(const cv::Mat& image, PixelOrder order, const FovAlignment& a) {
+  const PixelRect& src = a.source;
+  const PixelRect in = a.valid_region();
+  cv::Mat cut(static_cast<int>(src.height), static_cast<int>(src.width), CV_8UC3,
+              cv::Scalar(255, 255, 255));
+  const cv::Rect inside(static_cast<int>(in.x), static_cast<int>(in.y),
+                        static_cast<int>(in.width), static_cast<int>(in.height));
+  image(inside).copyTo(cut(cv::Rect(static_cast<int>(in.x - src.x),
+                                    static_cast<int>(in.y - src.y), inside.width,
+                                    inside.height)));
+  cv::Mat rgb = cut;
+  if (order == PixelOrder::kBgr) cv::cvtColor(cut, rgb, cv::COLOR_BGR2RGB);
+  cv::Mat f, out;
+  rgb.convertTo(f, CV_32FC3, 1.0 / 255.0);
+  cv::resize(f, out, cv::Size(a.aligned_width, a.aligned_height), 0, 0, cv::INTER_LINEAR);
+  return out;
+}
+
+cv::Mat CanvasToOriginal(const cv::Mat& aligned, const FovAlignment& a) {
+  cv::Mat out = cv::Mat::zeros(a.image_height, a.image_width, CV_32F);
+  const PixelRect& src = a.source;
+  const PixelRect in = a.valid_region();
+  cv::Mat resized;
+  cv::resize(aligned, resized, cv::Size(static_cast<int>(src.width), static_cast<int>(src.height)),
+             0, 0, cv::INTER_LINEAR);
+  const cv::Rect inside(static_cast<int>(in.x), static_cast<int>(in.y),
+                        static_cast<int>(in.width), static_cast<int>(in.height));
+  resized(cv::Rect(static_cast<int>(in.x - src.x), static_cast<int>(in.y - src.y), inside.width,
+                   inside.height))
+      .copyTo(out(inside));
+  return out;
+}
+
+double MaxAbs(const cv::Mat& a, const cv::Mat& b) {
+  EXPECT_EQ(a.size(), b.size());
+  EXPECT_EQ(a.type(), b.type());
+  return cv::norm(a, b, cv::NORM_INF);
+}
+
+TEST(FovAlignment, DirectSamplingEqualsResizingTheWholeWindow) {
+  struct Case {
+    int w, h;
+    Intrinsics k;
+  };
+  const std::vector<Case> cases = {
+      {1282, 1110, Intrinsics(3740, 3740)},                   // aloe: padded far past the image
+      {1920, 1080, Intrinsics(1000, 1000)},                   // window inside the image
+      {1242, 375, Intrinsics(721.5377, 721.5377, 609.56, 172.85)},  // crosses top and bottom
+      {640, 480, Intrinsics(518.86, 519.47)},                 // about the canonical camera
+      {100, 80, Intrinsics(5000, 5000)},                      // a tiny image in a huge window
+      {1129, 847, Intrinsics(1010, 1010)},                    // odd sizes
+      {777, 555, Intrinsics(700, 650, 10, 500)},              // principal point near an edge
+      {1128, 848, Intrinsics(1128 / 1.0183, 848 / 0.8389)},    // about a 2x downscale
+  };
+  cv::RNG rng(5);
+  for (const Case& c : cases) {
+    cv::Mat img(c.h, c.w, CV_8UC3);
+    rng.fill(img, cv::RNG::UNIFORM, 0, 256);
+    auto a = ComputeFovAlignment(c.w, c.h, c.k);
+    ASSERT_TRUE(a.ok()) << a.status();
+    for (PixelOrder order : {PixelOrder::kBgr, PixelOrder::kRgb}) {
+      auto fast = AlignImage(img, order, *a);
+      ASSERT_TRUE(fast.ok());
+      // At most an ulp apart (OpenCV's vector paths round some sums differently).
+      EXPECT_LE(MaxAbs(*fast, CanvasAlign(img, order, *a)), 2e-7)
+          << c.w << "x" << c.h << " fx " << c.k.fx;
+    }
+    cv::Mat depth(kAlignedHeight, kAlignedWidth, CV_32F);
+    rng.fill(depth, cv::RNG::UNIFORM, 0.5f, 80.0f);
+    EXPECT_LE(MaxAbs(MapToOriginal(depth, *a), CanvasToOriginal(depth, *a)), 1e-5)
+        << c.w << "x" << c.h << " fx " << c.k.fx << " (metres)";
+  }
 }
 
 }  // namespace
