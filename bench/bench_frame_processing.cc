@@ -2,6 +2,7 @@
 // of a raw frame (validation and FOV alignment into the network's input) and the answer
 // (mapping the depth back to the original grid and encoding it as FLOAT16).
 //   build/bin/bench_frame_processing --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
+// BM_PrepareEncoded: the same frame sent as JPEG (decoding included).
 // Cases: opencv-doc's aloe at fx = 3740 (a narrow field of view: the window is padded far past
 // the image), a 1920 x 1080 frame at fx = 1000, and vtest.avi's 768 x 576 at fx = 700.
 #include <benchmark/benchmark.h>
@@ -62,6 +63,23 @@ void BM_Prepare(benchmark::State& state) {
   state.SetLabel(c.name);
 }
 
+// The same, for the frame sent as its JPEG file (decoding included).
+void BM_PrepareEncoded(benchmark::State& state) {
+  const Case& c = kCases[state.range(0)];
+  sm4depth::v1::DepthRequest request = Request(c);
+  std::vector<uchar> jpeg;
+  cv::Mat img(static_cast<int>(request.raw().height()), static_cast<int>(request.raw().width()),
+              CV_8UC3, const_cast<char*>(request.raw().data().data()));
+  cv::imencode(".jpg", img, jpeg);
+  request.set_encoded(std::string(jpeg.begin(), jpeg.end()));
+  for (auto _ : state) {
+    auto p = PrepareFrame(request, sm4depth::kDefaultMaxFramePixels, sm4depth::kAlignedWidth,
+                          sm4depth::kAlignedHeight);
+    benchmark::DoNotOptimize(p);
+  }
+  state.SetLabel(c.name);
+}
+
 void BM_Answer(benchmark::State& state) {
   const Case& c = kCases[state.range(0)];
   const sm4depth::v1::DepthRequest request = Request(c);
@@ -81,6 +99,7 @@ void BM_Answer(benchmark::State& state) {
 }
 
 BENCHMARK(BM_Prepare)->DenseRange(0, 2)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_PrepareEncoded)->DenseRange(0, 2)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_Answer)->DenseRange(0, 2)->Unit(benchmark::kMillisecond)->UseRealTime();
 
 }  // namespace
