@@ -131,6 +131,35 @@ std::vector<LinearTap> LinearTaps(int64_t src_len, int dst_len) {
   return taps;
 }
 
+// INTER_LINEAR's vertical pass over the output rows `taps` (from `first`, `count` of them):
+// horizontal(source_row, buffer) fills one horizontally resampled source row (each computed
+// once: the two in use are kept, as OpenCV keeps them); out(j) is output row j's destination
+// for row_width floats, blended as OpenCV blends them (row0 * w0 + row1 * w1).
+template <typename Horizontal, typename Out>
+void VerticalPass(const std::vector<LinearTap>& taps, int64_t first, int64_t count,
+                  size_t row_width, const Horizontal& horizontal, const Out& out) {
+  std::vector<float> row0(row_width), row1(row_width);
+  int have0 = -1, have1 = -1;
+  for (int64_t j = 0; j < count; ++j) {
+    const LinearTap& t = taps[static_cast<size_t>(first + j)];
+    if (have0 != t.i0) {
+      if (have1 == t.i0) {
+        std::swap(row0, row1);
+        std::swap(have0, have1);
+      } else {
+        horizontal(t.i0, row0.data());
+        have0 = t.i0;
+      }
+    }
+    if (have1 != t.i1) {
+      horizontal(t.i1, row1.data());
+      have1 = t.i1;
+    }
+    float* o = out(j);
+    for (size_t i = 0; i < row_width; ++i) o[i] = row0[i] * t.w0 + row1[i] * t.w1;
+  }
+}
+
 }  // namespace
 
 // TRAP (speed): the window of a narrow field of view is many times the image (aloe at
@@ -166,13 +195,9 @@ absl::StatusOr<cv::Mat> AlignImage(const cv::Mat& image, PixelOrder order,
     col0[d] = c0 >= 0 && c0 < image.cols ? static_cast<int>(c0) : -1;
     col1[d] = c1 >= 0 && c1 < image.cols ? static_cast<int>(c1) : -1;
   }
-  cv::Mat out(a.aligned_height, a.aligned_width, CV_32FC3);
-  std::vector<float> row0(static_cast<size_t>(a.aligned_width) * 3),
-      row1(static_cast<size_t>(a.aligned_width) * 3);
-  // The horizontal pass of one canvas row into buf.
-  auto horizontal = [&](int64_t canvas_row, std::vector<float>* buf) {
+  // The horizontal pass of one canvas row.
+  auto horizontal = [&](int64_t canvas_row, float* b) {
     const int64_t r = src.y + canvas_row;
-    float* b = buf->data();
     if (r < 0 || r >= image.rows) {
       for (size_t d = 0; d < tx.size(); ++d) {
         for (int k = 0; k < 3; ++k) b[d * 3 + k] = white * tx[d].w0 + white * tx[d].w1;
@@ -188,25 +213,9 @@ absl::StatusOr<cv::Mat> AlignImage(const cv::Mat& image, PixelOrder order,
       }
     }
   };
-  int64_t have0 = -1, have1 = -1;
-  for (int y = 0; y < a.aligned_height; ++y) {
-    const LinearTap& t = ty[y];
-    if (have0 != t.i0) {
-      if (have1 == t.i0) {
-        std::swap(row0, row1);
-        std::swap(have0, have1);
-      } else {
-        horizontal(t.i0, &row0);
-        have0 = t.i0;
-      }
-    }
-    if (have1 != t.i1) {
-      horizontal(t.i1, &row1);
-      have1 = t.i1;
-    }
-    float* o = out.ptr<float>(y);
-    for (size_t i = 0; i < row0.size(); ++i) o[i] = row0[i] * t.w0 + row1[i] * t.w1;
-  }
+  cv::Mat out(a.aligned_height, a.aligned_width, CV_32FC3);
+  VerticalPass(ty, 0, a.aligned_height, tx.size() * 3, horizontal,
+               [&](int64_t y) { return out.ptr<float>(static_cast<int>(y)); });
   return out;
 }
 
@@ -222,33 +231,16 @@ cv::Mat MapToOriginal(const cv::Mat& aligned_depth, const FovAlignment& a) {
   const std::vector<LinearTap> ty = LinearTaps(aligned_depth.rows, static_cast<int>(src.height));
   const int64_t u0 = in.x - src.x, v0 = in.y - src.y;  // the valid region in canvas pixels
   const int w = static_cast<int>(in.width);
-  std::vector<float> row0(w), row1(w);
-  auto horizontal = [&](int r, std::vector<float>* buf) {
+  auto horizontal = [&](int r, float* b) {
     const float* p = aligned_depth.ptr<float>(r);
     for (int i = 0; i < w; ++i) {
       const LinearTap& t = tx[static_cast<size_t>(u0 + i)];
-      (*buf)[i] = p[t.i0] * t.w0 + p[t.i1] * t.w1;
+      b[i] = p[t.i0] * t.w0 + p[t.i1] * t.w1;
     }
   };
-  int have0 = -1, have1 = -1;
-  for (int j = 0; j < in.height; ++j) {
-    const LinearTap& t = ty[static_cast<size_t>(v0 + j)];
-    if (have0 != t.i0) {
-      if (have1 == t.i0) {
-        std::swap(row0, row1);
-        std::swap(have0, have1);
-      } else {
-        horizontal(t.i0, &row0);
-        have0 = t.i0;
-      }
-    }
-    if (have1 != t.i1) {
-      horizontal(t.i1, &row1);
-      have1 = t.i1;
-    }
-    float* o = out.ptr<float>(static_cast<int>(in.y + j)) + in.x;
-    for (int i = 0; i < w; ++i) o[i] = row0[i] * t.w0 + row1[i] * t.w1;
-  }
+  VerticalPass(ty, v0, in.height, static_cast<size_t>(w), horizontal, [&](int64_t j) {
+    return out.ptr<float>(static_cast<int>(in.y + j)) + in.x;
+  });
   return out;
 }
 
