@@ -25,20 +25,7 @@ bool IsWouldBlock(const absl::Status& status) {
   return absl::IsResourceExhausted(status) && absl::StrContains(status.message(), "would block");
 }
 
-double DepthResult::MedianDepth() const {
-  if (depth.empty()) return 0;
-  std::vector<float> v;
-  v.reserve(depth.total());
-  for (int y = 0; y < depth.rows; ++y) {
-    const float* r = depth.ptr<float>(y);
-    for (int x = 0; x < depth.cols; ++x) {
-      if (r[x] > 0 && std::isfinite(r[x])) v.push_back(r[x]);
-    }
-  }
-  if (v.empty()) return 0;
-  std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
-  return v[v.size() / 2];
-}
+double DepthResult::MedianDepth() const { return SummarizeDepth(depth).median_m; }
 
 namespace client_internal {
 namespace {

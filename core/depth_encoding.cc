@@ -313,6 +313,27 @@ absl::StatusOr<cv::Mat> ReadDepthFile(const std::string& path) {
   return absl::InvalidArgumentError(absl::StrCat(path, " is not a depth file of this tool"));
 }
 
+DepthSummary SummarizeDepth(const cv::Mat& depth_m) {
+  DepthSummary s;
+  if (depth_m.empty() || depth_m.type() != CV_32F) return s;
+  std::vector<float> v;
+  v.reserve(depth_m.total());
+  for (int y = 0; y < depth_m.rows; ++y) {
+    const float* r = depth_m.ptr<float>(y);
+    for (int x = 0; x < depth_m.cols; ++x) {
+      if (r[x] > 0 && std::isfinite(r[x])) v.push_back(r[x]);
+    }
+  }
+  s.valid_pixels = static_cast<int64_t>(v.size());
+  if (v.empty()) return s;
+  const auto [lo, hi] = std::minmax_element(v.begin(), v.end());
+  s.min_m = *lo;
+  s.max_m = *hi;
+  std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
+  s.median_m = v[v.size() / 2];
+  return s;
+}
+
 cv::Mat ColorizeDepth(const cv::Mat& depth_m, double min_m, double max_m) {
   const double inv_near = 1.0 / std::max(min_m, 1e-6);
   const double inv_far = 1.0 / std::max(max_m, min_m + 1e-6);

@@ -54,21 +54,13 @@ JsonValue FloatsJson(const std::vector<float>& v) {
 
 // Min, median and max over valid (> 0, finite) pixels.
 JsonValue DepthStats(const cv::Mat& depth) {
-  std::vector<float> v;
-  v.reserve(depth.total());
-  for (int y = 0; y < depth.rows; ++y) {
-    const float* r = depth.ptr<float>(y);
-    for (int x = 0; x < depth.cols; ++x) {
-      if (r[x] > 0 && std::isfinite(r[x])) v.push_back(r[x]);
-    }
-  }
+  const DepthSummary d = SummarizeDepth(depth);
   JsonValue s;
-  s.Set("valid_pixels", static_cast<int64_t>(v.size()));
-  if (v.empty()) return s;
-  std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
-  s.Set("median_m", static_cast<double>(v[v.size() / 2]));
-  s.Set("min_m", static_cast<double>(*std::min_element(v.begin(), v.end())));
-  s.Set("max_m", static_cast<double>(*std::max_element(v.begin(), v.end())));
+  s.Set("valid_pixels", d.valid_pixels);
+  if (d.valid_pixels == 0) return s;
+  s.Set("median_m", d.median_m);
+  s.Set("min_m", d.min_m);
+  s.Set("max_m", d.max_m);
   return s;
 }
 

@@ -3,6 +3,7 @@
 #ifndef SM4DEPTH_DEPTH_ENCODING_H_
 #define SM4DEPTH_DEPTH_ENCODING_H_
 
+#include <cstdint>
 #include <string>
 
 #include <opencv2/core/mat.hpp>
@@ -48,6 +49,14 @@ absl::Status WriteDepthFile(const std::string& path, const cv::Mat& depth_m,
 // (Millimetre PNGs read as x256 would be wrong: read those with cv::imread and divide.)
 absl::StatusOr<cv::Mat> ReadDepthFile(const std::string& path);
 bool IsDepthFileExtension(absl::string_view path);
+
+// The valid pixels (> 0, finite) of a depth map: how many, their median, min and max (0 when
+// there are none).
+struct DepthSummary {
+  int64_t valid_pixels = 0;
+  double median_m = 0, min_m = 0, max_m = 0;
+};
+DepthSummary SummarizeDepth(const cv::Mat& depth_m);
 
 // A colour preview with one fixed depth range (not per-frame min-max, so frames of a video
 // compare): inverse depth between 1/max_m and 1/min_m mapped through the turbo colour map,
