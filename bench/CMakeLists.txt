@@ -3,3 +3,7 @@ add_executable(bench_forward bench_forward.cc)
 target_link_libraries(bench_forward PRIVATE sm4depth_core benchmark::benchmark)
 add_executable(bench_frame_processing bench_frame_processing.cc)
 target_link_libraries(bench_frame_processing PRIVATE sm4depth_service benchmark::benchmark)
+# Profiling aid (not a benchmark): includes LibTorch directly.
+add_executable(profile_forward profile_forward.cc)
+target_link_libraries(profile_forward PRIVATE sm4depth_core ${TORCH_LIBRARIES})
+target_include_directories(profile_forward SYSTEM PRIVATE ${TORCH_INCLUDE_DIRS})

@@ -23,6 +23,7 @@ add_library(sm4depth_core STATIC
   hsc_decoder.cc
   mapped_file.cc
   network_config.cc
+  reduced_precision.cc
   scene_transformer.cc
   sm4depth_net.cc
   state_dict.cc

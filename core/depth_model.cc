@@ -5,7 +5,10 @@
 #include <c10/core/InferenceMode.h>
 #include <torch/cuda.h>
 
+#include <cpuid.h>
+
 #include <algorithm>
+#include <cstdlib>
 #include <cstring>
 #include <thread>
 
@@ -33,6 +36,27 @@ absl::StatusOr<Precision> ParsePrecision(absl::string_view name) {
   if (name == "bf16") return Precision::kBFloat16;
   return absl::InvalidArgumentError(
       absl::StrCat("unknown precision '", name, "' (known: fp32, fp16, bf16)"));
+}
+
+bool CpuSupportsBf16() {
+  // Test hook: behave as a CPU without bf16 instructions would.
+  if (const char* off = std::getenv("SM4DEPTH_DISABLE_CPU_BF16"); off && *off && *off != '0') {
+    return false;
+  }
+  unsigned a = 0, b = 0, c = 0, d = 0;
+  if (!__get_cpuid_count(7, 0, &a, &b, &c, &d)) return false;
+  const unsigned max_subleaf = a;
+  const bool amx_bf16 = d & (1u << 22);
+  const bool avx512f = b & (1u << 16);
+  bool avx512_bf16 = false;
+  if (max_subleaf >= 1 && __get_cpuid_count(7, 1, &a, &b, &c, &d)) avx512_bf16 = a & (1u << 5);
+  // The OS must save the AVX-512 state (XCR0 bits 5-7) for the instructions to be usable.
+  unsigned a1 = 0, b1 = 0, c1 = 0, d1 = 0;
+  if (!__get_cpuid(1, &a1, &b1, &c1, &d1) || !(c1 & (1u << 27))) return false;  // OSXSAVE
+  unsigned lo = 0, hi = 0;
+  __asm__ volatile("xgetbv" : "=a"(lo), "=d"(hi) : "c"(0));
+  const bool os_avx512 = (lo & 0xe6) == 0xe6;
+  return os_avx512 && ((avx512f && avx512_bf16) || amx_bf16);
 }
 
 std::vector<double> RangeDomainUpperBounds(int k, double z_min, double z_max) {
@@ -99,10 +123,6 @@ namespace {
 
 // Device, precision and threads, checked before the network is built.
 absl::StatusOr<torch::Device> ResolveDevice(const ModelOptions& options) {
-  if (options.precision != Precision::kFloat32) {
-    return absl::UnimplementedError(absl::StrCat(
-        "precision ", PrecisionName(options.precision), " is not implemented yet; use fp32"));
-  }
   torch::Device device(torch::kCPU);
   try {
     device = torch::Device(options.device);
@@ -125,8 +145,20 @@ absl::StatusOr<torch::Device> ResolveDevice(const ModelOptions& options) {
     return absl::InvalidArgumentError(
         absl::StrCat("unsupported device '", options.device, "' (use cpu, cuda or cuda:N)"));
   }
+  if (device.is_cpu() && options.precision == Precision::kFloat16) {
+    return absl::InvalidArgumentError(
+        "precision fp16 runs on CUDA only; on the CPU use bf16 (AVX512-BF16 or AMX) or fp32");
+  }
+  if (device.is_cpu() && options.precision == Precision::kBFloat16 && !CpuSupportsBf16()) {
+    return absl::FailedPreconditionError(
+        "precision bf16 needs a CPU with AVX512-BF16 or AMX, and this one has neither; use fp32");
+  }
   if (options.threads < 0) return absl::InvalidArgumentError("threads must be >= 0");
   return device;
+}
+
+c10::ScalarType LowType(Precision p) {
+  return p == Precision::kFloat16 ? torch::kHalf : torch::kBFloat16;
 }
 
 void RetainFreedMemory() {
@@ -178,6 +210,9 @@ absl::Status Finish(DepthModel::Impl& impl) {
   try {
     impl.net->eval();
     impl.net->to(impl.device);
+    if (impl.info.precision != Precision::kFloat32) {
+      impl.net->UseLowPrecision(LowType(impl.info.precision));
+    }
     impl.net->PrepareForInput(impl.info.input_height, impl.info.input_width);
   } catch (const std::exception& e) {
     return absl::InternalError(absl::StrCat("moving the network to ", impl.info.device,

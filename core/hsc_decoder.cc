@@ -16,6 +16,12 @@ torch::nn::BatchNorm2d BatchNorm(int channels) {
 }
 // Every bilinear resize of the decoder uses align_corners=True (TRAP).
 torch::Tensor Resize(const torch::Tensor& x, int64_t h, int64_t w) {
+  if (x.scalar_type() == torch::kBFloat16 || x.scalar_type() == torch::kHalf) {
+    // TRAP: LibTorch 1.13's CPU bilinear upsampling of bf16 computes the source coordinates in
+    // bf16 (8 mantissa bits: past 256 they step by 2), so it samples the wrong pixels; that
+    // alone moved the final depth by 1.5 % on the parity fixture. Resize in fp32.
+    return Resize(x.to(torch::kFloat32), h, w).to(x.scalar_type());
+  }
   return F::interpolate(x, F::InterpolateFuncOptions()
                                .size(std::vector<int64_t>{h, w})
                                .mode(torch::kBilinear)
@@ -28,7 +34,7 @@ torch::Tensor PredictHead(const torch::Tensor& logits, const torch::Tensor& cent
   const int64_t b = logits.size(0), n = logits.size(1), h = logits.size(2), w = logits.size(3);
   // Softmax over the bins as the last dimension: for channels-last logits the permute is free,
   // and ATen's last-dimension softmax is ten times faster than its dim-1 kernel here.
-  auto prob = logits.permute({0, 2, 3, 1}).softmax(-1).reshape({b, h * w, n});
+  auto prob = logits.permute({0, 2, 3, 1}).softmax(-1, torch::kFloat32).reshape({b, h * w, n});
   return torch::bmm(prob, centers.view({b, n, 1})).view({b, 1, h, w});
 }
 
@@ -40,9 +46,14 @@ ResidualConvUnitImpl::ResidualConvUnitImpl(int channels) {
 }
 
 torch::Tensor ResidualConvUnitImpl::forward(const torch::Tensor& x) {
-  auto y = bn1_(conv1_(torch::relu(x)));
-  y = bn2_(conv2_(torch::relu(y)));
+  auto y = RunConv(conv1_, &bn1_, conv1_low_, torch::relu(x));
+  y = RunConv(conv2_, &bn2_, conv2_low_, torch::relu(y));
   return y + x;
+}
+
+void ResidualConvUnitImpl::UseLowPrecision(c10::ScalarType type) {
+  conv1_low_ = MakeLowConv(conv1_, &bn1_, type);
+  conv2_low_ = MakeLowConv(conv2_, &bn2_, type);
 }
 
 ResRefineModuleImpl::ResRefineModuleImpl(int in_channels, int hidden, int bins) {
@@ -62,10 +73,19 @@ torch::Tensor ResRefineModuleImpl::forward(const torch::Tensor& features,
   // 212 x 282: 27 ms instead of 14). Concatenate into a tensor of the features' layout.
   auto z = torch::empty({features.size(0), features.size(1) + 1, features.size(2), features.size(3)},
                         features.options().memory_format(features.suggest_memory_format()));
-  torch::cat_out(z, {features, Resize(depth, features.size(2), features.size(3))}, 1);
-  auto y = torch::relu(rrm1_(rrm0_(z)));
-  y = torch::relu(rrm4_(rrm3_(y)));
-  return conv_out_(rrm6_(y) + z);
+  torch::cat_out(
+      z, {features, Resize(depth, features.size(2), features.size(3)).to(features.scalar_type())},
+      1);
+  auto y = torch::relu(RunConv(rrm0_, &rrm1_, rrm0_low_, z));
+  y = torch::relu(RunConv(rrm3_, &rrm4_, rrm3_low_, y));
+  return RunConv(conv_out_, nullptr, conv_out_low_, RunConv(rrm6_, nullptr, rrm6_low_, y) + z);
+}
+
+void ResRefineModuleImpl::UseLowPrecision(c10::ScalarType type) {
+  conv_out_low_ = MakeLowConv(conv_out_, nullptr, type);
+  rrm0_low_ = MakeLowConv(rrm0_, &rrm1_, type);
+  rrm3_low_ = MakeLowConv(rrm3_, &rrm4_, type);
+  rrm6_low_ = MakeLowConv(rrm6_, nullptr, type);
 }
 
 RefineStageImpl::RefineStageImpl(int channels, int refine_hidden, int out_channels,
@@ -82,8 +102,9 @@ std::array<torch::Tensor, 2> RefineStageImpl::ForwardFirst(const torch::Tensor& 
                                                            const torch::Tensor& centers,
                                                            std::array<int64_t, 2> next_grid) {
   auto y = rcu2_(x);
-  auto depth = PredictHead(conv_f_(y), centers);
-  return {conv_out_(Resize(y, next_grid[0], next_grid[1])), depth};
+  auto depth = PredictHead(RunConv(conv_f_, nullptr, conv_f_low_, y), centers);
+  return {RunConv(conv_out_, nullptr, conv_out_low_, Resize(y, next_grid[0], next_grid[1])),
+          depth};
 }
 
 std::array<torch::Tensor, 2> RefineStageImpl::ForwardRefine(const torch::Tensor& x,
@@ -93,7 +114,24 @@ std::array<torch::Tensor, 2> RefineStageImpl::ForwardRefine(const torch::Tensor&
                                                             std::array<int64_t, 2> next_grid) {
   auto y = rcu2_(x + rcu1_(skip));
   auto depth = PredictHead(rrm_(y, previous_depth), centers);
-  return {conv_out_(Resize(y, next_grid[0], next_grid[1])), depth};
+  return {RunConv(conv_out_, nullptr, conv_out_low_, Resize(y, next_grid[0], next_grid[1])),
+          depth};
+}
+
+void RefineStageImpl::UseLowPrecision(c10::ScalarType type) {
+  rcu1_->UseLowPrecision(type);
+  rcu2_->UseLowPrecision(type);
+  rrm_->UseLowPrecision(type);
+  conv_out_low_ = MakeLowConv(conv_out_, nullptr, type);
+  conv_f_low_ = MakeLowConv(conv_f_, nullptr, type);
+}
+
+void HscDecoderImpl::UseLowPrecision(c10::ScalarType type) {
+  for (int i = 0; i < 4; ++i) {
+    skip_low_[i] = MakeLowConv(skip_[i], nullptr, type);
+    refine_[i]->UseLowPrecision(type);
+  }
+  refine_out_->UseLowPrecision(type);
 }
 
 HscDecoderImpl::HscDecoderImpl(const NetworkConfig& config) {
@@ -121,11 +159,12 @@ DecoderOutput HscDecoderImpl::forward(const std::array<torch::Tensor, 4>& f,
   auto grid = [&](int i) { return std::array<int64_t, 2>{f[i].size(2), f[i].size(3)}; };
   DecoderOutput out;
   // Upsampling targets follow the feature grids (the authors hard-code them for 424 x 564).
-  auto [x4, r4] = refine_[3]->ForwardFirst(skip_[3](f[3]), centers, grid(2));
-  auto [x3, r3] = refine_[2]->ForwardRefine(x4, skip_[2](f[2]), r4, centers, grid(1));
-  auto [x2, r2] = refine_[1]->ForwardRefine(x3, skip_[1](f[1]), r3, centers, grid(0));
+  auto skip = [&](int i) { return RunConv(skip_[i], nullptr, skip_low_[i], f[i]); };
+  auto [x4, r4] = refine_[3]->ForwardFirst(skip(3), centers, grid(2));
+  auto [x3, r3] = refine_[2]->ForwardRefine(x4, skip(2), r4, centers, grid(1));
+  auto [x2, r2] = refine_[1]->ForwardRefine(x3, skip(1), r3, centers, grid(0));
   const std::array<int64_t, 2> twice = {2 * f[0].size(2), 2 * f[0].size(3)};
-  auto [x1, r1] = refine_[0]->ForwardRefine(x2, skip_[0](f[0]), r2, centers, twice);
+  auto [x1, r1] = refine_[0]->ForwardRefine(x2, skip(0), r2, centers, twice);
   auto depth = PredictHead(refine_out_(x1, r1), centers);
   out.depth = Resize(depth, input_size[0], input_size[1]);
   out.stage = {r4, r3, r2, r1};

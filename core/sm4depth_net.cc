@@ -26,6 +26,12 @@ void Sm4DepthNetImpl::PrepareForInput(int height, int width) {
   backbone_->PrepareForInput(height, width);
 }
 
+void Sm4DepthNetImpl::UseLowPrecision(c10::ScalarType type) {
+  backbone_->UseLowPrecision(type);
+  decoder_->UseLowPrecision(type);
+  decoder_type_ = type;
+}
+
 NetworkOutput Sm4DepthNetImpl::forward(const torch::Tensor& images) {
   auto feats = backbone_->forward(images);
   auto scene = pst_->forward(feats[3]);
@@ -39,7 +45,7 @@ NetworkOutput Sm4DepthNetImpl::forward(const torch::Tensor& images) {
   auto centers = 0.5 * (fused.slice(1, 0, n) + fused.slice(1, 1, n + 1));          // B, N
   feats[3] = scene.features;
   // The decoder runs channels-last: oneDNN's convolutions take half the time in that layout.
-  for (auto& f : feats) f = f.contiguous(torch::MemoryFormat::ChannelsLast);
+  for (auto& f : feats) f = f.to(decoder_type_).contiguous(torch::MemoryFormat::ChannelsLast);
   auto dec = decoder_->forward(feats, centers, {images.size(2), images.size(3)});
   NetworkOutput out;
   out.depth = dec.depth;

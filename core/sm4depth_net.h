@@ -31,10 +31,15 @@ class Sm4DepthNetImpl : public torch::nn::Module {
   NetworkOutput forward(const torch::Tensor& images);
   // Precomputes what depends only on the input size (attention biases and shift masks).
   void PrepareForInput(int height, int width);
+  // Reduced precision (bf16, fp16): low-type copies of the backbone's linears and the
+  // decoder's convolutions (BatchNorms folded), made once from the loaded fp32 weights; what
+  // stays fp32 is listed in reduced_precision.h. Call after loading and moving to the device.
+  void UseLowPrecision(c10::ScalarType type);
   const NetworkConfig& config() const { return config_; }
 
  private:
   NetworkConfig config_;
+  c10::ScalarType decoder_type_ = c10::kFloat;
   SwinBackbone backbone_{nullptr};
   SceneTransformer pst_{nullptr};
   HscDecoder decoder_{nullptr};

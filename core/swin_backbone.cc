@@ -52,7 +52,31 @@ torch::Tensor WindowAttentionImpl::RelativePositionBias() const {
 
 torch::Tensor WindowAttentionImpl::forward(const torch::Tensor& windows, const torch::Tensor& bias) {
   // q * scale @ k^T + relative position bias (+ shift mask), softmax, @ v: fused per window.
-  return proj_(FusedWindowAttention(qkv_(windows).contiguous(), bias, heads_, scale_));
+  // With low-precision copies, windows arrive in the low type and so does the result.
+  auto qkv = RunLinear(qkv_, qkv_low_, windows).contiguous();
+  // The low copy of qkv has the scale folded into its q rows.
+  const double scale = qkv_low_.weight.defined() ? 1.0 : scale_;
+  return RunLinear(proj_, proj_low_, FusedWindowAttention(qkv, bias, heads_, scale));
+}
+
+void WindowAttentionImpl::UseLowPrecision(c10::ScalarType type) {
+  torch::NoGradGuard no_grad;
+  // q * scale folded into the weights (in fp32, before rounding): no pass over the scores.
+  const int64_t c = proj_->weight.size(0);
+  auto scale = torch::ones({3 * c}, qkv_->weight.options());
+  scale.slice(0, 0, c).fill_(scale_);
+  auto folded = torch::nn::Linear(torch::nn::LinearOptions(c, 3 * c));
+  folded->weight.set_data(qkv_->weight.detach() * scale.unsqueeze(1));
+  folded->bias.set_data(qkv_->bias.detach() * scale);
+  qkv_low_ = MakeLowLinear(folded, type);
+  proj_low_ = MakeLowLinear(proj_, type);
+}
+
+void SwinBlockImpl::UseLowPrecision(c10::ScalarType type) {
+  low_type_ = type;
+  attn_->UseLowPrecision(type);
+  fc1_low_ = MakeLowLinear(fc1_, type);
+  fc2_low_ = MakeLowLinear(fc2_, type);
 }
 
 SwinBlockImpl::SwinBlockImpl(int dim, int heads, int window, int shift)
@@ -116,16 +140,18 @@ torch::Tensor SwinBlockImpl::forward(const torch::Tensor& x, int height, int wid
   const int64_t b = x.size(0), c = x.size(2), tokens = static_cast<int64_t>(height) * width;
   // TRAP: zero padding comes after norm1, and the padded zero tokens take part in attention
   // unmasked; masking them changes the output. Here: pad, roll and partition as one gather.
-  auto windows = norm1_(x).reshape({b * tokens, c}).index_select(0, Batched(layout.gather, b, tokens));
+  // In reduced precision the windows are gathered already converted (half the bytes moved).
+  auto windows = norm1_(x).to(low_type_).reshape({b * tokens, c}).index_select(0, Batched(layout.gather, b, tokens));
   if (layout.padding.numel() > 0) {
     windows.index_fill_(0, Batched(layout.padding, b, layout.slots), 0.0);
   }
   auto out = attn_(windows.view({-1, window_ * window_, c}), bias);
   // Reverse, roll back and crop as one gather.
   auto h = out.reshape({b * layout.slots, c}).index_select(0, Batched(layout.scatter, b, layout.slots));
+  // fp32 + low type is fp32: the residual stream stays fp32 in reduced precision.
   auto y = x + h.view({b, tokens, c});
   // Exact (erf) GELU: the tanh approximation moves the output (TRAP).
-  return y + fc2_(torch::gelu(fc1_(norm2_(y))));
+  return y + RunLinear(fc2_, fc2_low_, torch::gelu(RunLinear(fc1_, fc1_low_, norm2_(y))));
 }
 
 PatchMergingImpl::PatchMergingImpl(int dim) {
@@ -146,7 +172,16 @@ torch::Tensor PatchMergingImpl::forward(const torch::Tensor& x, int height, int 
   auto x2 = h.slice(1, 0, c10::nullopt, 2).slice(2, 1, c10::nullopt, 2);
   auto x3 = h.slice(1, 1, c10::nullopt, 2).slice(2, 1, c10::nullopt, 2);
   h = torch::cat({x0, x1, x2, x3}, -1).view({b, -1, 4 * c});
-  return reduction_(norm_(h));
+  return RunLinear(reduction_, reduction_low_, norm_(h)).to(torch::kFloat32);
+}
+
+void PatchMergingImpl::UseLowPrecision(c10::ScalarType type) {
+  reduction_low_ = MakeLowLinear(reduction_, type);
+}
+
+void SwinStageImpl::UseLowPrecision(c10::ScalarType type) {
+  for (size_t i = 0; i < blocks_->size(); ++i) blocks_[i]->as<SwinBlockImpl>()->UseLowPrecision(type);
+  if (downsample_) downsample_->UseLowPrecision(type);
 }
 
 SwinStageImpl::SwinStageImpl(int dim, int depth, int heads, int window, bool downsample)
@@ -241,6 +276,10 @@ SwinBackboneImpl::SwinBackboneImpl(const NetworkConfig& config) : config_(config
   for (int i = 0; i < 4; ++i) {
     out_norms_[i] = register_module("norm" + std::to_string(i), MakeLayerNorm(c << i));
   }
+}
+
+void SwinBackboneImpl::UseLowPrecision(c10::ScalarType type) {
+  for (auto& stage : stages_) stage->UseLowPrecision(type);
 }
 
 void SwinBackboneImpl::PrepareForInput(int height, int width) {

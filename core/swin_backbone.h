@@ -13,6 +13,7 @@
 #include <map>
 #include <utility>
 
+#include "reduced_precision.h"
 #include "sm4depth/network_config.h"
 
 namespace sm4depth {
@@ -25,11 +26,13 @@ class WindowAttentionImpl : public torch::nn::Module {
   torch::Tensor forward(const torch::Tensor& windows, const torch::Tensor& bias);
   // The relative position bias gathered from the table: (heads, w*w, w*w).
   torch::Tensor RelativePositionBias() const;
+  void UseLowPrecision(c10::ScalarType type);
 
  private:
   int heads_, window_;
   double scale_;
   torch::nn::Linear qkv_{nullptr}, proj_{nullptr};
+  LowLinear qkv_low_, proj_low_;
   torch::Tensor relative_position_bias_table_, relative_position_index_;
 };
 TORCH_MODULE(WindowAttention);
@@ -56,12 +59,15 @@ class SwinBlockImpl : public torch::nn::Module {
                         const WindowLayout& layout);
   int shift() const { return shift_; }
   WindowAttention& attn() { return attn_; }
+  void UseLowPrecision(c10::ScalarType type);
 
  private:
   int window_, shift_;
+  c10::ScalarType low_type_ = c10::kFloat;  // the windows' and the MLP's type
   torch::nn::LayerNorm norm1_{nullptr}, norm2_{nullptr};
   WindowAttention attn_{nullptr};
   torch::nn::Linear fc1_{nullptr}, fc2_{nullptr};
+  LowLinear fc1_low_, fc2_low_;
 };
 TORCH_MODULE(SwinBlock);
 
@@ -69,9 +75,11 @@ class PatchMergingImpl : public torch::nn::Module {
  public:
   explicit PatchMergingImpl(int dim);
   torch::Tensor forward(const torch::Tensor& x, int height, int width);
+  void UseLowPrecision(c10::ScalarType type);
 
  private:
   torch::nn::Linear reduction_{nullptr};
+  LowLinear reduction_low_;
   torch::nn::LayerNorm norm_{nullptr};
 };
 TORCH_MODULE(PatchMerging);
@@ -85,6 +93,7 @@ class SwinStageImpl : public torch::nn::Module {
   // Precomputes each block's bias (relative position bias plus shift mask) for one grid, so a
   // forward at that grid does no index gathering or mask building.
   void PrepareForGrid(int height, int width);
+  void UseLowPrecision(c10::ScalarType type);
 
  private:
   std::vector<torch::Tensor> BlockBiases(int height, int width);
@@ -106,6 +115,9 @@ class SwinBackboneImpl : public torch::nn::Module {
   // images: (B, 3, H, W) normalised. Returns f_1..f_4 as (B, C_i, H_i, W_i).
   std::array<torch::Tensor, 4> forward(const torch::Tensor& images);
   void PrepareForInput(int height, int width);
+  // Runs the linears, attention products and GELU in type (bf16, fp16); LayerNorms and the
+  // residual stream stay fp32 (reduced_precision.h).
+  void UseLowPrecision(c10::ScalarType type);
 
  private:
   NetworkConfig config_;

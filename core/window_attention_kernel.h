@@ -12,7 +12,8 @@ namespace sm4depth {
 
 // qkv: (Bw, N, 3C) float32 contiguous, as the qkv linear makes it ([3][heads][head_dim] per
 // token). bias: (G, heads, N, N) float32 contiguous with Bw % G == 0; window w uses
-// bias[w % G]. Returns (Bw, N, C), heads concatenated per token.
+// bias[w % G]. Returns (Bw, N, C), heads concatenated per token. bf16/fp16 qkv (reduced
+// precision) runs both products in that type and the softmax in fp32, and returns that type.
 at::Tensor FusedWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, int heads,
                                 double scale);
 

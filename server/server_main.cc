@@ -67,7 +67,7 @@ int main(int argc, char** argv) {
       ->excludes(ckpt);
   app.add_option("--listen", o.listen, "gRPC address")->capture_default_str();
   app.add_option("--device", o.device, "cpu, cuda or cuda:N")->capture_default_str();
-  app.add_option("--precision", o.precision, "fp32 (fp16, bf16: not yet)")->capture_default_str();
+  app.add_option("--precision", o.precision, "fp32; bf16 (CPUs with AVX512-BF16 or AMX, and CUDA); fp16 (CUDA)")->capture_default_str();
   app.add_option("--threads", o.threads, "the network's intra-op threads (0: one per core)")
       ->capture_default_str();
   app.add_option("--preprocess-threads", o.preprocess_threads,

@@ -23,6 +23,8 @@ target_include_directories(checkpoint_loader_test PRIVATE ${PROJECT_SOURCE_DIR}/
 add_dependencies(checkpoint_loader_test sm4depth)
 sm4depth_test(fov_alignment_test fov_alignment_test.cc)
 sm4depth_test(network_test network_test.cc)
+sm4depth_test(precision_test precision_test.cc)
+target_link_libraries(precision_test PRIVATE opencv_videoio)
 sm4depth_test(image_decode_test image_decode_test.cc)
 sm4depth_test(depth_encoding_test depth_encoding_test.cc)
 sm4depth_test(cli_test cli_test.cc)

@@ -8,6 +8,7 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include "sm4depth/depth_encoding.h"
+#include "sm4depth/depth_model.h"
 #include "sm4depth/json.h"
 #include "test_support.h"
 
@@ -55,6 +56,29 @@ TEST(CliInfer, AlignedFrameMatchesTheFixtureEndToEnd) {
     EXPECT_LE(e.mean, 1e-5) << ckpt;
     EXPECT_LE(e.max, 5e-4) << ckpt;
   }
+}
+
+TEST(CliInfer, Bf16WhereTheCpuHasItAndAClearErrorWhereNot) {
+  SM4DEPTH_REQUIRE_FIXTURE(dir);
+  const std::string out = Tmp() + "/aloe_bf16.pfm";
+  const std::string args = " infer --checkpoint " + dir + "/checkpoint.pth --image " + dir +
+                           "/aloe_left.png --fx 1000 --fy 1000 --frame aligned --precision bf16"
+                           " --out " + out + " --json " + out + ".json";
+  std::string output;
+  int code = RunCommand("env SM4DEPTH_DISABLE_CPU_BF16=1 " + Cli() + args, &output);
+  EXPECT_EQ(code, 2) << output;
+  EXPECT_NE(output.find("bf16 needs a CPU with AVX512-BF16 or AMX"), std::string::npos) << output;
+  EXPECT_EQ(std::count(output.begin(), output.end(), '\n'), 1) << output;
+  if (!CpuSupportsBf16()) GTEST_SKIP() << "this CPU has neither AVX512-BF16 nor AMX";
+  code = RunCommand(Cli() + args, &output);
+  ASSERT_EQ(code, 0) << output;
+  auto depth = ReadDepthFile(out);
+  ASSERT_TRUE(depth.ok()) << depth.status();
+  auto e = testing::CompareRelative(*depth, testing::ReadFloats(dir + "/depth.f32"));
+  EXPECT_LE(e.mean, 0.01);  // precision_test holds the bf16 accuracy check proper
+  auto meta = ParseJson(testing::ReadFileBytes(out + ".json"));
+  ASSERT_TRUE(meta.ok()) << meta.status();
+  EXPECT_EQ(meta->Find("model")->Find("precision")->as_string(), "bf16");
 }
 
 TEST(CliInfer, OriginalFrameWithJsonPngExrAndPreview) {
@@ -144,7 +168,8 @@ TEST(CliErrors, EveryBadArgumentOrInputIsOneLineAndExitCodeTwo) {
   ExpectBadInput("infer" + ok + " --out " + Tmp() + "/e.txt", "use a .pfm, .png");
   ExpectBadInput("infer" + ok + " --frame sideways" + out, "--frame");
   ExpectBadInput("infer" + ok + " --device tpu" + out, "unknown device");
-  ExpectBadInput("infer" + ok + " --precision fp16" + out, "not implemented yet");
+  ExpectBadInput("infer" + ok + " --precision fp16" + out, "fp16 runs on CUDA only");
+  ExpectBadInput("infer" + ok + " --precision fp8" + out, "unknown precision 'fp8'");
   ExpectBadInput("infer --random-weights huge07" + img + " --fx 1000 --fy 1000" + out,
                  "unknown variant 'huge07'");
   ExpectBadInput("infer" + ok + " --max-frame-pixels 1000" + out, "pixel limit");

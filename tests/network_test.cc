@@ -145,8 +145,9 @@ TEST(ModelOptionsErrors, UnknownDeviceMissingCudaAndHalfPrecision) {
   }
   o.device = "cpu";
   o.precision = Precision::kFloat16;
+  // fp16 is for CUDA; bf16 on the CPU is precision_test's.
   EXPECT_EQ(DepthModel::CreateRandom("tiny", o).status().code(),
-            absl::StatusCode::kUnimplemented);
+            absl::StatusCode::kInvalidArgument);
   EXPECT_FALSE(DepthModel::CreateRandom("tiny:notanumber", ModelOptions{}).ok());
   EXPECT_FALSE(DepthModel::CreateRandom("huge07", ModelOptions{}).ok());
 }

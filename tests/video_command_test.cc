@@ -18,6 +18,7 @@
 
 #include "server_process.h"
 #include "sm4depth/depth_encoding.h"
+#include "sm4depth/depth_model.h"
 #include "test_support.h"
 
 extern char** environ;
@@ -183,6 +184,35 @@ TEST(VideoCommand, ThroughAServerAndInProcessWriteTheSameCompleteFilesAsOfflineI
   for (size_t i = 1; i < ca.size(); ++i) {
     EXPECT_EQ(ca[i][2], cb[i][2]) << "timestamps";
     for (int k = 4; k < 8; ++k) EXPECT_NEAR(std::stod(ca[i][k]), std::stod(cb[i][k]), 1e-4);
+  }
+}
+
+TEST(VideoCommand, Bf16ThroughAServerAndInProcessAgreesWithFp32) {
+  REQUIRE_VTEST();
+  if (!CpuSupportsBf16()) GTEST_SKIP() << "this CPU has neither AVX512-BF16 nor AMX";
+  testing::ServerProcess server({"--random-weights", kWeights, "--precision", "bf16"}, "bf16");
+  ASSERT_TRUE(server.ok()) << server.log();
+  const std::string root = testing::MakeTempDir("video_bf16");
+  const std::string args = "video " + kVideo + " --fx 700 --fy 700 --max-frames 4 --out ";
+  Result remote = RunCli(args + root + "/remote --depth-exr --server " + server.address());
+  ASSERT_EQ(remote.code, 0) << remote.output;
+  EXPECT_NE(remote.output.find(", bf16"), std::string::npos) << remote.output;
+  Result local = RunCli(args + root + "/local --depth-exr --precision bf16 --random-weights " +
+                        kWeights);
+  ASSERT_EQ(local.code, 0) << local.output;
+  EXPECT_NE(local.output.find(", bf16"), std::string::npos) << local.output;
+  Result fp32 = RunCli(args + root + "/fp32 --depth-exr --random-weights " + std::string(kWeights));
+  ASSERT_EQ(fp32.code, 0) << fp32.output;
+  for (int i = 0; i < 4; ++i) {
+    char name[32];
+    std::snprintf(name, sizeof(name), "/depth/%06d.exr", i);
+    auto a = ReadDepthFile(root + "/remote" + name), b = ReadDepthFile(root + "/local" + name);
+    auto ref = ReadDepthFile(root + "/fp32" + name);
+    ASSERT_TRUE(a.ok() && b.ok() && ref.ok()) << name;
+    // Not 1e-5 as in fp32: the batches the two schedulers form differ, and oneDNN's bf16
+    // kernels round differently by batch size (0.1 % seen here).
+    EXPECT_LE(testing::CompareRelative(*a, Floats(*b)).mean, 5e-3) << "server vs in process, " << i;
+    EXPECT_LE(testing::CompareRelative(*a, Floats(*ref)).mean, 0.01) << "bf16 vs fp32, " << i;
   }
 }
 

@@ -36,7 +36,7 @@ std::vector<CLI::Option*> WeightsFlags::Add(CLI::App* cmd) {
   added.push_back(
       cmd->add_option("--device", device, "cpu, cuda or cuda:N")->capture_default_str());
   added.push_back(cmd->add_option("--precision", precision,
-                                  "fp32 (fp16 and bf16 are not implemented yet)")
+                                  "fp32; bf16 (CPUs with AVX512-BF16 or AMX, and CUDA); fp16 (CUDA)")
                       ->capture_default_str());
   added.push_back(cmd->add_option("--threads", threads, "intra-op threads (0: one per core)")
                       ->check(CLI::NonNegativeNumber)

@@ -23,8 +23,15 @@ enum class Precision { kFloat32, kFloat16, kBFloat16 };
 const char* PrecisionName(Precision p);  // fp32, fp16, bf16
 absl::StatusOr<Precision> ParsePrecision(absl::string_view name);
 
+// Whether this CPU (and OS) can run bf16: AVX512-BF16 or AMX-BF16. SM4DEPTH_DISABLE_CPU_BF16=1
+// makes it answer no (to see the error a user of an older CPU gets).
+bool CpuSupportsBf16();
+
 struct ModelOptions {
   std::string device = "cpu";  // cpu, cuda, cuda:N
+  // fp32; bf16 on CPUs with AVX512-BF16 or AMX and on CUDA; fp16 on CUDA. Reduced precision
+  // runs the Swin linears, attention products and decoder convolutions in the low type, the
+  // rest in fp32 (core/reduced_precision.h).
   Precision precision = Precision::kFloat32;
   int threads = 0;  // intra-op threads; 0: one per core
   int input_height = kAlignedHeight;

@@ -1,0 +1,46 @@
+// Reduced precision (bf16 on CPUs with AVX512-BF16 or AMX, fp16/bf16 on CUDA): copies of the
+// weights of the heavy layers in the low type, made once at load beside the fp32 parameters
+// (which stay as loaded, so the state-dict checks and fp32 parity are untouched). A layer whose
+// copy is undefined runs in fp32 exactly as before: one mechanism, no second pipeline.
+//
+// What runs in the low type (measured on this CPU with LibTorch 1.13, 2 threads): the Swin
+// linears (oneDNN, 2x fp32), the window-attention products (oneDNN batched matmul, 40x ATen's
+// fp32 bmm loop), GELU (6x: ATen's fp32 erf GELU is slow), the decoder's 3x3 convolutions
+// (2x) with their BatchNorms folded in. What stays fp32: every LayerNorm (ATen's bf16
+// LayerNorm is 14x slower than fp32 here: TRAP) and the Swin residual stream, the softmaxes
+// (attention scores, the bins), the scene transformer and its heads (range domains, bin
+// widths, their cumulative sum), the depth maps.
+#ifndef SM4DEPTH_CORE_REDUCED_PRECISION_H_
+#define SM4DEPTH_CORE_REDUCED_PRECISION_H_
+
+#include <torch/nn/modules/batchnorm.h>
+#include <torch/nn/modules/conv.h>
+#include <torch/nn/modules/linear.h>
+
+namespace sm4depth {
+
+struct LowLinear {
+  torch::Tensor weight, bias;  // undefined: fp32
+};
+
+struct LowConv {
+  torch::Tensor weight, bias;  // undefined: fp32 (and the BatchNorm runs on its own)
+};
+
+LowLinear MakeLowLinear(const torch::nn::Linear& linear, c10::ScalarType type);
+// bn may be null. With a BatchNorm (eval mode), it is folded into the copy in fp32 first:
+// w' = w * gamma / sqrt(var + eps), b' = (b - mean) * gamma / sqrt(var + eps) + beta.
+LowConv MakeLowConv(const torch::nn::Conv2d& conv, const torch::nn::BatchNorm2d* bn,
+                    c10::ScalarType type);
+
+// The layer in its copy's type when there is one (the input is converted; the output is in
+// the low type), else the fp32 module as is.
+torch::Tensor RunLinear(const torch::nn::Linear& linear, const LowLinear& low,
+                        const torch::Tensor& x);
+// conv then bn (bn may be null); with a low copy, the folded conv alone.
+torch::Tensor RunConv(const torch::nn::Conv2d& conv, const torch::nn::BatchNorm2d* bn,
+                      const LowConv& low, const torch::Tensor& x);
+
+}  // namespace sm4depth
+
+#endif  // SM4DEPTH_CORE_REDUCED_PRECISION_H_
