@@ -18,6 +18,7 @@ target_link_libraries(sm4depth_embedded PUBLIC sm4depth_client sm4depth_service)
 # The sm4depth CLI: offline commands and the streaming commands (in process or --server).
 add_executable(sm4depth
   cli/backend_flags.cc
+  cli/bench_command.cc
   cli/depth_outputs.cc
   cli/frame_source.cc
   cli/interrupt.cc

@@ -30,6 +30,7 @@ absl::StatusOr<uint64_t> OrderedSession::Send(const DepthFrame& frame, SendMode 
   }
   FrameContext context;
   // Encoding happens outside the lock; the sequence number is fixed below, in taking order.
+  const Clock::time_point building = Clock::now();
   auto request = BuildDepthRequest(frame, options_.request, 0, &context);
   if (!request.ok()) return request.status();
   if (absl::Status st = CheckRequest(*request); !st.ok()) return st;
@@ -53,6 +54,9 @@ absl::StatusOr<uint64_t> OrderedSession::Send(const DepthFrame& frame, SendMode 
       cv_.wait(lock, [&] { return outstanding_ < options_.window || !ended().ok(); });
       if (absl::Status st = ended(); !st.ok()) return st;
     }
+    // The round trip counts from the frame's taking (its encoding included), not the wait for
+    // room in the window before it: that wait is the caller's backpressure, not latency.
+    context.sent_at = Clock::now() - (context.sent_at - building);
     sequence = next_sequence_++;
     request->set_frame_id(sequence);
     context.sequence = sequence;

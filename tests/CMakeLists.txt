@@ -79,3 +79,6 @@ target_link_libraries(frei0r_host_test PRIVATE sm4depth_client_test_support
 target_compile_definitions(frei0r_host_test PRIVATE
   SM4DEPTH_FREI0R_DIR="${PROJECT_BINARY_DIR}/lib/frei0r-1")
 add_dependencies(frei0r_host_test sm4depth_frei0r sm4depth sm4depth-server)
+sm4depth_test(bench_command_test bench_command_test.cc)
+target_link_libraries(bench_command_test PRIVATE sm4depth_client_test_support)
+add_dependencies(bench_command_test sm4depth sm4depth-server)

@@ -77,6 +77,16 @@ absl::StatusOr<std::unique_ptr<DepthBackend>> BackendFlags::Build() const {
   return CreateEmbeddedBackend(std::shared_ptr<DepthModel>(std::move(*model)), eo);
 }
 
+absl::StatusOr<std::pair<std::unique_ptr<DepthBackend>, BackendInfo>> StartBackend(
+    const BackendFlags& flags) {
+  auto backend = flags.Build();
+  if (!backend.ok()) return backend.status();
+  auto info = (*backend)->Describe();
+  if (!info.ok()) return info.status();
+  std::cerr << "sm4depth: " << DescribeBackend(*info) << "\n";
+  return std::make_pair(std::move(*backend), std::move(*info));
+}
+
 std::string DescribeBackend(const BackendInfo& info) {
   return absl::StrCat(info.where, ": ", info.variant.empty() ? "?" : info.variant,
                       info.random_weights ? " (RANDOM WEIGHTS: depth values are meaningless)" : "",

@@ -7,6 +7,7 @@
 
 #include <memory>
 #include <string>
+#include <utility>
 
 #include "absl/status/statusor.h"
 #include "sm4depth/client.h"
@@ -36,6 +37,10 @@ struct BackendFlags {
 
 // "in process: tiny (RANDOM WEIGHTS) on cpu, fp32" and the like.
 std::string DescribeBackend(const BackendInfo& info);
+
+// Builds the backend and describes it on stderr once it answers (a server: once SERVING).
+absl::StatusOr<std::pair<std::unique_ptr<DepthBackend>, BackendInfo>> StartBackend(
+    const BackendFlags& flags);
 
 }  // namespace sm4depth::cli
 

@@ -11,6 +11,7 @@
 
 #include <opencv2/core/utils/logger.hpp>
 
+#include "bench_command.h"
 #include "exit_codes.h"
 #include "offline_commands.h"
 #include "stream_commands.h"
@@ -35,6 +36,7 @@ int main(int argc, char** argv) {
   add(sm4depth::cli::AddInferCommand);
   add(sm4depth::cli::AddConvertCommand);
   add(sm4depth::cli::AddInfoCommand);
+  add(sm4depth::cli::AddBenchCommand);
   try {
     app.parse(argc, argv);
   } catch (const CLI::CallForHelp&) {

@@ -262,17 +262,6 @@ int Conclude(const RunOutcome& run, FrameOutputs& outputs, const std::string& ex
   return kExitOk;
 }
 
-// The backend, described once it answers (a server: once it is SERVING).
-absl::StatusOr<std::pair<std::unique_ptr<DepthBackend>, BackendInfo>> StartBackend(
-    const BackendFlags& flags) {
-  auto backend = flags.Build();
-  if (!backend.ok()) return backend.status();
-  auto info = (*backend)->Describe();
-  if (!info.ok()) return info.status();
-  std::cerr << "sm4depth: " << DescribeBackend(*info) << "\n";
-  return std::make_pair(std::move(*backend), std::move(*info));
-}
-
 // ---- video ---------------------------------------------------------------------------------
 
 struct VideoFlags {

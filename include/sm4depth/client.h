@@ -78,7 +78,9 @@ struct DepthTimings {
   double inference_ms = 0;    // the network's run of the frame's batch
   double postprocess_ms = 0;  // mapping back and encoding
   double server_ms = 0;       // received until answered, where it ran
-  double round_trip_ms = 0;   // Send() until the answer reached this process (re-sends included)
+  // Send() took the frame (its encoding included; not a wait for room in the window) until the
+  // answer reached this process, re-sends included.
+  double round_trip_ms = 0;
   int batch_size = 0;
 };
 

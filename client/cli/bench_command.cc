@@ -1,0 +1,421 @@
+#include "bench_command.h"
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <condition_variable>
+#include <cstdio>
+#include <iostream>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "absl/strings/str_join.h"
+#include "backend_flags.h"
+#include "exit_codes.h"
+#include "frame_source.h"
+#include "interrupt.h"
+#include "sm4depth/atomic_file.h"
+#include "sm4depth/client.h"
+#include "sm4depth/json.h"
+
+namespace sm4depth::cli {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+constexpr char kDefaultVideo[] = "/usr/share/doc/opencv-doc/examples/data/vtest.avi";
+
+struct BenchFlags {
+  std::string video = kDefaultVideo;
+  double fx = 700, fy = 700;
+  int streams = 1;
+  double fps = 0;  // per stream; 0: as fast as the window allows (--max)
+  bool max = false;
+  double seconds = 10;
+  int max_windows = 10;
+  double stability_percent = 10;
+  int frames = 16;
+  std::string json;
+  BackendFlags backend;
+};
+
+// One answered frame, as the measurement needs it.
+struct Completion {
+  Clock::time_point at;
+  int stream = 0;
+  bool ok = false;
+  DepthTimings timings;
+};
+
+class Recorder {
+ public:
+  void Add(Completion c) {
+    std::lock_guard<std::mutex> lock(mu_);
+    all_.push_back(std::move(c));
+  }
+  // Completions in [from, to).
+  std::vector<Completion> Between(Clock::time_point from, Clock::time_point to) {
+    std::lock_guard<std::mutex> lock(mu_);
+    std::vector<Completion> out;
+    for (const Completion& c : all_) {
+      if (c.at >= from && c.at < to) out.push_back(c);
+    }
+    return out;
+  }
+  std::string FirstError() {
+    std::lock_guard<std::mutex> lock(mu_);
+    return first_error_;
+  }
+  void NoteError(const std::string& e) {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (first_error_.empty()) first_error_ = e;
+  }
+
+ private:
+  std::mutex mu_;
+  std::vector<Completion> all_;
+  std::string first_error_;
+};
+
+struct WindowStats {
+  double seconds = 0;
+  int64_t frames = 0, errors = 0;
+  double throughput = 0;  // answered frames per second, all streams
+  std::vector<double> per_stream;
+  double p50 = 0, p90 = 0, p99 = 0, mean_latency = 0;  // round trip, ms
+  double queue = 0, preprocess = 0, inference = 0, postprocess = 0, server = 0;  // means, ms
+  double batch = 0;
+  double device_busy = 0;  // share of the time the network ran (from the frames' own timings)
+  double network_fps = 0;  // frames per second while the network runs
+};
+
+double Percentile(std::vector<double> v, double p) {
+  if (v.empty()) return 0;
+  std::sort(v.begin(), v.end());
+  // Nearest rank, as perf_analyzer reports them.
+  size_t rank = static_cast<size_t>(std::ceil(p / 100.0 * v.size()));
+  return v[std::clamp<size_t>(rank, 1, v.size()) - 1];
+}
+
+WindowStats Summarize(const std::vector<Completion>& done, double seconds, int streams) {
+  WindowStats w;
+  w.seconds = seconds;
+  w.per_stream.assign(streams, 0.0);
+  std::vector<double> latencies;
+  double device_ms = 0;
+  for (const Completion& c : done) {
+    if (!c.ok) {
+      ++w.errors;
+      continue;
+    }
+    ++w.frames;
+    w.per_stream[c.stream] += 1;
+    latencies.push_back(c.timings.round_trip_ms);
+    w.queue += c.timings.queue_ms;
+    w.preprocess += c.timings.preprocess_ms;
+    w.inference += c.timings.inference_ms;
+    w.postprocess += c.timings.postprocess_ms;
+    w.server += c.timings.server_ms;
+    w.batch += c.timings.batch_size;
+    // A batch's run is shared by its frames: each carries 1 / batch of it.
+    if (c.timings.batch_size > 0) device_ms += c.timings.inference_ms / c.timings.batch_size;
+  }
+  if (w.frames > 0) {
+    const double n = static_cast<double>(w.frames);
+    for (double* m : {&w.queue, &w.preprocess, &w.inference, &w.postprocess, &w.server, &w.batch}) {
+      *m /= n;
+    }
+    double sum = 0;
+    for (double l : latencies) sum += l;
+    w.mean_latency = sum / n;
+  }
+  w.p50 = Percentile(latencies, 50);
+  w.p90 = Percentile(latencies, 90);
+  w.p99 = Percentile(latencies, 99);
+  w.throughput = w.frames / seconds;
+  for (double& s : w.per_stream) s /= seconds;
+  w.device_busy = device_ms / (seconds * 1000.0);
+  w.network_fps = device_ms > 0 ? w.frames / (device_ms / 1000.0) : 0;
+  return w;
+}
+
+// perf_analyzer's rule: the last three windows agree (throughput and p50 latency each within
+// the stability band of their mean).
+bool Stable(const std::vector<WindowStats>& w, double percent) {
+  if (w.size() < 3) return false;
+  auto within = [&](auto get) {
+    double mean = 0;
+    for (size_t i = w.size() - 3; i < w.size(); ++i) mean += get(w[i]) / 3.0;
+    if (mean <= 0) return false;
+    for (size_t i = w.size() - 3; i < w.size(); ++i) {
+      if (std::abs(get(w[i]) - mean) > percent / 100.0 * mean) return false;
+    }
+    return true;
+  };
+  return within([](const WindowStats& s) { return s.throughput; }) &&
+         within([](const WindowStats& s) { return s.p50; });
+}
+
+JsonValue ToJson(const WindowStats& w) {
+  JsonValue j;
+  j.Set("seconds", w.seconds);
+  j.Set("frames", w.frames);
+  j.Set("errors", w.errors);
+  j.Set("throughput_fps", w.throughput);
+  j.Set("per_stream_fps", JsonValue::FromVector(w.per_stream));
+  const auto [lo, hi] = std::minmax_element(w.per_stream.begin(), w.per_stream.end());
+  j.Set("slowest_over_fastest", *hi > 0 ? *lo / *hi : 0.0);
+  JsonValue lat;
+  lat.Set("p50", w.p50);
+  lat.Set("p90", w.p90);
+  lat.Set("p99", w.p99);
+  lat.Set("mean", w.mean_latency);
+  j.Set("latency_ms", std::move(lat));
+  JsonValue server;
+  server.Set("queue", w.queue);
+  server.Set("preprocess", w.preprocess);
+  server.Set("inference", w.inference);
+  server.Set("postprocess", w.postprocess);
+  server.Set("total", w.server);
+  j.Set("server_ms", std::move(server));
+  j.Set("mean_batch_size", w.batch);
+  j.Set("network_busy", w.device_busy);
+  j.Set("network_fps", w.network_fps);
+  return j;
+}
+
+void PrintReport(const WindowStats& w, std::ostream& os) {
+  const auto [lo, hi] = std::minmax_element(w.per_stream.begin(), w.per_stream.end());
+  std::vector<std::string> per;
+  for (double s : w.per_stream) per.push_back(absl::StrFormat("%.3f", s));
+  os << absl::StrFormat("throughput  %.3f frames/s (per stream %s; slowest/fastest %.3f)\n",
+                        w.throughput, absl::StrJoin(per, " "), *hi > 0 ? *lo / *hi : 0.0);
+  os << absl::StrFormat("latency     p50 %.1f ms, p90 %.1f ms, p99 %.1f ms (round trip)\n", w.p50,
+                        w.p90, w.p99);
+  os << absl::StrFormat(
+      "server      queue %.1f ms, preprocess %.1f ms, inference %.1f ms (batch %.2f), "
+      "postprocess %.1f ms\n",
+      w.queue, w.preprocess, w.inference, w.batch, w.postprocess);
+  os << absl::StrFormat(
+      "network     busy %.1f %% of the time; %.3f frames/s while it runs\n", 100 * w.device_busy,
+      w.network_fps);
+  if (w.errors > 0) os << "errors      " << w.errors << " frames answered with an error\n";
+}
+
+int RunBench(const BenchFlags& f) {
+  if (absl::Status st = f.backend.Validate(); !st.ok()) return Fail(st);
+  if (f.fps > 0 && f.max) {
+    return Fail(absl::InvalidArgumentError("--fps and --max exclude each other"));
+  }
+  Intrinsics k(f.fx, f.fy);
+  if (absl::Status st = ValidateIntrinsics(k); !st.ok()) return Fail(st);
+  // Real frames, decoded once up front so the client's decoding never limits the load.
+  auto source = FrameSource::Open(f.video);
+  if (!source.ok()) return Fail(source.status());
+  std::vector<cv::Mat> frames;
+  while (static_cast<int>(frames.size()) < f.frames) {
+    auto frame = (*source)->Read();
+    if (!frame.ok()) return Fail(frame.status());
+    if (!frame->has_value()) break;
+    frames.push_back((*frame)->image);
+  }
+  if (frames.empty()) return Fail(absl::InvalidArgumentError(f.video + ": no frames"));
+
+  auto backend = StartBackend(f.backend);
+  if (!backend.ok()) return Fail(backend.status());
+  InstallInterruptHandlers();
+
+  Recorder recorder;
+  std::vector<std::unique_ptr<DepthSession>> sessions;
+  for (int s = 0; s < f.streams; ++s) {
+    SessionOptions options = f.backend.Session();
+    options.on_result = [&recorder, s](DepthResult r) {
+      Completion c;
+      c.at = Clock::now();
+      c.stream = s;
+      c.ok = r.ok();
+      c.timings = r.timings;
+      if (!r.ok()) recorder.NoteError(std::string(r.status.message()));
+      recorder.Add(std::move(c));
+    };
+    auto session = backend->first->OpenSession(options);
+    if (!session.ok()) return Fail(session.status());
+    sessions.push_back(std::move(*session));
+  }
+
+  std::atomic<bool> stop{false};
+  std::vector<std::thread> senders;
+  const Clock::time_point start = Clock::now();
+  for (int s = 0; s < f.streams; ++s) {
+    senders.emplace_back([&, s] {
+      // Streams start at different frames, so batches mix different images.
+      size_t next = static_cast<size_t>(s) * frames.size() / f.streams;
+      for (int64_t n = 0; !stop.load(); ++n) {
+        if (f.fps > 0) {
+          const auto due = start + std::chrono::duration_cast<Clock::duration>(
+                                       std::chrono::duration<double>(n / f.fps));
+          while (!stop.load() && Clock::now() < due) {
+            std::this_thread::sleep_for(
+                std::min<Clock::duration>(due - Clock::now(), std::chrono::milliseconds(50)));
+          }
+          if (stop.load()) break;
+        }
+        DepthFrame frame;
+        frame.image = frames[next++ % frames.size()];
+        frame.intrinsics = k;
+        auto sent = sessions[s]->Send(frame);
+        if (!sent.ok()) {
+          if (!stop.load()) recorder.NoteError(std::string(sent.status().message()));
+          break;
+        }
+      }
+    });
+  }
+
+  // Warm-up: the first window is not measured (first batches, the heap growing).
+  const auto window = std::chrono::duration_cast<Clock::duration>(
+      std::chrono::duration<double>(f.seconds));
+  std::vector<WindowStats> windows;
+  Clock::time_point window_start = start + window;
+  bool stable = false, interrupted = false;
+  std::string failure;
+  while (static_cast<int>(windows.size()) < f.max_windows) {
+    const Clock::time_point window_end = window_start + window;
+    while (Clock::now() < window_end) {
+      if (InterruptCount() > 0) {
+        interrupted = true;
+        break;
+      }
+      std::this_thread::sleep_for(std::chrono::milliseconds(50));
+    }
+    if (interrupted) break;
+    windows.push_back(Summarize(recorder.Between(window_start, window_end), f.seconds, f.streams));
+    const WindowStats& w = windows.back();
+    std::cerr << absl::StrFormat("sm4depth: window %d: %.3f frames/s, p50 %.1f ms\n",
+                                 windows.size(), w.throughput, w.p50);
+    if (w.frames == 0) {
+      failure = recorder.FirstError().empty()
+                    ? absl::StrCat("no frame answered in a window of ", f.seconds,
+                                   " s: use a longer --seconds")
+                    : recorder.FirstError();
+      break;
+    }
+    window_start = window_end;
+    if (Stable(windows, f.stability_percent)) {
+      stable = true;
+      break;
+    }
+  }
+  stop.store(true);
+  for (auto& s : sessions) s->Cancel();
+  for (auto& t : senders) t.join();
+  for (auto& s : sessions) (void)s->Close();
+
+  // The result: the last three windows together (or what there is).
+  const size_t used = std::min<size_t>(windows.size(), 3);
+  WindowStats result;
+  if (used > 0) {
+    result = Summarize(recorder.Between(window_start - used * window, window_start),
+                       used * f.seconds, f.streams);
+  }
+  const std::string mode =
+      f.fps > 0 ? absl::StrFormat("%.3g frames/s per stream", f.fps) : std::string("max load");
+  std::cout << absl::StrFormat(
+      "sm4depth bench: %s; %d stream%s, %s, window %d, windows of %.3g s: %s\n",
+      backend->second.where, f.streams, f.streams == 1 ? "" : "s", mode, f.backend.window,
+      f.seconds,
+      stable ? absl::StrFormat("stable after %d windows (last 3 within %.3g %%)", windows.size(),
+                               f.stability_percent)
+             : absl::StrFormat("NOT stable in %d windows", windows.size()));
+  if (used > 0) PrintReport(result, std::cout);
+
+  if (!f.json.empty()) {
+    JsonValue j;
+    j.Set("backend", backend->second.where);
+    j.Set("variant", backend->second.variant);
+    j.Set("random_weights", backend->second.random_weights);
+    j.Set("device", backend->second.device);
+    j.Set("precision", backend->second.precision);
+    j.Set("video", f.video);
+    j.Set("streams", f.streams);
+    j.Set("mode", f.fps > 0 ? "fps" : "max");
+    if (f.fps > 0) j.Set("fps_per_stream", f.fps);
+    j.Set("window_frames", f.backend.window);
+    j.Set("max_batch_size", f.backend.max_batch_size);
+    j.Set("window_seconds", f.seconds);
+    j.Set("stability_percent", f.stability_percent);
+    j.Set("stable", stable);
+    JsonValue::Array all;
+    for (const WindowStats& w : windows) all.push_back(ToJson(w));
+    j.Set("windows", JsonValue(std::move(all)));
+    if (used > 0) j.Set("result", ToJson(result));
+    const std::string text = j.Dump(2) + "\n";
+    if (f.json == "-") {
+      std::cout << text;
+    } else if (absl::Status st = WriteFileAtomically(f.json, text); !st.ok()) {
+      return Fail(st);
+    }
+  }
+  if (interrupted) {
+    std::cerr << "sm4depth: interrupted after " << windows.size() << " windows\n";
+    return kExitInterrupted;
+  }
+  if (!failure.empty()) return Fail(absl::UnavailableError(failure));
+  if (result.errors > 0) {
+    return Fail(absl::InternalError(absl::StrCat(result.errors, " frames failed, the first: ",
+                                                 recorder.FirstError())));
+  }
+  if (!stable) {
+    return Fail(absl::DeadlineExceededError(absl::StrFormat(
+        "no stable measurement in %d windows of %.3g s (the last 3 differ by more than %.3g %%): "
+        "use longer --seconds or more --max-windows",
+        windows.size(), f.seconds, f.stability_percent)));
+  }
+  return kExitOk;
+}
+
+}  // namespace
+
+std::function<int()> AddBenchCommand(CLI::App& app) {
+  auto f = std::make_shared<BenchFlags>();
+  CLI::App* cmd = app.add_subcommand(
+      "bench",
+      "load generator: streams of real frames at a rate or as fast as possible, measured in "
+      "fixed windows until three agree (as Triton's perf_analyzer does)");
+  cmd->add_option("--video", f->video, "frames to send (decoded once, looped)")
+      ->capture_default_str();
+  cmd->add_option("--frames", f->frames, "how many of the video's frames to loop over")
+      ->check(CLI::PositiveNumber)
+      ->capture_default_str();
+  cmd->add_option("--fx", f->fx, "focal length in pixels of the frames")->capture_default_str();
+  cmd->add_option("--fy", f->fy, "focal length in pixels of the frames")->capture_default_str();
+  cmd->add_option("--streams", f->streams, "concurrent sessions")
+      ->check(CLI::Range(1, 1024))
+      ->capture_default_str();
+  auto* fps = cmd->add_option("--fps", f->fps, "frames per second per stream (open loop)")
+                  ->check(CLI::PositiveNumber);
+  auto* max = cmd->add_flag("--max", f->max,
+                            "as fast as each stream's window allows (closed loop; the default)");
+  fps->excludes(max);
+  cmd->add_option("--seconds", f->seconds, "length of each measurement window")
+      ->check(CLI::PositiveNumber)
+      ->capture_default_str();
+  cmd->add_option("--max-windows", f->max_windows, "give up after this many windows")
+      ->check(CLI::Range(3, 1000))
+      ->capture_default_str();
+  cmd->add_option("--stability", f->stability_percent,
+                  "percent within which the last three windows must agree")
+      ->check(CLI::PositiveNumber)
+      ->capture_default_str();
+  cmd->add_option("--json", f->json, "also write the figures as JSON to this file ('-': stdout)");
+  f->backend.Add(cmd);
+  return [f] { return RunBench(*f); };
+}
+
+}  // namespace sm4depth::cli

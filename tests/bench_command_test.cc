@@ -1,0 +1,134 @@
+// `sm4depth bench` end to end: in process and through a server, open and closed loop, the
+// stability rule (and its failure), the JSON, and bad arguments. Uses the tiny variant's seeded
+// random weights and opencv-doc's vtest.avi, the command's default frames.
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <fstream>
+#include <string>
+
+#include "server_process.h"
+#include "sm4depth/json.h"
+#include "test_support.h"
+
+namespace sm4depth {
+namespace {
+
+const std::string kVideo = "/usr/share/doc/opencv-doc/examples/data/vtest.avi";
+
+#define REQUIRE_VTEST()                                                               \
+  if (!std::ifstream(kVideo).good()) {                                                \
+    GTEST_SKIP() << kVideo << " not found (Debian's opencv-doc): bench tests skipped"; \
+  }
+
+struct BenchRun {
+  int code = 0;
+  std::string output;
+  JsonValue json;
+};
+
+BenchRun Bench(const std::string& args, const std::string& name) {
+  BenchRun r;
+  const std::string json = testing::MakeTempDir("bench") + "/" + name + ".json";
+  r.code = testing::RunCommand("env -u SM4DEPTH_CHECKPOINT " + testing::BinaryDir() +
+                                   "/sm4depth bench " + args + " --json " + json,
+                               &r.output);
+  if (std::ifstream(json).good()) {
+    auto parsed = ParseJson(testing::ReadFileBytes(json));
+    EXPECT_TRUE(parsed.ok()) << parsed.status();
+    if (parsed.ok()) r.json = std::move(*parsed);
+  }
+  return r;
+}
+
+double Num(const JsonValue& j, const char* a, const char* b = nullptr) {
+  const JsonValue* v = j.Find(a);
+  if (v && b) v = v->Find(b);
+  EXPECT_TRUE(v != nullptr) << a << (b ? std::string(".") + b : "");
+  return v ? v->as_double() : -1;
+}
+
+void ExpectSaneResult(const JsonValue& result, int streams) {
+  EXPECT_GT(Num(result, "frames"), 0);
+  EXPECT_EQ(Num(result, "errors"), 0);
+  EXPECT_EQ(result.Find("per_stream_fps")->as_array().size(), static_cast<size_t>(streams));
+  const double p50 = Num(result, "latency_ms", "p50"), p90 = Num(result, "latency_ms", "p90"),
+               p99 = Num(result, "latency_ms", "p99");
+  EXPECT_GT(p50, 0);
+  EXPECT_LE(p50, p90);
+  EXPECT_LE(p90, p99);
+  // The round trip holds the server's own time, which holds the network's.
+  EXPECT_GE(Num(result, "latency_ms", "mean"), Num(result, "server_ms", "total"));
+  EXPECT_GE(Num(result, "server_ms", "total"), Num(result, "server_ms", "inference"));
+  EXPECT_GT(Num(result, "server_ms", "preprocess"), 0);
+  EXPECT_GT(Num(result, "server_ms", "postprocess"), 0);
+  EXPECT_GE(Num(result, "mean_batch_size"), 1.0);
+}
+
+TEST(BenchCommand, InProcessClosedLoopIsStableAndKeepsTheNetworkBusy) {
+  REQUIRE_VTEST();
+  BenchRun r = Bench("--random-weights tiny:5 --streams 2 --seconds 1.5", "in_process");
+  ASSERT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find("stable after"), std::string::npos) << r.output;
+  EXPECT_NE(r.output.find("throughput"), std::string::npos) << r.output;
+  EXPECT_TRUE(r.json.Find("stable")->as_bool());
+  EXPECT_EQ(r.json.Find("backend")->as_string(), "in process");
+  EXPECT_EQ(r.json.Find("mode")->as_string(), "max");
+  EXPECT_GE(r.json.Find("windows")->as_array().size(), 3u);
+  const JsonValue& result = *r.json.Find("result");
+  ExpectSaneResult(result, 2);
+  // Two streams with a window of 4 each: the network never waits for a frame.
+  EXPECT_GE(Num(result, "network_busy"), 0.95);
+  EXPECT_NEAR(Num(result, "throughput_fps"), Num(result, "network_fps"),
+              0.05 * Num(result, "network_fps"));
+}
+
+TEST(BenchCommand, FourStreamsThroughAServerShareItFairly) {
+  REQUIRE_VTEST();
+  testing::ServerProcess server({"--random-weights", "tiny:5", "--max-batch-size", "4"}, "bench");
+  ASSERT_TRUE(server.ok()) << server.log();
+  BenchRun r = Bench("--server " + server.address() + " --streams 4 --seconds 3", "server");
+  ASSERT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.json.Find("backend")->as_string(), "in process");
+  const JsonValue& result = *r.json.Find("result");
+  ExpectSaneResult(result, 4);
+  EXPECT_GE(Num(result, "network_busy"), 0.95);
+  // No stream starved: per-stream throughput within 10 % of each other.
+  EXPECT_GE(Num(result, "slowest_over_fastest"), 0.9) << r.output;
+}
+
+TEST(BenchCommand, FixedRateIsHeld) {
+  REQUIRE_VTEST();
+  // 4 frames/s is well under what the tiny network does here (about 12).
+  BenchRun r = Bench("--random-weights tiny:5 --fps 4 --seconds 2.5", "rate");
+  ASSERT_EQ(r.code, 0) << r.output;
+  EXPECT_EQ(r.json.Find("mode")->as_string(), "fps");
+  const JsonValue& result = *r.json.Find("result");
+  ExpectSaneResult(result, 1);
+  EXPECT_NEAR(Num(result, "throughput_fps"), 4.0, 0.4);
+  EXPECT_LT(Num(result, "network_busy"), 0.9);
+}
+
+TEST(BenchCommand, NoStableMeasurementIsAFailureWithTheWindowsReported) {
+  REQUIRE_VTEST();
+  BenchRun r = Bench("--random-weights tiny:5 --seconds 1 --max-windows 3 --stability 0.0001",
+                "unstable");
+  EXPECT_EQ(r.code, 1) << r.output;
+  EXPECT_NE(r.output.find("no stable measurement in 3 windows"), std::string::npos) << r.output;
+  EXPECT_FALSE(r.json.Find("stable")->as_bool());
+  EXPECT_EQ(r.json.Find("windows")->as_array().size(), 3u);
+}
+
+TEST(BenchCommand, BadArgumentsGiveOneLineAndExitCode2) {
+  for (const char* args : {"--fps 2 --max", "--streams 0", "--seconds 0", "--video /no/such.avi",
+                           "--fx -1", "--max-windows 2"}) {
+    std::string output;
+    const int code = testing::RunCommand(
+        testing::BinaryDir() + "/sm4depth bench --random-weights tiny " + std::string(args), &output);
+    EXPECT_EQ(code, 2) << args << "\n" << output;
+    EXPECT_EQ(std::count(output.begin(), output.end(), '\n'), 1) << args << "\n" << output;
+  }
+}
+
+}  // namespace
+}  // namespace sm4depth
