@@ -1,6 +1,6 @@
 find_package(benchmark REQUIRED)
 add_executable(bench_forward bench_forward.cc)
-target_link_libraries(bench_forward PRIVATE sm4depth_core benchmark::benchmark)
+target_link_libraries(bench_forward PRIVATE sm4depth_core benchmark::benchmark absl::strings)
 add_executable(bench_frame_processing bench_frame_processing.cc)
 target_link_libraries(bench_frame_processing PRIVATE sm4depth_service benchmark::benchmark)
 # Profiling aid (not a benchmark): includes LibTorch directly.

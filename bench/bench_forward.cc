@@ -1,8 +1,12 @@
-// The base07 forward at 424 x 564 on the CPU, random weights built in memory, all cores.
+// The base07 forward at 424 x 564, random weights built in memory, all cores.
 //   build/bin/bench_forward --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
-// One network pass per repetition; reports the median, min and max of seconds per frame
-// (batch 1 and 2, fp32 and bf16) as "s_per_frame". SM4DEPTH_BENCH_VARIANT picks another
-// variant (e.g. tiny); --benchmark_filter='bf16:1' runs bf16 alone.
+// One network pass per repetition; reports the median, min and max of seconds per frame as
+// "s_per_frame", for batch 1 and 2 in fp32 and (on CPUs with AVX512-BF16 or AMX) bf16.
+// --benchmark_filter='bf16' runs bf16 alone. The environment picks other cases:
+//   SM4DEPTH_BENCH_VARIANT     another variant or seed (e.g. tiny, base07:3)
+//   SM4DEPTH_BENCH_DEVICE      cpu (default), cuda, cuda:N
+//   SM4DEPTH_BENCH_BATCHES     batch sizes, e.g. 1,4,8,16 (default 1,2)
+//   SM4DEPTH_BENCH_PRECISIONS  e.g. fp32,fp16,bf16 (default fp32,bf16)
 #include <benchmark/benchmark.h>
 
 #include <algorithm>
@@ -11,22 +15,31 @@
 #include <map>
 #include <memory>
 #include <string>
+#include <vector>
 
 #include <opencv2/core.hpp>
 
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_split.h"
 #include "sm4depth/depth_model.h"
 
 namespace {
 
-// One model per precision, built on first use (both share the process's heap settings).
+std::string Env(const char* name, const char* fallback) {
+  const char* v = std::getenv(name);
+  return v && *v ? v : fallback;
+}
+
+// One model per precision, built on first use (they share the process's heap settings).
 sm4depth::DepthModel* Model(sm4depth::Precision precision) {
   static std::map<sm4depth::Precision, std::unique_ptr<sm4depth::DepthModel>> models;
   auto& model = models[precision];
   if (!model) {
-    const char* spec = std::getenv("SM4DEPTH_BENCH_VARIANT");
     sm4depth::ModelOptions options;
+    options.device = Env("SM4DEPTH_BENCH_DEVICE", "cpu");
     options.precision = precision;
-    auto m = sm4depth::DepthModel::CreateRandom(spec ? spec : "base07:0", options);
+    auto m = sm4depth::DepthModel::CreateRandom(Env("SM4DEPTH_BENCH_VARIANT", "base07:0"), options);
     if (!m.ok()) {
       std::cerr << m.status() << "\n";
       std::exit(1);
@@ -36,15 +49,8 @@ sm4depth::DepthModel* Model(sm4depth::Precision precision) {
   return model.get();
 }
 
-void BM_Forward(benchmark::State& state) {
-  const int batch = static_cast<int>(state.range(0));
-  const bool bf16 = state.range(1) != 0;
-  if (bf16 && !sm4depth::CpuSupportsBf16()) {
-    state.SkipWithError("this CPU has neither AVX512-BF16 nor AMX");
-    return;
-  }
-  sm4depth::DepthModel* model =
-      Model(bf16 ? sm4depth::Precision::kBFloat16 : sm4depth::Precision::kFloat32);
+void Forward(benchmark::State& state, sm4depth::Precision precision, int batch) {
+  sm4depth::DepthModel* model = Model(precision);
   cv::Mat image(sm4depth::kAlignedHeight, sm4depth::kAlignedWidth, CV_32FC3);
   cv::randu(image, 0.0f, 1.0f);
   std::vector<cv::Mat> batch_images(batch, image);
@@ -55,7 +61,7 @@ void BM_Forward(benchmark::State& state) {
     if (!warm.ok()) state.SkipWithError(std::string(warm.status().message()).c_str());
   }
   for (auto _ : state) {
-    auto r = model->Predict(batch_images);
+    auto r = model->Predict(batch_images);  // copies the depth back: synchronous on CUDA too
     benchmark::DoNotOptimize(r);
   }
   state.counters["s_per_frame"] = benchmark::Counter(
@@ -63,23 +69,50 @@ void BM_Forward(benchmark::State& state) {
                                       benchmark::Counter::kInvert);
   state.counters["threads"] = model->info().threads;
 }
-BENCHMARK(BM_Forward)
-    ->ArgNames({"batch", "bf16"})
-    ->Args({1, 0})
-    ->Args({2, 0})
-    ->Args({1, 1})
-    ->Args({2, 1})
-    ->Unit(benchmark::kSecond)
-    ->UseRealTime()
-    ->Iterations(1)
-    ->ComputeStatistics("min",
-                        [](const std::vector<double>& v) {
-                          return *std::min_element(v.begin(), v.end());
-                        })
-    ->ComputeStatistics("max", [](const std::vector<double>& v) {
-      return *std::max_element(v.begin(), v.end());
-    });
 
 }  // namespace
 
-BENCHMARK_MAIN();
+int main(int argc, char** argv) {
+  const bool cpu = Env("SM4DEPTH_BENCH_DEVICE", "cpu") == "cpu";
+  std::vector<int> batches;
+  for (absl::string_view b : absl::StrSplit(Env("SM4DEPTH_BENCH_BATCHES", "1,2"), ',')) {
+    int n = 0;
+    if (!absl::SimpleAtoi(b, &n) || n < 1) {
+      std::cerr << "SM4DEPTH_BENCH_BATCHES: bad batch size '" << b << "'\n";
+      return 2;
+    }
+    batches.push_back(n);
+  }
+  for (absl::string_view name :
+       absl::StrSplit(Env("SM4DEPTH_BENCH_PRECISIONS", "fp32,bf16"), ',')) {
+    auto precision = sm4depth::ParsePrecision(name);
+    if (!precision.ok()) {
+      std::cerr << "SM4DEPTH_BENCH_PRECISIONS: " << precision.status().message() << "\n";
+      return 2;
+    }
+    if (cpu && *precision == sm4depth::Precision::kBFloat16 && !sm4depth::CpuSupportsBf16()) {
+      std::cerr << "bench_forward: this CPU has neither AVX512-BF16 nor AMX: bf16 left out\n";
+      continue;
+    }
+    for (int batch : batches) {
+      auto* b = benchmark::RegisterBenchmark(
+          absl::StrCat("BM_Forward/", name, "/batch:", batch).c_str(),
+          [p = *precision, batch](benchmark::State& s) { Forward(s, p, batch); });
+      b->Unit(benchmark::kSecond)
+          ->UseRealTime()
+          ->Iterations(1)
+          ->ComputeStatistics("min",
+                              [](const std::vector<double>& v) {
+                                return *std::min_element(v.begin(), v.end());
+                              })
+          ->ComputeStatistics("max", [](const std::vector<double>& v) {
+            return *std::max_element(v.begin(), v.end());
+          });
+    }
+  }
+  benchmark::Initialize(&argc, argv);
+  if (benchmark::ReportUnrecognizedArguments(argc, argv)) return 1;
+  benchmark::RunSpecifiedBenchmarks();
+  benchmark::Shutdown();
+  return 0;
+}

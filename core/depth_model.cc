@@ -1,5 +1,6 @@
 #include "sm4depth/depth_model.h"
 
+#include <ATen/Context.h>
 #include <ATen/Parallel.h>
 #include <malloc.h>
 #include <c10/core/InferenceMode.h>
@@ -196,6 +197,12 @@ absl::StatusOr<std::unique_ptr<DepthModel::Impl>> BuildImpl(const NetworkConfig&
   impl->info.input_height = options.input_height;
   impl->info.input_width = options.input_width;
   impl->info.threads = ApplyThreads(options.threads);
+  if (device->is_cuda() && options.precision == Precision::kFloat32) {
+    // fp32 means fp32: cuDNN's convolutions would otherwise run in TF32 (10 mantissa bits) by
+    // default, and fp32 parity with the authors' network would be lost. Process-wide.
+    at::globalContext().setAllowTF32CuDNN(false);
+    at::globalContext().setAllowTF32CuBLAS(false);
+  }
   if (options.retain_freed_memory) RetainFreedMemory();
   impl->info.range_domain_upper_bounds_m = RangeDomainUpperBounds(config.range_domains);
   try {
@@ -310,14 +317,18 @@ absl::StatusOr<std::vector<DepthPrediction>> DepthModel::Predict(
   try {
     c10::InferenceMode guard;
     const int64_t h = info.input_height, w = info.input_width;
-    auto input = torch::empty({batch, 3, h, w}, torch::kFloat32);
+    // On CUDA the batch is built in pinned (page-locked) host memory, from LibTorch's caching
+    // host allocator, so the copy to the device is one asynchronous DMA.
+    const bool cuda = impl_->device.is_cuda();
+    auto input = torch::empty({batch, 3, h, w},
+                              torch::TensorOptions().dtype(torch::kFloat32).pinned_memory(cuda));
     float* base = input.data_ptr<float>();
     const size_t per_image = static_cast<size_t>(3 * h * w);
     for (size_t i = 0; i < aligned.size(); ++i) {
       NormalizeToChw(aligned[i], base + i * per_image, false);
       if (mirror_slot[i] >= 0) NormalizeToChw(aligned[i], base + mirror_slot[i] * per_image, true);
     }
-    NetworkOutput out = impl_->net->forward(input.to(impl_->device));
+    NetworkOutput out = impl_->net->forward(input.to(impl_->device, /*non_blocking=*/cuda));
     auto depth = out.depth.to(torch::kCPU).contiguous();
     auto centers = out.bin_centers.to(torch::kCPU);
     auto probs = out.domain_probabilities.to(torch::kCPU);

@@ -116,7 +116,10 @@ class CheckpointParity : public ::testing::TestWithParam<std::string> {};
 TEST_P(CheckpointParity, ReproducesEveryReferenceOutput) {
   SM4DEPTH_REQUIRE_FIXTURE(dir);
   std::cout << GetParam() << ":\n";
-  auto model = DepthModel::Load(dir + "/" + GetParam(), ModelOptions{});
+  ModelOptions options;
+  options.device = testing::TestDevice();
+  std::cout << "device " << options.device << "\n";
+  auto model = DepthModel::Load(dir + "/" + GetParam(), options);
   ASSERT_TRUE(model.ok()) << model.status();
   EXPECT_EQ((*model)->info().variant, "tiny");
   EXPECT_EQ((*model)->info().config.range_domains, 4);

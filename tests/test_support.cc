@@ -26,6 +26,11 @@ std::optional<std::string> ParityFixtureDir() {
   return std::nullopt;
 }
 
+std::string TestDevice() {
+  const char* d = std::getenv("SM4DEPTH_TEST_DEVICE");
+  return d && *d ? d : "cpu";
+}
+
 std::string ReadFileBytes(const std::string& path) {
   std::ifstream f(path, std::ios::binary);
   EXPECT_TRUE(f.good()) << "cannot read " << path;

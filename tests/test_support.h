@@ -48,6 +48,10 @@ double MaxAbsDiff(const float* a, const float* b, size_t n);
 bool WaitForCondition(const std::function<bool()>& pred,
                       std::chrono::milliseconds timeout = std::chrono::seconds(30));
 
+// The device the network tests run on: $SM4DEPTH_TEST_DEVICE (tests/gpu/run.sh sets cuda), else
+// cpu.
+std::string TestDevice();
+
 // The directory holding the built binaries (sm4depth, sm4depth-server).
 std::string BinaryDir();
 // Runs a command through /bin/sh; returns the exit code and captures stdout+stderr.
