@@ -7,6 +7,7 @@
 //   SM4DEPTH_BENCH_DEVICE      cpu (default), cuda, cuda:N
 //   SM4DEPTH_BENCH_BATCHES     batch sizes, e.g. 1,4,8,16 (default 1,2)
 //   SM4DEPTH_BENCH_PRECISIONS  e.g. fp32,fp16,bf16 (default fp32,bf16)
+//   SM4DEPTH_BENCH_IMAGE       an image file to align (fx = fy = 700) and run instead of noise
 #include <benchmark/benchmark.h>
 
 #include <algorithm>
@@ -23,6 +24,8 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
 #include "sm4depth/depth_model.h"
+#include "sm4depth/fov_alignment.h"
+#include "sm4depth/image_decode.h"
 
 namespace {
 
@@ -53,6 +56,19 @@ void Forward(benchmark::State& state, sm4depth::Precision precision, int batch) 
   sm4depth::DepthModel* model = Model(precision);
   cv::Mat image(sm4depth::kAlignedHeight, sm4depth::kAlignedWidth, CV_32FC3);
   cv::randu(image, 0.0f, 1.0f);
+  if (const std::string path = Env("SM4DEPTH_BENCH_IMAGE", ""); !path.empty()) {
+    auto raw = sm4depth::ReadImageFile(path, sm4depth::kDefaultMaxFramePixels);
+    auto alignment = raw.ok() ? sm4depth::ComputeFovAlignment(raw->cols, raw->rows, {700, 700})
+                              : absl::StatusOr<sm4depth::FovAlignment>(raw.status());
+    auto aligned = alignment.ok()
+                       ? sm4depth::AlignImage(*raw, sm4depth::PixelOrder::kBgr, *alignment)
+                       : absl::StatusOr<cv::Mat>(alignment.status());
+    if (!aligned.ok()) {
+      state.SkipWithError(std::string(aligned.status().message()).c_str());
+      return;
+    }
+    image = *aligned;
+  }
   std::vector<cv::Mat> batch_images(batch, image);
   // The first runs grow the heap (page faults cost milliseconds per MiB on these machines):
   // not the steady state a service runs in.

@@ -162,16 +162,25 @@ c10::ScalarType LowType(Precision p) {
   return p == Precision::kFloat16 ? torch::kHalf : torch::kBFloat16;
 }
 
+}  // namespace
+
 void RetainFreedMemory() {
   static const bool done = [] {
     // Serve every allocation from the heap (no per-allocation mmap) and never trim it, so the
     // steady state of repeated forwards touches no fresh pages.
     mallopt(M_MMAP_MAX, 0);
     mallopt(M_TRIM_THRESHOLD, 1 << 30);
+    // TRAP: one heap for every thread. glibc gives other threads their own arenas, whose heaps
+    // are given back to the OS as they shrink whatever the trim threshold; the service runs the
+    // network on its device thread, and with a second frame in flight the base07 bf16 forward
+    // took 770 ms there instead of 604 (fresh pages again). With one arena: 642 ms.
+    mallopt(M_ARENA_MAX, 1);
     return true;
   }();
   (void)done;
 }
+
+namespace {
 
 int ApplyThreads(int requested) {
   // LibTorch's intra-op pool defaults to one thread on these machines (SPEED.md): set it.
@@ -229,6 +238,10 @@ absl::Status Finish(DepthModel::Impl& impl) {
 }
 
 }  // namespace
+
+absl::Status CheckModelOptions(const ModelOptions& options) {
+  return ResolveDevice(options).status();
+}
 
 absl::StatusOr<std::unique_ptr<DepthModel>> DepthModel::Load(const std::string& checkpoint,
                                                              const ModelOptions& options) {

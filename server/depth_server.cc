@@ -17,6 +17,14 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
   if (!policy.ok()) return policy.status();
   auto precision = ParsePrecision(options.precision);
   if (!precision.ok()) return precision.status();
+  {
+    // Device and precision refused at start-up, before anything listens or loads.
+    ModelOptions mo;
+    mo.device = options.device;
+    mo.precision = *precision;
+    mo.threads = options.threads;
+    if (absl::Status st = CheckModelOptions(mo); !st.ok()) return st;
+  }
   if (options.max_batch_size < 1 || options.max_batch_size > 64) {
     return absl::InvalidArgumentError("--max-batch-size must be 1..64");
   }

@@ -10,6 +10,7 @@
 #include "spdlog/pattern_formatter.h"
 #include "spdlog/sinks/stdout_sinks.h"
 #include "spdlog/spdlog.h"
+#include "sm4depth/depth_model.h"
 
 namespace {
 
@@ -55,6 +56,8 @@ void ConfigureLogging(const std::string& format) {
 }  // namespace
 
 int main(int argc, char** argv) {
+  // Before any thread starts: the network's heap settings (one arena; see depth_model.h).
+  sm4depth::RetainFreedMemory();
   sm4depth::server::ServerOptions o;
   std::string log_format = "text";
   CLI::App app{"sm4depth-server: streaming monocular metric depth (SM4Depth) over gRPC"};

@@ -617,11 +617,24 @@ TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
   for (const std::string args : {"--random-weights huge07", "--checkpoint /etc/hostname",
                                  "--random-weights tiny --drop-policy sometimes",
                                  "--random-weights tiny --max-batch-size 0", "",
+                                 "--random-weights tiny --precision fp16",
+                                 "--random-weights tiny --precision fp8",
                                  "--config /nonexistent.toml"}) {
     std::string out;
     int rc = RunCommand(BinaryDir() + "/sm4depth-server --listen 127.0.0.1:0 " + args, &out);
     EXPECT_EQ(rc, 2) << args << ": " << out;
     EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << args << ": " << out;
+  }
+  {
+    // bf16 on a CPU without AVX512-BF16 or AMX: refused at start-up, saying why.
+    std::string out;
+    int rc = RunCommand("env SM4DEPTH_DISABLE_CPU_BF16=1 " + BinaryDir() +
+                            "/sm4depth-server --listen 127.0.0.1:0 --random-weights tiny "
+                            "--precision bf16",
+                        &out);
+    EXPECT_EQ(rc, 2) << out;
+    EXPECT_NE(out.find("needs a CPU with AVX512-BF16 or AMX"), std::string::npos) << out;
+    EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << out;
   }
   std::string help;
   EXPECT_EQ(RunCommand(BinaryDir() + "/sm4depth-server --help", &help), 0);

@@ -15,8 +15,11 @@
 #include "exit_codes.h"
 #include "offline_commands.h"
 #include "stream_commands.h"
+#include "sm4depth/depth_model.h"
 
 int main(int argc, char** argv) {
+  // Before any thread starts: the network's heap settings (one arena; see depth_model.h).
+  sm4depth::RetainFreedMemory();
   // OpenCV's own warnings (camera probing, GStreamer, FileStorage) would break the one-line
   // errors; every failure is reported here. OPENCV_LOG_LEVEL still applies when set.
   if (std::getenv("OPENCV_LOG_LEVEL") == nullptr) {

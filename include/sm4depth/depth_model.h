@@ -27,6 +27,12 @@ absl::StatusOr<Precision> ParsePrecision(absl::string_view name);
 // makes it answer no (to see the error a user of an older CPU gets).
 bool CpuSupportsBf16();
 
+// glibc heap settings for a process that runs the network: no per-allocation mmap, no trimming,
+// one arena for every thread (see core/depth_model.cc). Creating a model calls it; programs
+// call it first thing in main, before they start threads, because the arena limit only binds
+// threads that have not allocated yet.
+void RetainFreedMemory();
+
 struct ModelOptions {
   std::string device = "cpu";  // cpu, cuda, cuda:N
   // fp32; bf16 on CPUs with AVX512-BF16 or AMX and on CUDA; fp16 on CUDA. Reduced precision
@@ -37,10 +43,15 @@ struct ModelOptions {
   int input_height = kAlignedHeight;
   int input_width = kAlignedWidth;
   // Keep freed memory in the process heap instead of returning it to the OS (glibc mallopt,
-  // process-wide). TRAP: with glibc's defaults every large tensor is a fresh mmap, and the
-  // page faults of first touch made matrix products 3x slower here (55 vs 175 GFLOP/s).
+  // process-wide: RetainFreedMemory). TRAP: with glibc's defaults every large tensor is a
+  // fresh mmap, and the page faults of first touch made matrix products 3x slower here (55 vs
+  // 175 GFLOP/s).
   bool retain_freed_memory = true;
 };
+
+// The checks Load and CreateRandom make before building anything: the device exists, the
+// precision runs on it (bf16 on this CPU needs AVX512-BF16 or AMX; fp16 needs CUDA), threads.
+absl::Status CheckModelOptions(const ModelOptions& options);
 
 struct ModelInfo {
   std::string variant;     // base07, large07, tiny, custom
