@@ -7,11 +7,18 @@ target_compile_definitions(sm4depth_test_support PUBLIC
   SM4DEPTH_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
   SM4DEPTH_BINARY_DIR="${PROJECT_BINARY_DIR}/bin")
 
-# One binary per area; every test becomes its own CTest entry.
+# One binary per area; every test becomes its own CTest entry. SERIAL: the binary's tests
+# measure throughput, so CTest runs each of them alone (another test on the other core slows
+# the network several times over and no measurement settles).
 function(sm4depth_test name)
-  add_executable(${name} ${ARGN})
+  cmake_parse_arguments(ARG "SERIAL" "" "" ${ARGN})
+  add_executable(${name} ${ARG_UNPARSED_ARGUMENTS})
   target_link_libraries(${name} PRIVATE sm4depth_test_support GTest::gtest_main)
-  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 600)
+  if(ARG_SERIAL)
+    gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 600 RUN_SERIAL TRUE)
+  else()
+    gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 600)
+  endif()
 endfunction()
 
 sm4depth_test(parity_test parity_test.cc)
@@ -79,6 +86,6 @@ target_link_libraries(frei0r_host_test PRIVATE sm4depth_client_test_support
 target_compile_definitions(frei0r_host_test PRIVATE
   SM4DEPTH_FREI0R_DIR="${PROJECT_BINARY_DIR}/lib/frei0r-1")
 add_dependencies(frei0r_host_test sm4depth_frei0r sm4depth sm4depth-server)
-sm4depth_test(bench_command_test bench_command_test.cc)
+sm4depth_test(bench_command_test bench_command_test.cc SERIAL)
 target_link_libraries(bench_command_test PRIVATE sm4depth_client_test_support)
 add_dependencies(bench_command_test sm4depth sm4depth-server)

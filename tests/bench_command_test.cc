@@ -99,8 +99,11 @@ TEST(BenchCommand, FourStreamsThroughAServerShareItFairly) {
 
 TEST(BenchCommand, FixedRateIsHeld) {
   REQUIRE_VTEST();
-  // 4 frames/s is well under what the tiny network does here (about 12).
-  BenchRun r = Bench("--random-weights tiny:5 --fps 4 --seconds 2.5", "rate");
+  // 4 frames/s is well under what the tiny network does here (about 12). Open loop, a window
+  // holds 20 +- 1-2 completions, and under CI's load (another test on the other core) the
+  // latency wanders: windows of 5 s and a 25 % band, or the rule never settles (seen on a
+  // fresh machine: 2.5 s windows, 10 % band, 10 windows without three agreeing).
+  BenchRun r = Bench("--random-weights tiny:5 --fps 4 --seconds 5 --stability 25", "rate");
   ASSERT_EQ(r.code, 0) << r.output;
   EXPECT_EQ(r.json.Find("mode")->as_string(), "fps");
   const JsonValue& result = *r.json.Find("result");
