@@ -56,7 +56,8 @@ absl::StatusOr<uint64_t> OrderedSession::Send(const DepthFrame& frame, SendMode 
     }
     // The round trip counts from the frame's taking (its encoding included), not the wait for
     // room in the window before it: that wait is the caller's backpressure, not latency.
-    context.sent_at = Clock::now() - (context.sent_at - building);
+    const Clock::duration encoding = context.sent_at - building;
+    context.sent_at = Clock::now() - encoding;
     sequence = next_sequence_++;
     request->set_frame_id(sequence);
     context.sequence = sequence;

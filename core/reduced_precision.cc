@@ -5,12 +5,17 @@
 
 namespace sm4depth {
 
-LowLinear MakeLowLinear(const torch::nn::Linear& linear, c10::ScalarType type) {
+LowLinear MakeLowLinear(const torch::Tensor& weight, const torch::Tensor& bias,
+                        c10::ScalarType type) {
   torch::NoGradGuard no_grad;
   LowLinear low;
-  low.weight = linear->weight.detach().to(type).contiguous();
-  if (linear->bias.defined()) low.bias = linear->bias.detach().to(type);
+  low.weight = weight.detach().to(type).contiguous();
+  if (bias.defined()) low.bias = bias.detach().to(type);
   return low;
+}
+
+LowLinear MakeLowLinear(const torch::nn::Linear& linear, c10::ScalarType type) {
+  return MakeLowLinear(linear->weight, linear->bias, type);
 }
 
 LowConv MakeLowConv(const torch::nn::Conv2d& conv, const torch::nn::BatchNorm2d* bn,

@@ -28,6 +28,9 @@ struct LowConv {
 };
 
 LowLinear MakeLowLinear(const torch::nn::Linear& linear, c10::ScalarType type);
+// From fp32 weight (out, in) and bias (out; may be undefined), e.g. with a scale folded in.
+LowLinear MakeLowLinear(const torch::Tensor& weight, const torch::Tensor& bias,
+                        c10::ScalarType type);
 // bn may be null. With a BatchNorm (eval mode), it is folded into the copy in fp32 first:
 // w' = w * gamma / sqrt(var + eps), b' = (b - mean) * gamma / sqrt(var + eps) + beta.
 LowConv MakeLowConv(const torch::nn::Conv2d& conv, const torch::nn::BatchNorm2d* bn,

@@ -65,10 +65,7 @@ void WindowAttentionImpl::UseLowPrecision(c10::ScalarType type) {
   const int64_t c = proj_->weight.size(0);
   auto scale = torch::ones({3 * c}, qkv_->weight.options());
   scale.slice(0, 0, c).fill_(scale_);
-  auto folded = torch::nn::Linear(torch::nn::LinearOptions(c, 3 * c));
-  folded->weight.set_data(qkv_->weight.detach() * scale.unsqueeze(1));
-  folded->bias.set_data(qkv_->bias.detach() * scale);
-  qkv_low_ = MakeLowLinear(folded, type);
+  qkv_low_ = MakeLowLinear(qkv_->weight * scale.unsqueeze(1), qkv_->bias * scale, type);
   proj_low_ = MakeLowLinear(proj_, type);
 }
 

@@ -30,34 +30,24 @@ bool FusedWindowAttentionUsesBlas() {
 
 namespace {
 
+// ATen ops, any device and type. For bf16/fp16 windows (reduced precision) both products run
+// in the low type through ATen's batched matmul (oneDNN on the CPU: 0.8 ms for stage 1's 1144
+// (49 x 32) x (32 x 49) products, against 42 ms for ATen's fp32 bmm loop), and the bias and
+// softmax in fp32: low type + fp32 bias is fp32, in one pass. TRAP: ATen's bf16 softmax over
+// these 49-wide rows converts element by element, 5x slower than fp32. In reduced precision
+// the scale is folded into the q rows of the qkv weights already (scale 1 here).
 at::Tensor AtenWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, int heads,
                                double scale) {
   const int64_t bw = qkv.size(0), n = qkv.size(1), c = qkv.size(2) / 3;
   auto parts = qkv.view({bw, n, 3, heads, c / heads}).permute({2, 0, 3, 1, 4});
-  auto attn = at::matmul(parts[0] * scale, parts[1].transpose(-2, -1));
+  auto q = scale != 1.0 ? parts[0] * scale : parts[0];
+  auto attn = at::matmul(q, parts[1].transpose(-2, -1));
   const int64_t groups = bias.size(0);
   attn = (attn.view({bw / groups, groups, heads, n, n}) + bias.unsqueeze(0))
              .view({bw, heads, n, n})
-             .softmax(-1);
+             .softmax(-1)
+             .to(qkv.scalar_type());
   return at::matmul(attn, parts[2]).transpose(1, 2).reshape({bw, n, c});
-}
-
-// bf16/fp16 windows (reduced precision, any device): both products in the low type through
-// ATen's batched matmul (oneDNN on the CPU: 0.8 ms for stage 1's 1144 (49 x 32) x (32 x 49)
-// products, against 42 ms for ATen's fp32 bmm loop), the bias and softmax in fp32. The scale
-// is usually folded into the q rows of the qkv weights already (scale 1 here).
-at::Tensor LowPrecisionWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, int heads,
-                                       double scale) {
-  const int64_t bw = qkv.size(0), n = qkv.size(1), c = qkv.size(2) / 3, groups = bias.size(0);
-  auto parts = qkv.view({bw, n, 3, heads, c / heads}).permute({2, 0, 3, 1, 4});
-  auto scores = at::matmul(parts[0], parts[1].transpose(-2, -1));  // Bw, heads, N, N
-  if (scale != 1.0) scores.mul_(scale);
-  // Low type + fp32 bias is fp32 (one pass); the softmax runs in fp32. TRAP: ATen's bf16
-  // softmax over these 49-wide rows converts element by element: 5x slower than fp32.
-  auto p = at::softmax(scores.view({bw / groups, groups, heads, n, n}) + bias.unsqueeze(0), -1)
-               .to(qkv.scalar_type())
-               .view({bw, heads, n, n});
-  return at::matmul(p, parts[2]).transpose(1, 2).reshape({bw, n, c});
 }
 
 }  // namespace
@@ -66,9 +56,6 @@ at::Tensor FusedWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, i
                                 double scale) {
   // Named in profiles (LibTorch's profiler lists it beside the aten ops).
   RECORD_FUNCTION("sm4depth::fused_window_attention", std::vector<c10::IValue>());
-  if (qkv.scalar_type() == at::kBFloat16 || qkv.scalar_type() == at::kHalf) {
-    return LowPrecisionWindowAttention(qkv, bias, heads, scale);
-  }
 #ifndef SM4DEPTH_HAVE_SGEMM
   return AtenWindowAttention(qkv, bias, heads, scale);
 #else
