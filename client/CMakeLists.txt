@@ -21,6 +21,7 @@ add_executable(sm4depth
   cli/bench_command.cc
   cli/depth_outputs.cc
   cli/frame_source.cc
+  cli/health_command.cc
   cli/interrupt.cc
   cli/main.cc
   cli/offline_commands.cc

@@ -6,8 +6,8 @@
 // the oldest unanswered frame. An attempt ends when the stream breaks (server killed: UNAVAILABLE),
 // when the server says a frame is UNAVAILABLE (it is draining or not serving: the stream is
 // given up at once), or when the session is done. Then, after a backoff, a new attempt re-sends
-// what is still unanswered; gRPC's round_robin, with client-side health checking, puts the new
-// stream on a server that is SERVING. Nothing is answered twice: an attempt's reader is joined
+// what is still unanswered, on the SERVING server (client-side health checking) that carries the
+// fewest of this client's streams, another than the one that broke where there is one. Nothing is answered twice: an attempt's reader is joined
 // before the next attempt starts.
 #include <arpa/inet.h>
 #include <netdb.h>
@@ -88,10 +88,11 @@ absl::Status SplitHostPort(const std::string& target, std::string* host, std::st
   return absl::OkStatus();
 }
 
-// One target as given; several HOST:PORTs become one ipv4:/ipv6: address list, so that gRPC's
-// own round_robin balances over them (names are resolved once, here; for a set of servers that
-// changes, give one DNS name that resolves to all of them, e.g. a headless Kubernetes service).
-absl::StatusOr<std::string> ChannelTarget(const std::string& targets) {
+// One target as given (a HOST:PORT, or a gRPC URI such as dns:///name:port, which gRPC resolves
+// and balances over itself with round_robin: a headless Kubernetes service). Several HOST:PORTs
+// become one target per address (names resolved once, here; IPv4 where a name has both), each on
+// its own channel, so that the client itself chooses where each stream goes.
+absl::StatusOr<std::vector<std::string>> ChannelTargets(const std::string& targets) {
   std::vector<std::string> parts;
   for (absl::string_view p : absl::StrSplit(targets, ',', absl::SkipWhitespace())) {
     parts.emplace_back(absl::StripAsciiWhitespace(p));
@@ -101,13 +102,13 @@ absl::StatusOr<std::string> ChannelTarget(const std::string& targets) {
     if (absl::StrContains(parts[0], "://") || absl::StartsWith(parts[0], "dns:") ||
         absl::StartsWith(parts[0], "ipv4:") || absl::StartsWith(parts[0], "ipv6:") ||
         absl::StartsWith(parts[0], "unix:")) {
-      return parts[0];
+      return parts;
     }
     std::string host, port;
     if (absl::Status st = SplitHostPort(parts[0], &host, &port); !st.ok()) return st;
-    return parts[0];
+    return parts;
   }
-  std::vector<std::string> v4, v6;
+  std::vector<std::string> out;
   std::set<std::string> seen;
   for (const std::string& t : parts) {
     std::string host, port;
@@ -126,26 +127,20 @@ absl::StatusOr<std::string> ChannelTarget(const std::string& targets) {
       if (a->ai_family == AF_INET) {
         ::inet_ntop(AF_INET, &reinterpret_cast<sockaddr_in*>(a->ai_addr)->sin_addr, text,
                     sizeof(text));
-        host_v4.push_back(absl::StrCat(text, ":", port));
+        host_v4.push_back(absl::StrCat("ipv4:", text, ":", port));
       } else if (a->ai_family == AF_INET6) {
         ::inet_ntop(AF_INET6, &reinterpret_cast<sockaddr_in6*>(a->ai_addr)->sin6_addr, text,
                     sizeof(text));
-        host_v6.push_back(absl::StrCat("[", text, "]:", port));
+        host_v6.push_back(absl::StrCat("ipv6:[", text, "]:", port));
       }
     }
     ::freeaddrinfo(found);
     // IPv4 where a name has both (localhost): one address per server, not two.
     for (const std::string& a : host_v4.empty() ? host_v6 : host_v4) {
-      if (!seen.insert(a).second) continue;
-      (host_v4.empty() ? v6 : v4).push_back(a);
+      if (seen.insert(a).second) out.push_back(a);
     }
   }
-  if (!v4.empty() && !v6.empty()) {
-    return absl::InvalidArgumentError(
-        "server addresses mix IPv4 and IPv6; give one family (or one DNS name)");
-  }
-  return v4.empty() ? absl::StrCat("ipv6:", absl::StrJoin(v6, ","))
-                    : absl::StrCat("ipv4:", absl::StrJoin(v4, ","));
+  return out;
 }
 
 std::chrono::milliseconds Backoff(const RetryPolicy& p, int failures) {
@@ -159,14 +154,86 @@ std::chrono::milliseconds Backoff(const RetryPolicy& p, int failures) {
 
 }  // namespace
 
-struct DepthClient::Shared {
-  ClientOptions options;
-  std::string channel_target;
+namespace client_internal {
+
+// One server address (or one URI gRPC resolves), on its own channel with client-side health
+// checking: the channel is READY only while a server behind it is SERVING.
+struct Endpoint {
+  std::string target;
   std::shared_ptr<grpc::Channel> channel;
   std::unique_ptr<v1::DepthService::Stub> stub;
   std::unique_ptr<grpc::health::v1::Health::Stub> health;
+  std::atomic<int> streams{0};  // this client's streams on it now
+};
+
+}  // namespace client_internal
+
+using client_internal::Endpoint;
+
+struct DepthClient::Shared {
+  ClientOptions options;
+  std::vector<std::unique_ptr<Endpoint>> endpoints;
+  std::atomic<uint64_t> rotation{0};
   std::mutex serving_mu;
   bool seen_serving = false;
+  std::mutex settle_mu;
+  bool settled = false;  // under settle_mu
+
+  // Where the next stream (or call) goes: of the READY endpoints, the one with the fewest of
+  // this client's streams (ties taken in turn), not `avoid` (where the last attempt failed)
+  // while another is READY. Long-lived streams are balanced by count when they start; gRPC's
+  // round_robin would count calls and, at start-up, put every stream on the first server to
+  // become READY. nullptr when none is READY.
+  Endpoint* Pick(const Endpoint* avoid = nullptr) {
+    const size_t n = endpoints.size();
+    const size_t first = static_cast<size_t>(rotation.fetch_add(1) % n);
+    Endpoint* best = nullptr;
+    Endpoint* fallback = nullptr;  // `avoid`, when it is the only one READY
+    for (size_t k = 0; k < n; ++k) {
+      Endpoint* e = endpoints[(first + k) % n].get();
+      if (e->channel->GetState(true) != GRPC_CHANNEL_READY) continue;
+      if (e == avoid && n > 1) {
+        fallback = e;
+        continue;
+      }
+      if (best == nullptr || e->streams.load() < best->streams.load()) best = e;
+    }
+    return best != nullptr ? best : fallback;
+  }
+
+  // Waits (in slices of 250 ms, `stop` checked between them) until Pick finds an endpoint.
+  Endpoint* WaitForEndpoint(Clock::time_point deadline, const std::function<bool()>& stop,
+                            const Endpoint* avoid = nullptr) {
+    while (true) {
+      if (Endpoint* e = Pick(avoid)) return e;
+      if (stop && stop()) return nullptr;
+      const auto now = Clock::now();
+      if (now >= deadline) return nullptr;
+      const auto slice = std::min<Clock::duration>(deadline - now, std::chrono::milliseconds(250));
+      if (endpoints.size() == 1) {
+        endpoints[0]->channel->WaitForStateChange(endpoints[0]->channel->GetState(true),
+                                                  std::chrono::system_clock::now() + slice);
+      } else {
+        std::this_thread::sleep_for(std::min<Clock::duration>(slice, std::chrono::milliseconds(20)));
+      }
+    }
+  }
+
+  // Once, after the first SERVING: lets every other endpoint finish connecting (READY or
+  // failed, at most `settle`), so that the first streams spread over all of them.
+  void Settle(std::chrono::milliseconds settle) {
+    const auto deadline = std::chrono::system_clock::now() + settle;
+    for (auto& e : endpoints) {
+      while (true) {
+        grpc_connectivity_state st = e->channel->GetState(true);
+        if (st == GRPC_CHANNEL_READY || st == GRPC_CHANNEL_TRANSIENT_FAILURE ||
+            st == GRPC_CHANNEL_SHUTDOWN) {
+          break;
+        }
+        if (!e->channel->WaitForStateChange(st, deadline)) return;
+      }
+    }
+  }
 
   void Prepare(grpc::ClientContext* ctx, std::optional<std::chrono::milliseconds> timeout) const {
     ctx->set_wait_for_ready(true);
@@ -174,27 +241,28 @@ struct DepthClient::Shared {
     for (const auto& [key, value] : options.metadata) ctx->AddMetadata(key, value);
   }
 
-  // Polls Check in slices of at most half a second, so that `stop` (a cancelled session) is
-  // noticed while a server is still unreachable.
+  // Polls Check in slices of at most half a second, the endpoints in turn, so that `stop` (a
+  // cancelled session) is noticed while servers are still unreachable. An endpoint whose
+  // health-checked channel is READY is SERVING already.
   absl::Status WaitForServing(std::chrono::milliseconds timeout,
                               const std::function<bool()>& stop = nullptr) {
     const auto deadline = Clock::now() + timeout;
     std::string last;  // what the last check said, when it said something
-    while (true) {
+    for (size_t turn = 0;; ++turn) {
       if (stop && stop()) return absl::CancelledError("the session was cancelled");
+      if (Pick() != nullptr) return MarkServing();
       const auto left =
           std::chrono::duration_cast<std::chrono::milliseconds>(deadline - Clock::now());
       if (left.count() <= 0) break;
+      Endpoint& e = *endpoints[turn % endpoints.size()];
       grpc::ClientContext ctx;
       Prepare(&ctx, std::min(left, std::chrono::milliseconds(500)));
       grpc::health::v1::HealthCheckRequest req;
       req.set_service(kHealthServiceName);
       grpc::health::v1::HealthCheckResponse resp;
-      grpc::Status st = health->Check(&ctx, req, &resp);
+      grpc::Status st = e.health->Check(&ctx, req, &resp);
       if (st.ok() && resp.status() == grpc::health::v1::HealthCheckResponse::SERVING) {
-        std::lock_guard<std::mutex> lock(serving_mu);
-        seen_serving = true;
-        return absl::OkStatus();
+        return MarkServing();
       }
       if (st.error_code() == grpc::StatusCode::UNIMPLEMENTED) return absl::OkStatus();
       if (st.error_code() == grpc::StatusCode::DEADLINE_EXCEEDED) continue;
@@ -211,13 +279,32 @@ struct DepthClient::Shared {
         timeout.count() / 1000.0, " s", last.empty() ? "" : absl::StrCat(" (", last, ")")));
   }
 
+  absl::Status MarkServing() {
+    std::lock_guard<std::mutex> lock(serving_mu);
+    seen_serving = true;
+    return absl::OkStatus();
+  }
+
+  // Before the first stream or call: a server is SERVING, and the others have had their chance
+  // to connect (so that streams opened together at start-up spread over every server).
   absl::Status EnsureServing(const std::function<bool()>& stop = nullptr) {
-    if (!options.wait_for_serving) return absl::OkStatus();
-    {
-      std::lock_guard<std::mutex> lock(serving_mu);
-      if (seen_serving) return absl::OkStatus();
+    if (options.wait_for_serving) {
+      bool seen = false;
+      {
+        std::lock_guard<std::mutex> lock(serving_mu);
+        seen = seen_serving;
+      }
+      if (!seen) {
+        if (absl::Status st = WaitForServing(options.connect_timeout, stop); !st.ok()) return st;
+      }
     }
-    return WaitForServing(options.connect_timeout, stop);
+    std::lock_guard<std::mutex> settle_lock(settle_mu);  // sessions starting together wait once
+    if (!settled && endpoints.size() > 1) {
+      Settle(std::min<std::chrono::milliseconds>(options.connect_timeout,
+                                                 std::chrono::milliseconds(2000)));
+    }
+    settled = true;
+    return absl::OkStatus();
   }
 };
 
@@ -268,6 +355,7 @@ class RemoteSession final : public OrderedSession {
   std::condition_variable cv_;  // with mu_: frames to send, closing, cancelled, reader done
   std::mutex ctx_mu_;
   grpc::ClientContext* ctx_ = nullptr;  // the attempt's call, for Cancel
+  const Endpoint* last_failed_ = nullptr;  // the driver's: where the last attempt broke
   std::thread driver_;
 };
 
@@ -335,20 +423,28 @@ void RemoteSession::Drive() {
 
 RemoteSession::AttemptOutcome RemoteSession::RunAttempt(Clock::time_point connect_deadline) {
   AttemptOutcome outcome;
-  // Wait for a channel that can carry the stream: with client-side health checking it is READY
-  // only while some server is SERVING.
-  while (!client_->channel->WaitForConnected(std::chrono::system_clock::now() +
-                                             std::chrono::milliseconds(250))) {
-    {
-      std::lock_guard<std::mutex> lock(mu_);
-      if (EndedLocked()) return outcome;
-    }
-    if (Clock::now() >= connect_deadline) {
+  // Wait for an endpoint that can carry the stream: with client-side health checking a channel
+  // is READY only while its server is SERVING.
+  Endpoint* endpoint = client_->WaitForEndpoint(
+      connect_deadline,
+      [this] {
+        std::lock_guard<std::mutex> lock(mu_);
+        return EndedLocked();
+      },
+      last_failed_);
+  if (endpoint == nullptr) {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (!EndedLocked()) {
       outcome.status = absl::UnavailableError(
           absl::StrCat("no server at ", client_->options.targets, " is reachable and SERVING"));
-      return outcome;
     }
+    return outcome;
   }
+  endpoint->streams.fetch_add(1);
+  struct Leave {
+    Endpoint* e;
+    ~Leave() { e->streams.fetch_sub(1); }
+  } leave{endpoint};
   grpc::ClientContext ctx;
   client_->Prepare(&ctx, std::nullopt);  // a stream lives as long as its video: no deadline
   {
@@ -360,7 +456,7 @@ RemoteSession::AttemptOutcome RemoteSession::RunAttempt(Clock::time_point connec
     ctx_ = &ctx;
   }
   std::unique_ptr<grpc::ClientReaderWriter<v1::DepthRequest, v1::DepthResponse>> stream =
-      client_->stub->StreamDepth(&ctx);
+      endpoint->stub->StreamDepth(&ctx);
 
   bool reader_done = false;  // guarded by mu_
   absl::Status reader_error;
@@ -469,20 +565,20 @@ RemoteSession::AttemptOutcome RemoteSession::RunAttempt(Clock::time_point connec
       outcome.status = absl::UnavailableError("the stream ended with frames unanswered");
     }
   }
+  last_failed_ = outcome.status.ok() ? nullptr : endpoint;  // the next attempt goes elsewhere
   return outcome;
 }
 
 }  // namespace
 
 absl::StatusOr<std::unique_ptr<DepthClient>> DepthClient::Create(const ClientOptions& options) {
-  auto target = ChannelTarget(options.targets);
-  if (!target.ok()) return target.status();
+  auto targets = ChannelTargets(options.targets);
+  if (!targets.ok()) return targets.status();
   if (options.max_message_bytes < (1 << 20) || options.max_message_bytes > (int64_t{1} << 31) - 1) {
     return absl::InvalidArgumentError("max message bytes must be between 1 MiB and 2 GiB");
   }
   auto shared = std::make_shared<Shared>();
   shared->options = options;
-  shared->channel_target = *target;
   grpc::ChannelArguments args;
   args.SetMaxReceiveMessageSize(static_cast<int>(options.max_message_bytes));
   args.SetMaxSendMessageSize(static_cast<int>(options.max_message_bytes));
@@ -494,17 +590,23 @@ absl::StatusOr<std::unique_ptr<DepthClient>> DepthClient::Create(const ClientOpt
   args.SetInt(GRPC_ARG_INITIAL_RECONNECT_BACKOFF_MS, 250);
   args.SetInt(GRPC_ARG_MIN_RECONNECT_BACKOFF_MS, 250);
   args.SetInt(GRPC_ARG_MAX_RECONNECT_BACKOFF_MS, 2000);
-  // gRPC's own balancer over every address, skipping servers whose health is not SERVING (a
-  // server that drains turns NOT_SERVING before it stops taking frames).
+  // Client-side health checking (a server that drains turns NOT_SERVING before it stops taking
+  // frames); round_robin, for a target that resolves to several servers.
   args.SetServiceConfigJSON(absl::StrCat(
       R"({"loadBalancingConfig":[{"round_robin":{}}],)",
       R"("healthCheckConfig":{"serviceName":")", kHealthServiceName, R"("}})"));
   std::shared_ptr<grpc::ChannelCredentials> credentials =
       options.credentials ? options.credentials() : grpc::InsecureChannelCredentials();
   if (!credentials) return absl::InvalidArgumentError("the credentials hook returned nothing");
-  shared->channel = grpc::CreateCustomChannel(*target, credentials, args);
-  shared->stub = v1::DepthService::NewStub(shared->channel);
-  shared->health = grpc::health::v1::Health::NewStub(shared->channel);
+  for (const std::string& target : *targets) {
+    auto e = std::make_unique<Endpoint>();
+    e->target = target;
+    e->channel = grpc::CreateCustomChannel(target, credentials, args);
+    e->channel->GetState(true);  // start connecting now
+    e->stub = v1::DepthService::NewStub(e->channel);
+    e->health = grpc::health::v1::Health::NewStub(e->channel);
+    shared->endpoints.push_back(std::move(e));
+  }
   return std::unique_ptr<DepthClient>(new DepthClient(std::move(shared)));
 }
 
@@ -531,11 +633,19 @@ absl::StatusOr<DepthResult> DepthClient::Estimate(const DepthFrame& frame,
   if (!request.ok()) return request.status();
   if (absl::Status st = shared_->EnsureServing(); !st.ok()) return st;
   absl::Status last;
+  const Endpoint* failed = nullptr;
   for (int attempt = 1;; ++attempt) {
+    Endpoint* endpoint =
+        shared_->WaitForEndpoint(Clock::now() + shared_->options.call_timeout, nullptr, failed);
+    if (endpoint == nullptr) {
+      return absl::UnavailableError(absl::StrCat("no server at ", shared_->options.targets,
+                                                 " is reachable and SERVING"));
+    }
     grpc::ClientContext ctx;
     shared_->Prepare(&ctx, shared_->options.call_timeout);
     v1::DepthResponse response;
-    grpc::Status st = shared_->stub->EstimateDepth(&ctx, *request, &response);
+    grpc::Status st = endpoint->stub->EstimateDepth(&ctx, *request, &response);
+    failed = endpoint;
     if (st.ok() && response.status().code() != static_cast<int>(grpc::StatusCode::UNAVAILABLE)) {
       DepthResult r = client_internal::ResultFromResponse(std::move(response), context, attempt);
       if (!r.ok()) return r.status;
@@ -553,10 +663,16 @@ absl::StatusOr<DepthResult> DepthClient::Estimate(const DepthFrame& frame,
 
 absl::StatusOr<BackendInfo> DepthClient::Describe() {
   if (absl::Status st = shared_->EnsureServing(); !st.ok()) return st;
+  Endpoint* endpoint =
+      shared_->WaitForEndpoint(Clock::now() + shared_->options.call_timeout, nullptr);
+  if (endpoint == nullptr) {
+    return absl::UnavailableError(
+        absl::StrCat("no server at ", shared_->options.targets, " is reachable and SERVING"));
+  }
   grpc::ClientContext ctx;
   shared_->Prepare(&ctx, shared_->options.call_timeout);
   v1::ModelInfo info;
-  grpc::Status st = shared_->stub->GetModelInfo(&ctx, v1::GetModelInfoRequest(), &info);
+  grpc::Status st = endpoint->stub->GetModelInfo(&ctx, v1::GetModelInfoRequest(), &info);
   if (!st.ok()) {
     return absl::Status(static_cast<absl::StatusCode>(st.error_code()),
                         absl::StrCat("server at ", shared_->options.targets, ": ",

@@ -68,7 +68,11 @@ int main(int argc, char** argv) {
   app.add_option("--random-weights", o.random_weights,
                  "VARIANT[:SEED]: a labelled, randomly initialised network instead (tests)")
       ->excludes(ckpt);
-  app.add_option("--listen", o.listen, "gRPC address")->capture_default_str();
+  // The two addresses also come from the environment (the container image sets both, and its
+  // HEALTHCHECK's `sm4depth health` reads SM4DEPTH_LISTEN); a flag wins over the variable.
+  app.add_option("--listen", o.listen, "gRPC address")
+      ->envname("SM4DEPTH_LISTEN")
+      ->capture_default_str();
   app.add_option("--device", o.device, "cpu, cuda or cuda:N")->capture_default_str();
   app.add_option("--precision", o.precision, "fp32; bf16 (CPUs with AVX512-BF16 or AMX, and CUDA); fp16 (CUDA)")->capture_default_str();
   app.add_option("--threads", o.threads, "the network's intra-op threads (0: one per core)")
@@ -95,6 +99,7 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   app.add_option("--metrics-listen", o.metrics_listen,
                  "HOST:PORT for HTTP /metrics (Prometheus) and /healthz; empty: off")
+      ->envname("SM4DEPTH_METRICS_LISTEN")
       ->capture_default_str();
   app.add_option("--max-frame-pixels", o.max_frame_pixels,
                  "larger images (by their header) are answered RESOURCE_EXHAUSTED")

@@ -62,6 +62,10 @@ sm4depth_test(client_failover_test client_failover_test.cc)
 target_link_libraries(client_failover_test PRIVATE sm4depth_client_test_support sm4depth_embedded
                       sm4depth_service_test_support)
 add_dependencies(client_failover_test sm4depth-server)
+sm4depth_test(scale_out_test scale_out_test.cc)
+target_link_libraries(scale_out_test PRIVATE sm4depth_client_test_support
+                      sm4depth_service_test_support)
+add_dependencies(scale_out_test sm4depth sm4depth-server)
 sm4depth_test(calibration_test calibration_test.cc)
 target_link_libraries(calibration_test PRIVATE sm4depth_client)
 sm4depth_test(point_cloud_test point_cloud_test.cc)

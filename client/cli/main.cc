@@ -13,6 +13,7 @@
 
 #include "bench_command.h"
 #include "exit_codes.h"
+#include "health_command.h"
 #include "offline_commands.h"
 #include "stream_commands.h"
 #include "sm4depth/depth_model.h"
@@ -40,6 +41,7 @@ int main(int argc, char** argv) {
   add(sm4depth::cli::AddConvertCommand);
   add(sm4depth::cli::AddInfoCommand);
   add(sm4depth::cli::AddBenchCommand);
+  add(sm4depth::cli::AddHealthCommand);
   try {
     app.parse(argc, argv);
   } catch (const CLI::CallForHelp&) {

@@ -185,8 +185,9 @@ struct RetryPolicy {
 };
 
 struct ClientOptions {
-  // "host:port", or several: "host:port,host:port" (streams spread with gRPC's round_robin, and
-  // only over servers whose health is SERVING), or one gRPC target URI (dns:///name:port).
+  // "host:port", or several: "host:port,host:port" (each stream on the SERVING server with the
+  // fewest of this client's streams), or one gRPC target URI (dns:///name:port: gRPC resolves it
+  // and spreads streams with round_robin over servers whose health is SERVING).
   std::string targets;
   std::chrono::milliseconds call_timeout{60000};     // each unary call (Estimate, info)
   std::chrono::milliseconds connect_timeout{20000};  // waiting for a SERVING server
