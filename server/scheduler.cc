@@ -269,7 +269,10 @@ std::optional<Batch> Scheduler::FormBatchLocked(SteadyTime now) {
   for (const FramePtr& f : queue_) {
     if (f->state_ == ScheduledFrame::State::kReady) oldest = std::min(oldest, f->ready_at_);
   }
-  if (ready_count_ < options_.max_batch_size && now - oldest < options_.max_queue_delay) {
+  // While draining no frame can join a batch later: waiting for a fuller one only delays the
+  // frames in flight (and the shutdown).
+  if (admitting_ && ready_count_ < options_.max_batch_size &&
+      now - oldest < options_.max_queue_delay) {
     return std::nullopt;
   }
   Batch batch;
@@ -411,8 +414,11 @@ void Scheduler::DeviceLoop() {
 }
 
 void Scheduler::StopAdmitting() {
-  std::lock_guard<std::mutex> lock(mu_);
-  admitting_ = false;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    admitting_ = false;
+  }
+  batcher_cv_.notify_all();  // a partial batch waiting for company leaves now
 }
 
 bool Scheduler::WaitIdle(Duration timeout) {

@@ -63,6 +63,8 @@ int main(int argc, char** argv) {
   CLI::App app{"sm4depth-server: streaming monocular metric depth (SM4Depth) over gRPC"};
   app.set_version_flag("--version", sm4depth::server::kServerVersion);
   app.set_config("--config", "", "read these flags from a TOML/INI file (same keys)");
+  // A key that is no flag (max_batch_size, a [section]) is an error, not silently ignored.
+  app.allow_config_extras(CLI::config_extras_mode::error);
   auto* ckpt = app.add_option("--checkpoint", o.checkpoint,
                               "checkpoint: the authors' best_ckpt (torch.save zip) or safetensors");
   app.add_option("--random-weights", o.random_weights,

@@ -41,6 +41,10 @@ add_dependencies(cli_test sm4depth)
 
   add_library(sm4depth_service_test_support STATIC service_test_support.cc)
   target_link_libraries(sm4depth_service_test_support PUBLIC sm4depth_service GTest::gtest)
+  # deploy/test-image.sh's client: frames into the container image from outside (not a CTest).
+  add_executable(container_client_for_tests container_client_for_tests.cc)
+  target_link_libraries(container_client_for_tests PRIVATE sm4depth_service_test_support
+                        sm4depth_client opencv_videoio)
   add_executable(stream_client_for_tests stream_client_for_tests.cc)
   target_link_libraries(stream_client_for_tests PRIVATE sm4depth_service_test_support)
   sm4depth_test(service_test service_test.cc)
@@ -93,3 +97,10 @@ add_dependencies(frei0r_host_test sm4depth_frei0r sm4depth sm4depth-server)
 sm4depth_test(bench_command_test bench_command_test.cc SERIAL)
 target_link_libraries(bench_command_test PRIVATE sm4depth_client_test_support)
 add_dependencies(bench_command_test sm4depth sm4depth-server)
+
+# deploy/k8s and deploy/compose.yaml against what sm4depth-server really exposes (flags, ports,
+# health, metrics), and the rendered objects against the Kubernetes API schemas (offline, npm).
+# Exit 77 (kubectl missing or older than 1.21) is reported as skipped, not passed.
+add_test(NAME deploy_manifests
+         COMMAND bash ${PROJECT_SOURCE_DIR}/deploy/test-manifests.sh $<TARGET_FILE:sm4depth-server>)
+set_tests_properties(deploy_manifests PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 300)

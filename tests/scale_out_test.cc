@@ -212,5 +212,20 @@ TEST(Health, TheServerListensWhereItsEnvironmentSays) {
   EXPECT_EQ(RunCommand("bash -c '" + script + "' 2>&1", &out), 0) << out;
 }
 
+// The Kubernetes ConfigMap and compose pass flags as a TOML file (--config): a key that is no
+// flag is refused at start-up, not ignored.
+TEST(Health, AConfigFileKeyThatIsNoFlagIsRefused) {
+  const std::string dir = testing::MakeTempDir("config");
+  testing::WriteFileBytes(dir + "/server.toml", "max_batch_size = 4\n");
+  std::string out;
+  EXPECT_EQ(RunCommand(testing::BinaryDir() + "/sm4depth-server --random-weights tiny:1 --config " +
+                           dir + "/server.toml",
+                       &out),
+            2)
+      << out;
+  EXPECT_NE(out.find("max_batch_size"), std::string::npos) << out;
+  EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << "one line: " << out;
+}
+
 }  // namespace
 }  // namespace sm4depth

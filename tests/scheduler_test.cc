@@ -272,6 +272,17 @@ TEST_F(SchedulerTest, StopAdmittingRefusesNewFramesWithUnavailable) {
   EXPECT_EQ(sink.ended[0].second.code(), absl::StatusCode::kUnavailable);
 }
 
+TEST_F(SchedulerTest, DrainingSendsAPartialBatchWithoutWaitingTheQueueDelay) {
+  Make(Options(4, 10000, 64, 4, DropPolicy::kBlock));
+  Ready(1);
+  Ready(2);
+  EXPECT_FALSE(scheduler->Poll());
+  scheduler->StopAdmitting();
+  auto batch = scheduler->Poll();
+  ASSERT_TRUE(batch) << "a draining server waited for a fuller batch";
+  EXPECT_EQ(Numbers(*batch), (std::vector<int>{0, 1}));
+}
+
 // Held frames are queued by the sink callback; like the service, it marks them ready there.
 struct ReadyingSink : FrameSink {
   void OnFrameEnded(const FramePtr&, const absl::Status&) override { ended++; }
