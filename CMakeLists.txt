@@ -33,8 +33,19 @@ find_package(gRPC CONFIG REQUIRED)
 # Torch's exported flags carry -D_GLIBCXX_USE_CXX11_ABI; keep them on torch users only.
 add_compile_options(-Wall -Wextra)
 
+# Sanitizer builds (scripts/sanitizers.sh): everything after core/ is instrumented. The network's
+# core stays as it is: LibTorch is not instrumented, and the scheduler, service and client
+# code under test is where the threads and the parsing of outside input are.
+set(SM4DEPTH_SANITIZE "" CACHE STRING "address,undefined or thread (empty: none)")
+
 set(CMAKE_RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/bin)
 add_subdirectory(core)
+if(SM4DEPTH_SANITIZE)
+  # -Wno-maybe-uninitialized: gcc 12 warns inside <regex> and <functional> under -fsanitize.
+  add_compile_options(-fsanitize=${SM4DEPTH_SANITIZE} -fno-omit-frame-pointer -g1 -Wno-maybe-uninitialized
+                      -fno-sanitize-recover=all)
+  add_link_options(-fsanitize=${SM4DEPTH_SANITIZE})
+endif()
 add_subdirectory(proto)
 add_subdirectory(server)
 add_subdirectory(client)

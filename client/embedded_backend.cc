@@ -151,6 +151,7 @@ absl::StatusOr<std::unique_ptr<DepthBackend>> CreateEmbeddedBackend(
   so.drop_policy = server::DropPolicy::kBlock;
   server::ServiceLimits limits;
   limits.max_frame_pixels = options.max_frame_pixels;
+  limits.max_message_bytes = 0;  // no wire in process: any answer fits
   shared->core = std::make_unique<server::ServiceCore>(so, limits, options.preprocess_threads,
                                                        &shared->metrics);
   shared->model = model;

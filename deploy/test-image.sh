@@ -27,16 +27,22 @@ say() { echo "test-image: $*"; }
 fail() { echo "test-image: FAILED: $*" >&2; exit 1; }
 
 engine=""
+engine_error=""
 if command -v docker >/dev/null 2>&1 && docker info >/dev/null 2>&1; then
   engine=docker
 elif command -v podman >/dev/null 2>&1 && podman image exists docker.io/library/debian:bookworm; then
   engine=podman
 elif [ -x "$root/../shared/tools/container-engine.sh" ] && [ "$(id -u)" = 0 ]; then
-  bash "$root/../shared/tools/container-engine.sh" || fail "container-engine.sh failed"
-  engine=podman
+  if bash "$root/../shared/tools/container-engine.sh" >/tmp/sm4depth-container-engine.log 2>&1; then
+    engine=podman
+  else
+    # e.g. in a chroot (../shared/tools/fresh-machine.sh), where podman cannot remount /.
+    why="$(grep -m1 -E 'Error|error' /tmp/sm4depth-container-engine.log || tail -n1 /tmp/sm4depth-container-engine.log)"
+    engine_error="container-engine.sh could not prepare podman here: $why"
+  fi
 fi
 if [ -z "$engine" ]; then
-  msg="no container engine (docker with a running daemon, or podman with debian:bookworm)"
+  msg="${engine_error:-no container engine (docker with a running daemon, or podman with debian:bookworm)}"
   if [ "${SM4DEPTH_REQUIRE_IMAGE:-0}" = 1 ]; then fail "$msg"; fi
   say "SKIPPED: $msg"
   exit 0

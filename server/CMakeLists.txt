@@ -5,6 +5,8 @@ target_link_libraries(sm4depth_scheduler PUBLIC absl::status absl::statusor absl
                       Threads::Threads)
 
 find_package(gRPC CONFIG REQUIRED)
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(MICROHTTPD REQUIRED IMPORTED_TARGET libmicrohttpd)  # /metrics, /healthz
 add_library(sm4depth_service STATIC
   depth_server.cc
   depth_service.cc
@@ -13,7 +15,8 @@ add_library(sm4depth_service STATIC
 target_include_directories(sm4depth_service PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(sm4depth_service
   PUBLIC sm4depth_scheduler sm4depth_core sm4depth_proto gRPC::grpc++
-         gRPC::grpc++_reflection spdlog::spdlog)
+         gRPC::grpc++_reflection spdlog::spdlog
+  PRIVATE PkgConfig::MICROHTTPD)
 
 add_executable(sm4depth-server server_main.cc)
 target_link_libraries(sm4depth-server PRIVATE sm4depth_service CLI11::CLI11)

@@ -120,7 +120,8 @@ void ServiceCore::Preprocess(const std::shared_ptr<FrameState>& frame) {
     const std::shared_ptr<DepthModel> m = model();
     const int w = m ? m->info().input_width : kAlignedWidth;
     const int h = m ? m->info().input_height : kAlignedHeight;
-    auto prepared = PrepareFrame(frame->request, limits_.max_frame_pixels, w, h);
+    auto prepared =
+        PrepareFrame(frame->request, limits_.max_frame_pixels, w, h, limits_.max_message_bytes);
     frame->preprocess_us = Micros(clock_.Now() - t0);
     metrics_->preprocess_seconds.Observe(frame->preprocess_us * 1e-6);
     if (!prepared.ok()) {

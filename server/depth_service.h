@@ -21,6 +21,8 @@ namespace sm4depth::server {
 
 struct ServiceLimits {
   int64_t max_frame_pixels = kDefaultMaxFramePixels;
+  // The largest gRPC message: a frame whose answer would be larger fails alone, before it runs.
+  // 0: no message (in process).
   int64_t max_message_bytes = kDefaultMaxMessageBytes;
 };
 

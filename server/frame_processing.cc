@@ -2,8 +2,12 @@
 
 #include <algorithm>
 #include <cmath>
+#include <string>
+#include <vector>
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "absl/strings/str_join.h"
 #include "sm4depth/depth_encoding.h"
 #include "sm4depth/image_decode.h"
 
@@ -61,11 +65,54 @@ absl::StatusOr<cv::Mat> RawImageMat(const v1::RawImage& raw, int64_t max_frame_p
                  const_cast<char*>(raw.data().data()), static_cast<size_t>(stride));
 }
 
+std::string Megabytes(int64_t bytes) { return absl::StrFormat("%.1f", bytes / 1e6); }
+
+// Tried as a new user would: one 7680 x 4320 JPEG asking for FLOAT32 depth on its own grid made
+// a 132 MB answer; gRPC failed the whole stream ("Sent message larger than max") and the good
+// frames behind it were lost. Refused here instead, alone, from the header, saying what fits.
+absl::Status CheckAnswerFits(const v1::DepthRequest& request, int64_t max_frame_pixels,
+                             int aligned_width, int aligned_height, int64_t max_message_bytes) {
+  if (max_message_bytes <= 0) return absl::OkStatus();
+  int64_t width = aligned_width, height = aligned_height;
+  if (request.output_frame() == v1::ORIGINAL) {
+    if (request.image_case() == v1::DepthRequest::kEncoded) {
+      auto header = ReadImageHeader(request.encoded());
+      if (!header.ok()) return absl::OkStatus();  // decoding says what is wrong
+      width = header->width;
+      height = header->height;
+    } else if (request.image_case() == v1::DepthRequest::kRaw) {
+      width = request.raw().width();
+      height = request.raw().height();
+    }
+  }
+  const int64_t pixels = width * height;
+  if (pixels > max_frame_pixels) return absl::OkStatus();  // the pixel limit says so, next
+  auto answer_bytes = [&](int bytes_per_pixel) {
+    return pixels * bytes_per_pixel + kAnswerOverheadBytes;
+  };
+  const int bpp = request.depth_encoding() == v1::FLOAT32 ? 4 : 2;
+  if (answer_bytes(bpp) <= max_message_bytes) return absl::OkStatus();
+  std::vector<std::string> fits;
+  if (bpp == 4 && answer_bytes(2) <= max_message_bytes) {
+    fits.push_back(absl::StrCat("FLOAT16 or UINT16_MM depth (", Megabytes(answer_bytes(2)),
+                                " MB)"));
+  }
+  if (request.output_frame() == v1::ORIGINAL) {
+    fits.push_back(absl::StrCat("the ALIGNED output frame (", aligned_width, " x ",
+                                aligned_height, ")"));
+  }
+  fits.push_back("a higher --max-message-bytes on the server and the client");
+  return absl::ResourceExhaustedError(absl::StrCat(
+      "the answer would be ", Megabytes(answer_bytes(bpp)), " MB (", width, " x ", height, " ",
+      v1::DepthEncoding_Name(request.depth_encoding()), " depth), over the ",
+      max_message_bytes, "-byte message limit; ask for ", absl::StrJoin(fits, ", or ")));
+}
+
 }  // namespace
 
 absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
                                            int64_t max_frame_pixels, int aligned_width,
-                                           int aligned_height) {
+                                           int aligned_height, int64_t max_message_bytes) {
   if (!v1::DepthEncoding_IsValid(request.depth_encoding())) {
     return absl::InvalidArgumentError(
         absl::StrCat("unknown depth_encoding value ", request.depth_encoding()));
@@ -85,6 +132,11 @@ absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
     out.intrinsics.cy = in.cy();
   }
   if (absl::Status st = ValidateIntrinsics(out.intrinsics); !st.ok()) return st;
+  if (absl::Status st = CheckAnswerFits(request, max_frame_pixels, aligned_width, aligned_height,
+                                        max_message_bytes);
+      !st.ok()) {
+    return st;
+  }
 
   cv::Mat image;
   PixelOrder order = PixelOrder::kBgr;

@@ -22,10 +22,16 @@ struct PreparedFrame {
 };
 
 // Every check a frame must pass, then decode and align. INVALID_ARGUMENT names the problem;
-// RESOURCE_EXHAUSTED for images over the pixel limit (checked before decoding allocates).
+// RESOURCE_EXHAUSTED for images over the pixel limit, and for a frame whose answer would not
+// fit in `max_message_bytes` (0: no message limit, in process); both from the image header,
+// before decoding allocates or the network runs.
 absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
                                            int64_t max_frame_pixels, int aligned_width,
-                                           int aligned_height);
+                                           int aligned_height, int64_t max_message_bytes = 0);
+
+// The bytes of the answer beside its depth map (range-domain probabilities, bin centres,
+// timings, alignment, field tags), bounded from above.
+inline constexpr int64_t kAnswerOverheadBytes = 64 * 1024;
 
 // Fills depth (in the requested frame and encoding), probabilities, bounds, bin centres and
 // alignment. Status and timings are the caller's.

@@ -3,7 +3,7 @@
 #include <arpa/inet.h>
 #include <netdb.h>
 #include <netinet/in.h>
-#include <poll.h>
+#include <microhttpd.h>
 #include <sys/socket.h>
 #include <unistd.h>
 
@@ -170,6 +170,67 @@ std::string ServiceMetrics::RenderPrometheus() const {
   return out;
 }
 
+// ---- HTTP: GNU libmicrohttpd ----------------------------------------------------------------
+// One internal thread over epoll: an idle or slow connection costs a socket, never the thread
+// (the hand-written loop served one connection at a time, so one client that never finished
+// its request header delayed every scrape, and 18 of them made /metrics time out). Bounded:
+// kMaxConnections at once, kConnectionTimeoutS idle, kMaxRequestBytes per connection.
+
+namespace {
+
+constexpr unsigned kMaxConnections = 1024;
+constexpr unsigned kConnectionTimeoutS = 5;
+constexpr size_t kMaxRequestBytes = 16 * 1024;
+constexpr unsigned kBacklog = 256;
+
+MHD_Result Reply(MHD_Connection* c, unsigned status, const std::string& type,
+                 const std::string& body) {
+  MHD_Response* r = MHD_create_response_from_buffer(body.size(), const_cast<char*>(body.data()),
+                                                    MHD_RESPMEM_MUST_COPY);
+  if (r == nullptr) return MHD_NO;
+  MHD_add_response_header(r, MHD_HTTP_HEADER_CONTENT_TYPE, type.c_str());
+  // One request per connection, as before: scrapers and probes that read to the end of the
+  // stream (curl, the tests' clients) see it end; a scrape every few seconds gains nothing from
+  // keep-alive.
+  MHD_add_response_header(r, MHD_HTTP_HEADER_CONNECTION, "close");
+  const MHD_Result queued = MHD_queue_response(c, status, r);
+  MHD_destroy_response(r);
+  return queued;
+}
+
+MHD_Result Handle(void* cls, MHD_Connection* c, const char* url, const char* method,
+                  const char* /*version*/, const char* /*upload_data*/, size_t* upload_data_size,
+                  void** request_state) {
+  const std::string m = method;
+  if (m != MHD_HTTP_METHOD_GET && m != MHD_HTTP_METHOD_HEAD) {
+    *upload_data_size = 0;  // a body is not read: the answer closes the connection
+    return Reply(c, MHD_HTTP_METHOD_NOT_ALLOWED, "text/plain", "only GET\n");
+  }
+  if (*request_state == nullptr) {  // headers only so far: answer on the next call
+    static int headers_seen;
+    *request_state = &headers_seen;
+    return MHD_YES;
+  }
+  const MetricsHttpServer::Page page = static_cast<const MetricsHttpServer*>(cls)->Get(url);
+  return Reply(c, page.status, page.content_type, page.body);
+}
+
+}  // namespace
+
+MetricsHttpServer::Page MetricsHttpServer::Get(const std::string& path) const {
+  Page page;
+  if (path == "/metrics") {
+    page.status = MHD_HTTP_OK;
+    page.content_type = "text/plain; version=0.0.4; charset=utf-8";
+    page.body = metrics_->RenderPrometheus();
+  } else if (path == "/healthz") {
+    const bool ok = serving_();
+    page.status = ok ? MHD_HTTP_OK : MHD_HTTP_SERVICE_UNAVAILABLE;
+    page.body = ok ? "SERVING\n" : "NOT_SERVING\n";
+  }
+  return page;
+}
+
 MetricsHttpServer::MetricsHttpServer(const ServiceMetrics* metrics, std::function<bool()> serving)
     : metrics_(metrics), serving_(std::move(serving)) {}
 
@@ -196,79 +257,33 @@ absl::StatusOr<int> MetricsHttpServer::Start(const std::string& listen) {
     return absl::InvalidArgumentError(
         absl::StrCat("--metrics-listen ", listen, ": ", ::gai_strerror(rc)));
   }
-  int fd = ::socket(res->ai_family, SOCK_STREAM | SOCK_CLOEXEC, 0);
-  int one = 1;
-  ::setsockopt(fd, SOL_SOCKET, SO_REUSEADDR, &one, sizeof(one));
-  if (fd < 0 || ::bind(fd, res->ai_addr, res->ai_addrlen) != 0 || ::listen(fd, 16) != 0) {
-    int err = errno;
-    ::freeaddrinfo(res);
-    if (fd >= 0) ::close(fd);
-    return absl::UnavailableError(
-        absl::StrCat("cannot listen on ", listen, " for metrics: ", std::strerror(err)));
-  }
+  unsigned flags = MHD_USE_INTERNAL_POLLING_THREAD | MHD_USE_EPOLL | MHD_USE_ITC;
+  if (res->ai_family == AF_INET6) flags |= MHD_USE_IPv6;
+  sockaddr_storage addr{};
+  std::memcpy(&addr, res->ai_addr, res->ai_addrlen);
   ::freeaddrinfo(res);
-  sockaddr_storage bound{};
-  socklen_t len = sizeof(bound);
-  ::getsockname(fd, reinterpret_cast<sockaddr*>(&bound), &len);
-  const int bound_port =
-      bound.ss_family == AF_INET6
-          ? ntohs(reinterpret_cast<sockaddr_in6*>(&bound)->sin6_port)
-          : ntohs(reinterpret_cast<sockaddr_in*>(&bound)->sin_port);
-  fd_ = fd;
-  thread_ = std::thread([this] { Loop(); });
-  return bound_port;
-}
-
-void MetricsHttpServer::Loop() {
-  while (!stopping_.load()) {
-    pollfd p{fd_, POLLIN, 0};
-    if (::poll(&p, 1, 200) <= 0) continue;
-    int c = ::accept4(fd_, nullptr, nullptr, SOCK_CLOEXEC);
-    if (c < 0) continue;
-    timeval tv{2, 0};
-    ::setsockopt(c, SOL_SOCKET, SO_RCVTIMEO, &tv, sizeof(tv));
-    std::string request;
-    char buf[2048];
-    while (request.find("\r\n\r\n") == std::string::npos && request.size() < 16384) {
-      ssize_t n = ::recv(c, buf, sizeof(buf), 0);
-      if (n <= 0) break;
-      request.append(buf, static_cast<size_t>(n));
-    }
-    std::string status = "404 Not Found", type = "text/plain", body = "not found\n";
-    if (request.rfind("GET ", 0) != 0 && request.rfind("HEAD ", 0) != 0) {
-      status = "405 Method Not Allowed";
-      body = "only GET\n";
-    } else {
-      const size_t sp = request.find(' ');
-      const std::string path = request.substr(sp + 1, request.find(' ', sp + 1) - sp - 1);
-      if (path == "/metrics") {
-        status = "200 OK";
-        type = "text/plain; version=0.0.4; charset=utf-8";
-        body = metrics_->RenderPrometheus();
-      } else if (path == "/healthz") {
-        const bool ok = serving_();
-        status = ok ? "200 OK" : "503 Service Unavailable";
-        body = ok ? "SERVING\n" : "NOT_SERVING\n";
-      }
-    }
-    std::string response = absl::StrCat("HTTP/1.1 ", status, "\r\nContent-Type: ", type,
-                                        "\r\nContent-Length: ", body.size(),
-                                        "\r\nConnection: close\r\n\r\n", body);
-    size_t off = 0;
-    while (off < response.size()) {
-      ssize_t n = ::send(c, response.data() + off, response.size() - off, MSG_NOSIGNAL);
-      if (n <= 0) break;
-      off += static_cast<size_t>(n);
-    }
-    ::close(c);
+  errno = 0;
+  daemon_ = MHD_start_daemon(
+      flags, 0, nullptr, nullptr, &Handle, this,
+      MHD_OPTION_SOCK_ADDR, reinterpret_cast<sockaddr*>(&addr),
+      MHD_OPTION_LISTEN_BACKLOG_SIZE, kBacklog,
+      MHD_OPTION_CONNECTION_LIMIT, kMaxConnections,
+      MHD_OPTION_CONNECTION_TIMEOUT, kConnectionTimeoutS,
+      MHD_OPTION_CONNECTION_MEMORY_LIMIT, kMaxRequestBytes,
+      MHD_OPTION_END);
+  if (daemon_ == nullptr) {
+    const int err = errno;
+    return absl::UnavailableError(absl::StrCat("cannot listen on ", listen, " for metrics",
+                                               err != 0 ? ": " : "",
+                                               err != 0 ? std::strerror(err) : ""));
   }
+  const MHD_DaemonInfo* info = MHD_get_daemon_info(daemon_, MHD_DAEMON_INFO_BIND_PORT);
+  return info != nullptr ? static_cast<int>(info->port) : port;
 }
 
 void MetricsHttpServer::Stop() {
-  stopping_.store(true);
-  if (thread_.joinable()) thread_.join();
-  if (fd_ >= 0) ::close(fd_);
-  fd_ = -1;
+  if (daemon_ != nullptr) MHD_stop_daemon(daemon_);
+  daemon_ = nullptr;
 }
 
 }  // namespace sm4depth::server

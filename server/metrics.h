@@ -11,10 +11,11 @@
 #include <memory>
 #include <mutex>
 #include <string>
-#include <thread>
 #include <vector>
 
 #include "absl/status/statusor.h"
+
+struct MHD_Daemon;
 
 namespace sm4depth::server {
 
@@ -95,8 +96,9 @@ struct ServiceMetrics {
   std::string RenderPrometheus() const;
 };
 
-// A minimal HTTP/1.1 server for GET /metrics (and /healthz). One thread, one request per
-// connection; anything else is answered 404 or 405.
+// GET /metrics (Prometheus text) and /healthz over HTTP/1.1, on GNU libmicrohttpd (one epoll
+// thread; idle and slow connections bounded in number, time and request size). Any other path
+// is 404, any other method 405.
 class MetricsHttpServer {
  public:
   MetricsHttpServer(const ServiceMetrics* metrics, std::function<bool()> serving);
@@ -105,13 +107,18 @@ class MetricsHttpServer {
   absl::StatusOr<int> Start(const std::string& listen);
   void Stop();
 
+  // The answer to GET `path`.
+  struct Page {
+    unsigned status = 404;
+    std::string content_type = "text/plain";
+    std::string body = "not found\n";
+  };
+  Page Get(const std::string& path) const;
+
  private:
-  void Loop();
   const ServiceMetrics* metrics_;
   std::function<bool()> serving_;
-  int fd_ = -1;
-  std::atomic<bool> stopping_{false};
-  std::thread thread_;
+  struct MHD_Daemon* daemon_ = nullptr;
 };
 
 }  // namespace sm4depth::server

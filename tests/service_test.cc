@@ -6,8 +6,13 @@
 #include <grpcpp/health_check_service_interface.h>
 #include <gtest/gtest.h>
 
+#include <arpa/inet.h>
 #include <fcntl.h>
+#include <netinet/in.h>
+#include <poll.h>
 #include <spawn.h>
+#include <sys/socket.h>
+#include <unistd.h>
 #include <sys/wait.h>
 
 #include <atomic>
@@ -18,6 +23,7 @@
 #include <thread>
 
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 
 #include "sm4depth/depth_encoding.h"
 #include "service_test_support.h"
@@ -518,6 +524,129 @@ grpc::health::v1::HealthCheckResponse::ServingStatus Health(grpc::Channel* chann
   ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(5));
   *st = stub->Check(&ctx, req, &resp);
   return resp.status();
+}
+
+// A loopback connection to `port` that sends `bytes` (maybe an unfinished request) and keeps
+// the socket open; -1 when it cannot connect.
+int HoldConnection(int port, const std::string& bytes) {
+  int fd = ::socket(AF_INET, SOCK_STREAM, 0);
+  sockaddr_in addr{};
+  addr.sin_family = AF_INET;
+  addr.sin_port = htons(static_cast<uint16_t>(port));
+  addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  if (::connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)) != 0) {
+    ::close(fd);
+    return -1;
+  }
+  if (!bytes.empty()) ::send(fd, bytes.data(), bytes.size(), MSG_NOSIGNAL);
+  return fd;
+}
+
+// Tried as a new user would, the hand-written endpoint served one connection at a time: one
+// client that never finished its request delayed every scrape by a second, 18 made /metrics
+// time out. With 300 idle or half-sent connections held, scrapes stay fast; idle ones are
+// closed by the server; an oversized request, another path or method are refused.
+TEST(MetricsEndpoint, ScrapesStayFastWithHundredsOfIdleAndSlowConnectionsHeld) {
+  auto server = StartTestServer(TestServerOptions());
+  ASSERT_NE(server, nullptr);
+  const int port = server->metrics_port();
+  std::vector<int> held;
+  for (int i = 0; i < 300; ++i) {
+    const int fd =
+        HoldConnection(port, i % 2 == 0 ? "" : "GET /metrics HTTP/1.1\r\nHost: slow\r\n");
+    ASSERT_GE(fd, 0) << "connection " << i;
+    held.push_back(fd);
+  }
+  for (int i = 0; i < 5; ++i) {
+    const auto start = std::chrono::steady_clock::now();
+    int code = 0;
+    const std::string body = HttpGet(port, "/metrics", &code);
+    const auto took = std::chrono::steady_clock::now() - start;
+    EXPECT_EQ(code, 200);
+    EXPECT_NE(body.find("sm4depth_frames_in_flight"), std::string::npos);
+    EXPECT_LT(took, std::chrono::milliseconds(500)) << "scrape " << i << " with 300 held";
+  }
+  int code = 0;
+  HttpGet(port, "/healthz", &code);
+  EXPECT_EQ(code, 200);
+  HttpGet(port, "/etc/passwd", &code);
+  EXPECT_EQ(code, 404);
+  HttpGet(port, "/metrics?x=1", &code);
+  EXPECT_EQ(code, 200) << "a query string is not part of the path";
+  {
+    const int fd = HoldConnection(port, "POST /metrics HTTP/1.1\r\nHost: x\r\n"
+                                        "Content-Length: 4\r\n\r\nabcd");
+    char buf[64] = {0};
+    ASSERT_GT(::recv(fd, buf, sizeof(buf) - 1, 0), 12);
+    EXPECT_EQ(std::string(buf).substr(9, 3), "405");
+    ::close(fd);
+  }
+  {
+    // 64 KiB of headers: refused (4xx) or cut off, never buffered without bound.
+    const int fd = HoldConnection(port, "GET /metrics HTTP/1.1\r\nX-Big: " +
+                                            std::string(64 * 1024, 'a') + "\r\n\r\n");
+    char buf[64] = {0};
+    const ssize_t n = ::recv(fd, buf, sizeof(buf) - 1, 0);
+    if (n > 12) {
+      EXPECT_EQ(buf[9], '4') << buf;
+    }
+    ::close(fd);
+  }
+  // The server closes an idle connection itself (5 s), so held sockets cannot pile up forever.
+  pollfd p{held[0], POLLIN, 0};
+  ASSERT_EQ(::poll(&p, 1, 9000), 1) << "an idle connection was never closed";
+  char c;
+  EXPECT_EQ(::recv(held[0], &c, 1, 0), 0);
+  for (int fd : held) ::close(fd);
+  HttpGet(port, "/metrics", &code);
+  EXPECT_EQ(code, 200);
+}
+
+// Tried as a new user would: a 7680 x 4320 JPEG (33 Mpx, under the pixel limit) asking for
+// FLOAT32 depth on its own grid would be a 132 MB answer, over the 64 MiB message limit; gRPC
+// failed the whole stream and the good frames behind it were lost. Now it fails alone, before
+// the network runs, saying what would fit; and what it says fits does.
+TEST(Limits, AFrameWhoseAnswerCannotFitFailsAloneAndSaysWhatFits) {
+  auto server = StartTestServer(TestServerOptions());
+  ASSERT_NE(server, nullptr);
+  auto stub = v1::DepthService::NewStub(Channel(server->port()));
+  cv::Mat huge(4320, 7680, CV_8UC3);
+  cv::randu(huge, 0, 255);
+  cv::GaussianBlur(huge, huge, cv::Size(0, 0), 25);  // a JPEG of a few MB, not of noise
+  std::vector<uint8_t> jpeg;
+  ASSERT_TRUE(cv::imencode(".jpg", huge, jpeg));
+  v1::DepthRequest big = GoodRequest(1, SyntheticImage(64, 48, 1), 4000);
+  big.set_encoded(std::string(jpeg.begin(), jpeg.end()));
+  auto frames_run = [&] { return server->metrics().batch_frames.snapshot().sum; };
+  const double ran_before = frames_run();
+  std::vector<v1::DepthRequest> reqs = {GoodRequest(0, SyntheticImage(320, 240, 0)), big,
+                                        GoodRequest(2, SyntheticImage(320, 240, 2))};
+  grpc::Status st;
+  auto out = RunStream(stub.get(), reqs, &st);
+  ASSERT_TRUE(st.ok()) << st.error_message();
+  ASSERT_EQ(out.size(), 3u);
+  EXPECT_EQ(Code(out[0]), 0) << out[0].status().message();
+  EXPECT_EQ(Code(out[1]), grpc::RESOURCE_EXHAUSTED);
+  const std::string why = out[1].status().message();
+  EXPECT_NE(why.find("7680 x 4320 FLOAT32"), std::string::npos) << why;
+  EXPECT_NE(why.find("FLOAT16 or UINT16_MM"), std::string::npos) << why;
+  EXPECT_NE(why.find("ALIGNED"), std::string::npos) << why;
+  EXPECT_EQ(Code(out[2]), 0) << "the stream goes on: " << out[2].status().message();
+  EXPECT_EQ(frames_run(), ran_before + 2) << "the big frame must not run";
+  // The two ways out it names: FLOAT16 on the original grid (66 MB, under 64 MiB), and ALIGNED.
+  v1::DepthRequest half = big;
+  half.set_depth_encoding(v1::FLOAT16);
+  v1::DepthRequest aligned = big;
+  aligned.set_output_frame(v1::ALIGNED);
+  out = RunStream(stub.get(), {half, aligned}, &st);
+  ASSERT_TRUE(st.ok()) << st.error_message();
+  ASSERT_EQ(out.size(), 2u);
+  EXPECT_EQ(Code(out[0]), 0) << out[0].status().message();
+  EXPECT_EQ(out[0].depth().width(), 7680u);
+  EXPECT_LE(out[0].ByteSizeLong(), static_cast<size_t>(kDefaultMaxMessageBytes));
+  EXPECT_EQ(Code(out[1]), 0) << out[1].status().message();
+  EXPECT_EQ(out[1].depth().width(), 564u);
+  EXPECT_TRUE(WaitFor([&] { return NothingLeaked(*server); }, std::chrono::seconds(10)));
 }
 
 TEST(ServiceLifecycle, HealthGoesNotServingToServingAndNotServingAtShutdown) {
