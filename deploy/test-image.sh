@@ -57,7 +57,8 @@ if [ "$engine" = podman ]; then build_args+=(--format docker); fi
 
 work="$(mktemp -d /tmp/sm4depth-image.XXXXXX)"
 cleanup() {
-  $engine rm -f "$name" "$name-baseline" >/dev/null 2>&1 || true
+  # One at a time: `podman rm -f A B` removes neither when B is already gone.
+  for c in "$name" "$name-baseline"; do $engine rm -f "$c" >/dev/null 2>&1 || true; done
   rm -rf "$work"
 }
 trap cleanup EXIT
