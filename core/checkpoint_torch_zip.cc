@@ -5,6 +5,13 @@
 // types); any other global is refused where it appears, before anything is called. Tensors
 // become TensorRecords pointing into the mapped `<name>/data/<key>` entries; their bytes are
 // not read here (the optimizer's state is parsed but its data is never touched).
+//
+// Why hand-written: no C++ library refuses pickle globals the way this allow-list must. A
+// general unpickler (Python's, or a port of it) resolves a global by importing and calling it,
+// which is exactly how a hostile checkpoint runs code; LibTorch's own reader
+// (torch::pickle_load) accepts far more than a state dict needs and is not designed as a
+// security boundary. What torch.save writes is a small, fixed subset (pickle protocol 2) and the
+// checkpoint tests feed it hostile files; it is a fuzzing target of the hardening work.
 #include <cstring>
 #include <deque>
 #include <memory>

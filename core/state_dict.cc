@@ -190,6 +190,10 @@ absl::StatusOr<StateDict> ReadStateDict(const std::string& path) {
 }
 
 // ---- safetensors ---------------------------------------------------------------------------
+// Why hand-written: the format is an 8-byte length, a JSON header and raw little-endian data;
+// no Debian package reads it (the reference implementation is Hugging Face's Rust crate). The
+// header (its length checked against the file) is parsed with the project's JSON reader, and
+// every tensor's data_offsets are checked against the data and its dtype and shape before use.
 
 absl::StatusOr<StateDict> ReadSafetensors(std::shared_ptr<const MappedFile> file) {
   const std::string& path = file->path();

@@ -1,6 +1,12 @@
 // A reader for the uncompressed ("stored") zip archives that torch.save writes, over a memory
 // mapping. Supports ZIP64. Compressed or encrypted entries are refused with a message; every
 // offset and size is checked against the mapping before it is used.
+//
+// Why hand-written: torch.save stores its entries uncompressed so that tensors can be used in
+// place, and this reader hands out views into the memory mapping; the zip libraries Debian
+// ships (libzip, minizip) copy an entry out through zip_fread/unzReadCurrentFile (for base07,
+// about 514 MB copied where views need nothing). It reads only what it must (central
+// directory, ZIP64 records, local headers, stored entries) and refuses everything else.
 #ifndef SM4DEPTH_CORE_ZIP_ARCHIVE_H_
 #define SM4DEPTH_CORE_ZIP_ARCHIVE_H_
 
