@@ -526,22 +526,6 @@ grpc::health::v1::HealthCheckResponse::ServingStatus Health(grpc::Channel* chann
   return resp.status();
 }
 
-// A loopback connection to `port` that sends `bytes` (maybe an unfinished request) and keeps
-// the socket open; -1 when it cannot connect.
-int HoldConnection(int port, const std::string& bytes) {
-  int fd = ::socket(AF_INET, SOCK_STREAM, 0);
-  sockaddr_in addr{};
-  addr.sin_family = AF_INET;
-  addr.sin_port = htons(static_cast<uint16_t>(port));
-  addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
-  if (::connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)) != 0) {
-    ::close(fd);
-    return -1;
-  }
-  if (!bytes.empty()) ::send(fd, bytes.data(), bytes.size(), MSG_NOSIGNAL);
-  return fd;
-}
-
 // Tried as a new user would, the hand-written endpoint served one connection at a time: one
 // client that never finished its request delayed every scrape by a second, 18 made /metrics
 // time out. With 300 idle or half-sent connections held, scrapes stay fast; idle ones are
@@ -553,7 +537,7 @@ TEST(MetricsEndpoint, ScrapesStayFastWithHundredsOfIdleAndSlowConnectionsHeld) {
   std::vector<int> held;
   for (int i = 0; i < 300; ++i) {
     const int fd =
-        HoldConnection(port, i % 2 == 0 ? "" : "GET /metrics HTTP/1.1\r\nHost: slow\r\n");
+        ConnectLoopback(port, i % 2 == 0 ? "" : "GET /metrics HTTP/1.1\r\nHost: slow\r\n");
     ASSERT_GE(fd, 0) << "connection " << i;
     held.push_back(fd);
   }
@@ -574,7 +558,7 @@ TEST(MetricsEndpoint, ScrapesStayFastWithHundredsOfIdleAndSlowConnectionsHeld) {
   HttpGet(port, "/metrics?x=1", &code);
   EXPECT_EQ(code, 200) << "a query string is not part of the path";
   {
-    const int fd = HoldConnection(port, "POST /metrics HTTP/1.1\r\nHost: x\r\n"
+    const int fd = ConnectLoopback(port, "POST /metrics HTTP/1.1\r\nHost: x\r\n"
                                         "Content-Length: 4\r\n\r\nabcd");
     char buf[64] = {0};
     ASSERT_GT(::recv(fd, buf, sizeof(buf) - 1, 0), 12);
@@ -583,7 +567,7 @@ TEST(MetricsEndpoint, ScrapesStayFastWithHundredsOfIdleAndSlowConnectionsHeld) {
   }
   {
     // 64 KiB of headers: refused (4xx) or cut off, never buffered without bound.
-    const int fd = HoldConnection(port, "GET /metrics HTTP/1.1\r\nX-Big: " +
+    const int fd = ConnectLoopback(port, "GET /metrics HTTP/1.1\r\nX-Big: " +
                                             std::string(64 * 1024, 'a') + "\r\n\r\n");
     char buf[64] = {0};
     const ssize_t n = ::recv(fd, buf, sizeof(buf) - 1, 0);

@@ -83,7 +83,7 @@ v1::DepthRequest GoodRequest(uint64_t frame_id, const cv::Mat& bgr, double f) {
   return r;
 }
 
-std::string HttpGet(int port, const std::string& path, int* status_code) {
+int ConnectLoopback(int port, const std::string& bytes) {
   int fd = ::socket(AF_INET, SOCK_STREAM, 0);
   sockaddr_in addr{};
   addr.sin_family = AF_INET;
@@ -91,10 +91,15 @@ std::string HttpGet(int port, const std::string& path, int* status_code) {
   addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
   if (::connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)) != 0) {
     ::close(fd);
-    return "";
+    return -1;
   }
-  std::string req = "GET " + path + " HTTP/1.1\r\nHost: localhost\r\n\r\n";
-  ::send(fd, req.data(), req.size(), 0);
+  if (!bytes.empty()) ::send(fd, bytes.data(), bytes.size(), MSG_NOSIGNAL);
+  return fd;
+}
+
+std::string HttpGet(int port, const std::string& path, int* status_code) {
+  const int fd = ConnectLoopback(port, "GET " + path + " HTTP/1.1\r\nHost: localhost\r\n\r\n");
+  if (fd < 0) return "";
   std::string resp;
   char buf[4096];
   ssize_t n;

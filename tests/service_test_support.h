@@ -31,6 +31,10 @@ std::string EncodePng(const cv::Mat& bgr);
 std::string EncodeJpeg(const cv::Mat& bgr);
 v1::DepthRequest GoodRequest(uint64_t frame_id, const cv::Mat& bgr, double f = 500.0);
 
+// A TCP connection to 127.0.0.1:port that has sent `bytes` (maybe an unfinished request); the
+// caller closes it. -1 when it cannot connect.
+int ConnectLoopback(int port, const std::string& bytes = "");
+
 // GET http://127.0.0.1:port/path; returns the body (empty on failure).
 std::string HttpGet(int port, const std::string& path, int* status_code = nullptr);
 // "name" or "name{labels}" -> value.
