@@ -76,8 +76,12 @@ RUN set -eu; \
 COPY --from=build /out/bin/ /usr/local/bin/
 # Empty for the CPU variant; LibTorch's CUDA libraries for the other (the binaries' RUNPATH).
 COPY --from=build /out/lib/ /opt/libtorch/lib/
+# Plain text on the pod's address needs --insecure (SM4DEPTH_INSECURE=1): the image is meant to
+# run behind a network boundary (a NetworkPolicy, a mesh's mTLS). For TLS mount a certificate
+# and give --tls-cert/--tls-key (and --tls-client-ca, --auth-token-file): docs/SECURITY.md.
 ENV SM4DEPTH_LISTEN=0.0.0.0:50051 \
-    SM4DEPTH_METRICS_LISTEN=0.0.0.0:9090
+    SM4DEPTH_METRICS_LISTEN=0.0.0.0:9090 \
+    SM4DEPTH_INSECURE=1
 USER 10001:10001
 EXPOSE 50051 9090
 VOLUME ["/models"]

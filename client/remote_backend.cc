@@ -18,8 +18,10 @@
 #include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <fstream>
 #include <functional>
 #include <random>
+#include <sstream>
 #include <set>
 #include <thread>
 
@@ -92,7 +94,14 @@ absl::Status SplitHostPort(const std::string& target, std::string* host, std::st
 // and balances over itself with round_robin: a headless Kubernetes service). Several HOST:PORTs
 // become one target per address (names resolved once, here; IPv4 where a name has both), each on
 // its own channel, so that the client itself chooses where each stream goes.
-absl::StatusOr<std::vector<std::string>> ChannelTargets(const std::string& targets) {
+// `host` is the name as given, which a TLS server's certificate must carry: the target itself
+// may be a resolved address.
+struct ChannelTarget {
+  std::string target;
+  std::string host;  // empty: gRPC takes it from the target
+};
+
+absl::StatusOr<std::vector<ChannelTarget>> ChannelTargets(const std::string& targets) {
   std::vector<std::string> parts;
   for (absl::string_view p : absl::StrSplit(targets, ',', absl::SkipWhitespace())) {
     parts.emplace_back(absl::StripAsciiWhitespace(p));
@@ -102,13 +111,13 @@ absl::StatusOr<std::vector<std::string>> ChannelTargets(const std::string& targe
     if (absl::StrContains(parts[0], "://") || absl::StartsWith(parts[0], "dns:") ||
         absl::StartsWith(parts[0], "ipv4:") || absl::StartsWith(parts[0], "ipv6:") ||
         absl::StartsWith(parts[0], "unix:")) {
-      return parts;
+      return std::vector<ChannelTarget>{{parts[0], ""}};
     }
     std::string host, port;
     if (absl::Status st = SplitHostPort(parts[0], &host, &port); !st.ok()) return st;
-    return parts;
+    return std::vector<ChannelTarget>{{parts[0], ""}};
   }
-  std::vector<std::string> out;
+  std::vector<ChannelTarget> out;
   std::set<std::string> seen;
   for (const std::string& t : parts) {
     std::string host, port;
@@ -137,10 +146,101 @@ absl::StatusOr<std::vector<std::string>> ChannelTargets(const std::string& targe
     ::freeaddrinfo(found);
     // IPv4 where a name has both (localhost): one address per server, not two.
     for (const std::string& a : host_v4.empty() ? host_v6 : host_v4) {
-      if (seen.insert(a).second) out.push_back(a);
+      if (seen.insert(a).second) out.push_back({a, host});
     }
   }
   return out;
+}
+
+absl::StatusOr<std::string> ReadClientFile(const std::string& path, const char* flag) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return absl::InvalidArgumentError(absl::StrCat(flag, " ", path, ": cannot be read"));
+  std::ostringstream text;
+  text << in.rdbuf();
+  if (text.str().size() > (1 << 20)) {
+    return absl::InvalidArgumentError(absl::StrCat(flag, " ", path, ": larger than 1 MiB"));
+  }
+  return text.str();
+}
+
+bool UsesTls(const ClientOptions& o) {
+  return o.tls.enabled || !o.tls.ca_file.empty() || !o.tls.cert_file.empty() ||
+         !o.tls.key_file.empty() || !o.tls.server_name.empty();
+}
+
+// TLS (mTLS with a client certificate) and a bearer token, or plain text.
+absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> ChannelCredentials(
+    const ClientOptions& o) {
+  if (o.credentials) {
+    std::shared_ptr<grpc::ChannelCredentials> made = o.credentials();
+    if (!made) return absl::InvalidArgumentError("the credentials hook returned nothing");
+    return made;
+  }
+  if (o.tls.cert_file.empty() != o.tls.key_file.empty()) {
+    return absl::InvalidArgumentError("--tls-cert and --tls-key go together");
+  }
+  std::string token;
+  if (!o.token_file.empty()) {
+    auto text = ReadClientFile(o.token_file, "--token-file");
+    if (!text.ok()) return text.status();
+    for (absl::string_view line : absl::StrSplit(*text, '\n')) {
+      line = absl::StripAsciiWhitespace(line);
+      if (!line.empty() && line.front() != '#') {
+        token = std::string(line);
+        break;
+      }
+    }
+    if (token.empty()) {
+      return absl::InvalidArgumentError(absl::StrCat("--token-file ", o.token_file, ": no token in it"));
+    }
+    for (char c : token) {
+      if (c <= 0x20 || c >= 0x7f) {
+        return absl::InvalidArgumentError(absl::StrCat(
+            "--token-file ", o.token_file, ": a token is printable ASCII without spaces"));
+      }
+    }
+  }
+  if (!UsesTls(o)) {
+    if (!token.empty()) {
+      return absl::InvalidArgumentError(
+          "--token-file needs TLS: give --tls-ca (or --tls for the system's roots); a token in "
+          "plain text is readable on the wire, and gRPC sends none there");
+    }
+    return grpc::InsecureChannelCredentials();
+  }
+  grpc::SslCredentialsOptions ssl;  // empty roots: gRPC's default (the system's) roots
+  if (!o.tls.ca_file.empty()) {
+    auto ca = ReadClientFile(o.tls.ca_file, "--tls-ca");
+    if (!ca.ok()) return ca.status();
+    if (!absl::StrContains(*ca, "-----BEGIN CERTIFICATE-----")) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("--tls-ca ", o.tls.ca_file, ": no PEM certificate in it"));
+    }
+    ssl.pem_root_certs = std::move(*ca);
+  }
+  if (!o.tls.cert_file.empty()) {
+    auto cert = ReadClientFile(o.tls.cert_file, "--tls-cert");
+    if (!cert.ok()) return cert.status();
+    auto key = ReadClientFile(o.tls.key_file, "--tls-key");
+    if (!key.ok()) return key.status();
+    if (!absl::StrContains(*cert, "-----BEGIN CERTIFICATE-----")) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("--tls-cert ", o.tls.cert_file, ": no PEM certificate in it"));
+    }
+    if (!absl::StrContains(*key, "PRIVATE KEY-----")) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("--tls-key ", o.tls.key_file, ": no PEM private key in it"));
+    }
+    ssl.pem_cert_chain = std::move(*cert);
+    ssl.pem_private_key = std::move(*key);
+  }
+  std::shared_ptr<grpc::ChannelCredentials> credentials = grpc::SslCredentials(ssl);
+  if (!token.empty()) {
+    credentials =
+        grpc::CompositeChannelCredentials(credentials, grpc::AccessTokenCredentials(token));
+  }
+  if (!credentials) return absl::InternalError("gRPC could not build TLS credentials");
+  return credentials;
 }
 
 std::chrono::milliseconds Backoff(const RetryPolicy& p, int failures) {
@@ -595,13 +695,18 @@ absl::StatusOr<std::unique_ptr<DepthClient>> DepthClient::Create(const ClientOpt
   args.SetServiceConfigJSON(absl::StrCat(
       R"({"loadBalancingConfig":[{"round_robin":{}}],)",
       R"("healthCheckConfig":{"serviceName":")", kHealthServiceName, R"("}})"));
-  std::shared_ptr<grpc::ChannelCredentials> credentials =
-      options.credentials ? options.credentials() : grpc::InsecureChannelCredentials();
-  if (!credentials) return absl::InvalidArgumentError("the credentials hook returned nothing");
-  for (const std::string& target : *targets) {
+  auto credentials = ChannelCredentials(options);
+  if (!credentials.ok()) return credentials.status();
+  const bool tls = UsesTls(options);
+  for (const ChannelTarget& target : *targets) {
     auto e = std::make_unique<Endpoint>();
-    e->target = target;
-    e->channel = grpc::CreateCustomChannel(target, credentials, args);
+    e->target = target.target;
+    grpc::ChannelArguments endpoint_args = args;
+    // The name the server's certificate is checked against: the one the user gave, not the
+    // address it was resolved to here.
+    const std::string& name = options.tls.server_name.empty() ? target.host : options.tls.server_name;
+    if (tls && !name.empty()) endpoint_args.SetSslTargetNameOverride(name);
+    e->channel = grpc::CreateCustomChannel(target.target, *credentials, endpoint_args);
     e->channel->GetState(true);  // start connecting now
     e->stub = v1::DepthService::NewStub(e->channel);
     e->health = grpc::health::v1::Health::NewStub(e->channel);

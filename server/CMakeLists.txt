@@ -11,7 +11,8 @@ add_library(sm4depth_service STATIC
   depth_server.cc
   depth_service.cc
   frame_processing.cc
-  metrics.cc)
+  metrics.cc
+  security.cc)
 target_include_directories(sm4depth_service PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(sm4depth_service
   PUBLIC sm4depth_scheduler sm4depth_core sm4depth_proto gRPC::grpc++

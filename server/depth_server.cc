@@ -3,6 +3,7 @@
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
+#include <grpcpp/resource_quota.h>
 
 #include "absl/strings/str_cat.h"
 #include "sm4depth/checkpoint.h"
@@ -38,6 +39,31 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
   if (options.max_message_bytes < (1 << 20) || options.max_message_bytes > (int64_t{1} << 31) - 1) {
     return absl::InvalidArgumentError("--max-message-bytes must be between 1 MiB and 2 GiB");
   }
+  if (options.max_streams < 1 || options.max_streams_per_connection < 1 ||
+      options.keepalive_min_ping_interval_ms < 1 || options.keepalive_max_ping_strikes < 0 ||
+      options.max_connection_idle_ms < 1 || options.max_connection_age_ms < 1 ||
+      options.max_connection_age_grace_ms < 0 || options.handshake_timeout_ms < 1 ||
+      options.grpc_max_threads < 2 || options.grpc_memory_bytes < (int64_t{64} << 20)) {
+    return absl::InvalidArgumentError(
+        "--max-streams, --max-streams-per-connection, --keepalive-min-ping-interval-ms, "
+        "--max-connection-idle-ms, --max-connection-age-ms and --handshake-timeout-ms must be "
+        "positive; --keepalive-max-ping-strikes and --max-connection-age-grace-ms >= 0; "
+        "--grpc-max-threads >= 2; --grpc-memory-bytes >= 64 MiB");
+  }
+  if (options.grpc_memory_bytes < 2 * options.max_message_bytes) {
+    // One message read and one written at a time at the least; fewer fails every large frame.
+    return absl::InvalidArgumentError(
+        "--grpc-memory-bytes must be at least twice --max-message-bytes");
+  }
+  if (options.keepalive_min_ping_interval_ms >= kClientKeepaliveTimeMs) {
+    // limits.h: the client library pings every kClientKeepaliveTimeMs; a minimum above it would
+    // answer every client's keepalive with GOAWAY too_many_pings.
+    return absl::InvalidArgumentError(absl::StrCat(
+        "--keepalive-min-ping-interval-ms must be below the client library's ping interval (",
+        kClientKeepaliveTimeMs, " ms)"));
+  }
+  auto credentials = MakeServerCredentials(options.security, options.listen);
+  if (!credentials.ok()) return credentials.status();
   if (options.checkpoint.empty() == options.random_weights.empty()) {
     return absl::InvalidArgumentError(
         "give exactly one of --checkpoint (the authors' best_ckpt or a safetensors file) and "
@@ -63,6 +89,7 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
   ServiceLimits limits;
   limits.max_frame_pixels = options.max_frame_pixels;
   limits.max_message_bytes = options.max_message_bytes;
+  limits.max_streams = options.max_streams;
   server->core_ =
       std::make_unique<ServiceCore>(so, limits, options.preprocess_threads, &server->metrics_);
   server->service_ = std::make_unique<DepthServiceImpl>(server->core_.get(), kServerVersion);
@@ -70,15 +97,38 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
   grpc::EnableDefaultHealthCheckService(true);
   if (options.reflection) grpc::reflection::InitProtoReflectionServerBuilderPlugin();
   grpc::ServerBuilder builder;
-  builder.AddListeningPort(options.listen, grpc::InsecureServerCredentials(), &server->port_);
+  builder.AddListeningPort(options.listen, credentials->credentials, &server->port_);
   builder.SetMaxReceiveMessageSize(static_cast<int>(options.max_message_bytes));
   builder.SetMaxSendMessageSize(static_cast<int>(options.max_message_bytes));
-  // Keepalive as the client library pings (limits.h).
+  // Keepalive as the client library pings (limits.h), and its enforcement: a client that pings
+  // more often than the minimum gets `strikes` warnings, then GOAWAY too_many_pings.
   builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIME_MS, kServerKeepaliveTimeMs);
   builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIMEOUT_MS, kKeepaliveTimeoutMs);
   builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_PERMIT_WITHOUT_CALLS, 1);
   builder.AddChannelArgument(GRPC_ARG_HTTP2_MIN_RECV_PING_INTERVAL_WITHOUT_DATA_MS,
-                             kServerMinPingIntervalMs);
+                             static_cast<int>(options.keepalive_min_ping_interval_ms));
+  builder.AddChannelArgument(GRPC_ARG_HTTP2_MAX_PING_STRIKES, options.keepalive_max_ping_strikes);
+  // Connections: streams multiplexed on one, how long one may sit idle, and a maximum age after
+  // which the server sends GOAWAY (clients reconnect, re-resolving names: replicas added by an
+  // autoscaler get streams). Streams open at GOAWAY continue for the grace, which must be
+  // longer than a stream (a video); one still open after it is cut, and the client library
+  // re-sends its unanswered frames on a new stream.
+  builder.AddChannelArgument(GRPC_ARG_MAX_CONCURRENT_STREAMS, options.max_streams_per_connection);
+  builder.AddChannelArgument(GRPC_ARG_MAX_CONNECTION_IDLE_MS,
+                             static_cast<int>(std::min<int64_t>(options.max_connection_idle_ms, INT32_MAX)));
+  builder.AddChannelArgument(GRPC_ARG_MAX_CONNECTION_AGE_MS,
+                             static_cast<int>(std::min<int64_t>(options.max_connection_age_ms, INT32_MAX)));
+  builder.AddChannelArgument(
+      GRPC_ARG_MAX_CONNECTION_AGE_GRACE_MS,
+      static_cast<int>(std::min<int64_t>(options.max_connection_age_grace_ms, INT32_MAX)));
+  // A connection that has not finished its TLS (or HTTP/2) handshake by then is closed.
+  builder.AddChannelArgument(GRPC_ARG_SERVER_HANDSHAKE_TIMEOUT_MS,
+                             static_cast<int>(std::min<int64_t>(options.handshake_timeout_ms, INT32_MAX)));
+  // gRPC's own memory (transport buffers, metadata) and threads, bounded.
+  grpc::ResourceQuota quota("sm4depth-server");
+  quota.Resize(static_cast<size_t>(options.grpc_memory_bytes));
+  quota.SetMaxThreads(options.grpc_max_threads);
+  builder.SetResourceQuota(quota);
   builder.RegisterService(server->service_.get());
   server->grpc_server_ = builder.BuildAndStart();
   if (!server->grpc_server_ || server->port_ == 0) {
@@ -98,9 +148,11 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
     }
     server->metrics_port_ = *port;
   }
+  // TRAP: tests and scripts read the port from this line's "(port N), metrics on port M".
   spdlog::info("listening on {} (port {}), metrics {}", options.listen, server->port_,
                options.metrics_listen.empty() ? "off"
                                               : absl::StrCat("on port ", server->metrics_port_));
+  spdlog::info("transport: {}", credentials->description);
   server->loader_ = std::thread([s = server.get()] { s->LoadModel(); });
   return server;
 }

@@ -16,6 +16,7 @@
 #include "depth_service.h"
 #include "metrics.h"
 #include "scheduler.h"
+#include "security.h"
 
 namespace sm4depth::server {
 
@@ -41,6 +42,19 @@ struct ServerOptions {
   bool reflection = false;
   bool warmup = true;
   int64_t shutdown_grace_ms = 30000;
+
+  SecurityOptions security;
+  // Abuse limits (docs/SECURITY.md says what each protects).
+  int max_streams = 256;                  // open streams, over all connections
+  int max_streams_per_connection = 32;    // HTTP/2 SETTINGS_MAX_CONCURRENT_STREAMS
+  int64_t keepalive_min_ping_interval_ms = kServerMinPingIntervalMs;
+  int keepalive_max_ping_strikes = 2;     // pings too early, then GOAWAY too_many_pings
+  int64_t max_connection_idle_ms = 30 * 60 * 1000;
+  int64_t max_connection_age_ms = 30 * 60 * 1000;        // then GOAWAY: clients reconnect
+  int64_t max_connection_age_grace_ms = 6 * 3600 * 1000;  // streams still open may finish
+  int64_t handshake_timeout_ms = 10000;
+  int64_t grpc_memory_bytes = int64_t{4} << 30;  // gRPC's resource quota: buffers
+  int grpc_max_threads = 256;                    // gRPC's resource quota: threads
 };
 
 class DepthServer {

@@ -256,7 +256,9 @@ class StreamState : public FrameOwner, public std::enable_shared_from_this<Strea
     core_->metrics().stream_states_created.Add();
     core_->metrics().streams_active.Add(1);
   }
+  // The stream's place under --max-streams was taken by StreamDepth; given back here.
   ~StreamState() override {
+    core_->CloseStream();
     core_->metrics().streams_active.Add(-1);
     core_->metrics().stream_states_released.Add();
   }
@@ -522,8 +524,31 @@ void UnaryCall::OnFrameDone(const std::shared_ptr<FrameState>& frame) {
 
 // ---- The service -----------------------------------------------------------------------------
 
+// A stream refused before it starts (over --max-streams): finished at once, reads nothing.
+class RefusedStream : public grpc::ServerBidiReactor<v1::DepthRequest, v1::DepthResponse> {
+ public:
+  explicit RefusedStream(const grpc::Status& status) { Finish(status); }
+  void OnDone() override { delete this; }
+};
+
+bool ServiceCore::TryOpenStream() {
+  const int limit = limits_.max_streams;
+  int open = open_streams_.load();
+  do {
+    if (limit > 0 && open >= limit) return false;
+  } while (!open_streams_.compare_exchange_weak(open, open + 1));
+  return true;
+}
+
 grpc::ServerBidiReactor<v1::DepthRequest, v1::DepthResponse>* DepthServiceImpl::StreamDepth(
     grpc::CallbackServerContext* context) {
+  if (!core_->TryOpenStream()) {
+    core_->metrics().streams_refused.Add();
+    return new RefusedStream(grpc::Status(
+        grpc::StatusCode::RESOURCE_EXHAUSTED,
+        absl::StrCat("this server has ", core_->limits().max_streams,
+                     " streams open (--max-streams); try another server or later")));
+  }
   return new StreamReactor(core_, context);
 }
 

@@ -24,6 +24,9 @@ struct ServiceLimits {
   // The largest gRPC message: a frame whose answer would be larger fails alone, before it runs.
   // 0: no message (in process).
   int64_t max_message_bytes = kDefaultMaxMessageBytes;
+  // Open streams over all connections (0: no limit); with max_inflight_per_stream it bounds
+  // the frames in flight in total. A stream over it is refused RESOURCE_EXHAUSTED at once.
+  int max_streams = 0;
 };
 
 class FrameState;
@@ -85,6 +88,9 @@ class ServiceCore : public FrameSink, public BatchExecutor {
   std::shared_ptr<DepthModel> model() const;
 
   uint64_t NextStreamId() { return next_stream_id_.fetch_add(1); }
+  // A place for one more stream under limits().max_streams; CloseStream gives it back.
+  bool TryOpenStream();
+  void CloseStream() { open_streams_.fetch_sub(1); }
   // A new frame from its owner. kHeld: the owner waits for OnFrameAdmitted before reading on.
   Admission Submit(const std::shared_ptr<FrameState>& frame);
   // The owner has delivered (or dropped) the frame's answer.
@@ -121,6 +127,7 @@ class ServiceCore : public FrameSink, public BatchExecutor {
   std::atomic<bool> serving_{false};
   std::string not_serving_reason_ = "the model is loading";
   std::atomic<uint64_t> next_stream_id_{1};
+  std::atomic<int> open_streams_{0};
   std::atomic<bool> stopped_{false};
 };
 

@@ -149,6 +149,8 @@ std::string ServiceMetrics::RenderPrometheus() const {
   RenderHistogram(&out, "sm4depth_frame_seconds", "Receipt to answer, per frame.",
                   total_seconds);
   RenderScalar(&out, "sm4depth_streams_active", "gauge", "Open streams.", streams_active.value());
+  RenderScalar(&out, "sm4depth_streams_refused_total", "counter",
+               "Streams refused at --max-streams.", streams_refused.value());
   RenderScalar(&out, "sm4depth_frames_in_flight", "gauge", "Frames received, not yet answered.",
                frames_in_flight.value());
   RenderScalar(&out, "sm4depth_serving", "gauge", "1 when the model is loaded and warmed up.",

@@ -87,6 +87,7 @@ struct ServiceMetrics {
   Histogram queue_seconds, preprocess_seconds, inference_seconds, postprocess_seconds,
       total_seconds;
   Gauge streams_active;          // sm4depth_streams_active
+  Counter streams_refused;       // sm4depth_streams_refused_total (over --max-streams)
   Gauge frames_in_flight;        // sm4depth_frames_in_flight
   Gauge serving;                 // sm4depth_serving (1 after warm-up)
   Counter stream_states_created, stream_states_released;

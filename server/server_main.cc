@@ -110,6 +110,53 @@ int main(int argc, char** argv) {
                  "largest gRPC message either way (the client library uses the same default)")
       ->capture_default_str();
   app.add_flag("--reflection", o.reflection, "serve gRPC reflection (for grpcurl)");
+  // Security (docs/SECURITY.md).
+  sm4depth::server::SecurityOptions& sec = o.security;
+  app.add_option("--tls-cert", sec.tls_cert, "PEM certificate chain: serve TLS (with --tls-key)");
+  app.add_option("--tls-key", sec.tls_key, "PEM private key of --tls-cert");
+  app.add_option("--tls-client-ca", sec.tls_client_ca,
+                 "PEM roots: require client certificates signed by them (mTLS)");
+  app.add_option("--tls-reload-interval-s", sec.tls_reload_interval_s,
+                 "how often the TLS files are re-read (renewed certificates, no restart)")
+      ->capture_default_str();
+  app.add_option("--auth-token-file", sec.auth_token_file,
+                 "bearer tokens, one per line: every call but health needs one (TLS only); "
+                 "re-read when the file changes");
+  app.add_flag("--insecure", sec.insecure,
+               "serve plain text on an address that is not loopback (unencrypted, "
+               "unauthenticated: behind a trusted network boundary only)")
+      ->envname("SM4DEPTH_INSECURE");
+  // Abuse limits (docs/SECURITY.md says what each protects).
+  app.add_option("--max-streams", o.max_streams,
+                 "open streams over all connections; more are refused RESOURCE_EXHAUSTED")
+      ->capture_default_str();
+  app.add_option("--max-streams-per-connection", o.max_streams_per_connection,
+                 "concurrent streams on one connection (HTTP/2); more wait")
+      ->capture_default_str();
+  app.add_option("--keepalive-min-ping-interval-ms", o.keepalive_min_ping_interval_ms,
+                 "pings closer than this are strikes")
+      ->capture_default_str();
+  app.add_option("--keepalive-max-ping-strikes", o.keepalive_max_ping_strikes,
+                 "strikes before GOAWAY too_many_pings")
+      ->capture_default_str();
+  app.add_option("--max-connection-idle-ms", o.max_connection_idle_ms,
+                 "a connection without streams this long is closed")
+      ->capture_default_str();
+  app.add_option("--max-connection-age-ms", o.max_connection_age_ms,
+                 "GOAWAY after this (clients reconnect and re-resolve)")
+      ->capture_default_str();
+  app.add_option("--max-connection-age-grace-ms", o.max_connection_age_grace_ms,
+                 "streams open at GOAWAY may run this long (longer than a stream)")
+      ->capture_default_str();
+  app.add_option("--handshake-timeout-ms", o.handshake_timeout_ms,
+                 "a connection's TLS/HTTP2 handshake must finish within this")
+      ->capture_default_str();
+  app.add_option("--grpc-memory-bytes", o.grpc_memory_bytes,
+                 "gRPC's resource quota: memory for transport buffers")
+      ->capture_default_str();
+  app.add_option("--grpc-max-threads", o.grpc_max_threads,
+                 "gRPC's resource quota: threads")
+      ->capture_default_str();
   app.add_option("--log-format", log_format, "text or json")
       ->check(CLI::IsMember({"text", "json"}))
       ->capture_default_str();

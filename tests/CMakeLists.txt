@@ -50,6 +50,9 @@ add_dependencies(cli_test sm4depth)
   sm4depth_test(service_test service_test.cc)
   target_link_libraries(service_test PRIVATE sm4depth_service_test_support)
   add_dependencies(service_test sm4depth sm4depth-server stream_client_for_tests)
+  # TLS, mTLS, rotation, tokens and the connection limits (certificates from openssl).
+  sm4depth_test(security_test security_test.cc)
+  target_link_libraries(security_test PRIVATE sm4depth_service_test_support sm4depth_client)
 # White-box: builds the published layouts with LibTorch and runs the shape inference on them.
 sm4depth_test(variant_inference_test variant_inference_test.cc)
 target_include_directories(variant_inference_test PRIVATE ${PROJECT_SOURCE_DIR}/core)

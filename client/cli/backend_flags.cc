@@ -8,6 +8,32 @@
 
 namespace sm4depth::cli {
 
+void SecurityFlags::Add(CLI::App* cmd, CLI::Option* server) {
+  std::vector<CLI::Option*> added = {
+      cmd->add_flag("--tls", tls, "TLS to the server, its certificate checked against the "
+                                  "system's roots (implied by the other --tls-* flags)"),
+      cmd->add_option("--tls-ca", tls_ca, "PEM roots the server's certificate must chain to"),
+      cmd->add_option("--tls-cert", tls_cert, "PEM client certificate (mTLS), with --tls-key"),
+      cmd->add_option("--tls-key", tls_key, "PEM private key of --tls-cert"),
+      cmd->add_option("--tls-server-name", tls_server_name,
+                      "the name the server's certificate must carry (default: the host given)"),
+      cmd->add_option("--token-file", token_file,
+                      "file whose first line is the bearer token the server expects (needs TLS)"),
+  };
+  if (server != nullptr) {
+    for (CLI::Option* o : added) o->needs(server);
+  }
+}
+
+void SecurityFlags::Apply(ClientOptions* o) const {
+  o->tls.enabled = tls;
+  o->tls.ca_file = tls_ca;
+  o->tls.cert_file = tls_cert;
+  o->tls.key_file = tls_key;
+  o->tls.server_name = tls_server_name;
+  o->token_file = token_file;
+}
+
 void BackendFlags::Add(CLI::App* cmd) {
   std::vector<CLI::Option*> local = weights.Add(cmd);
   auto* batch = cmd->add_option("--max-batch-size", max_batch_size,
@@ -20,6 +46,7 @@ void BackendFlags::Add(CLI::App* cmd) {
       "HOST:PORT[,HOST:PORT...] of sm4depth-server (streams spread over the SERVING ones); "
       "default: run the network in this process");
   for (CLI::Option* o : local) srv->excludes(o);
+  security.Add(cmd, srv);
   cmd->add_option("--connect-timeout", connect_timeout_s,
                   "seconds to wait for a SERVING server (at the start and after losing one)")
       ->check(CLI::PositiveNumber)
@@ -66,6 +93,7 @@ absl::StatusOr<std::unique_ptr<DepthBackend>> BackendFlags::Build() const {
     ClientOptions o;
     o.targets = server;
     o.connect_timeout = std::chrono::milliseconds(static_cast<int64_t>(connect_timeout_s * 1000));
+    security.Apply(&o);
     auto client = DepthClient::Create(o);
     if (!client.ok()) return client.status();
     return std::unique_ptr<DepthBackend>(std::move(*client));

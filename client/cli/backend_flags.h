@@ -15,8 +15,20 @@
 
 namespace sm4depth::cli {
 
+// How a client reaches a server: TLS, a client certificate (mTLS), a bearer token. Every
+// command that talks to a server takes these.
+struct SecurityFlags {
+  bool tls = false;
+  std::string tls_ca, tls_cert, tls_key, tls_server_name, token_file;
+
+  // Each flag needs `server` when given (null: the command always talks to a server).
+  void Add(CLI::App* cmd, CLI::Option* server = nullptr);
+  void Apply(ClientOptions* options) const;
+};
+
 struct BackendFlags {
   WeightsFlags weights;
+  SecurityFlags security;
   std::string server;
   double connect_timeout_s = 20;
   int max_batch_size = 1;

@@ -7,6 +7,7 @@
 
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "backend_flags.h"
 #include "exit_codes.h"
 #include "sm4depth/client.h"
 
@@ -28,6 +29,7 @@ struct HealthFlags {
   std::string address;
   double timeout_s = 3;
   bool quiet = false;
+  SecurityFlags security;
 };
 
 int RunHealth(const HealthFlags& flags) {
@@ -44,6 +46,7 @@ int RunHealth(const HealthFlags& flags) {
   const auto timeout = std::chrono::milliseconds(static_cast<int64_t>(flags.timeout_s * 1000));
   options.connect_timeout = timeout;
   options.call_timeout = timeout;
+  flags.security.Apply(&options);
   auto client = DepthClient::Create(options);
   if (!client.ok()) return Fail(client.status());
   absl::Status serving = (*client)->WaitForServing(timeout);
@@ -67,6 +70,7 @@ std::function<int()> AddHealthCommand(CLI::App& app) {
   cmd->add_option("--timeout", flags->timeout_s, "seconds to wait for SERVING")
       ->capture_default_str();
   cmd->add_flag("-q,--quiet", flags->quiet, "print nothing when SERVING");
+  flags->security.Add(cmd);
   return [flags] { return RunHealth(*flags); };
 }
 

@@ -118,6 +118,18 @@ class BackendCache {
       o.connect_timeout =
           std::chrono::milliseconds(EnvMillis("SM4DEPTH_FREI0R_CONNECT_TIMEOUT_MS", 2000));
       o.retry.max_attempts = 2;
+      // Hosts pass no flags: TLS and the token come from the environment, named as the CLI's
+      // flags (docs/EDITORS.md).
+      auto env = [](const char* name) {
+        const char* v = std::getenv(name);
+        return std::string(v != nullptr ? v : "");
+      };
+      o.tls.enabled = env("SM4DEPTH_TLS") == "1";
+      o.tls.ca_file = env("SM4DEPTH_TLS_CA");
+      o.tls.cert_file = env("SM4DEPTH_TLS_CERT");
+      o.tls.key_file = env("SM4DEPTH_TLS_KEY");
+      o.tls.server_name = env("SM4DEPTH_TLS_SERVER_NAME");
+      o.token_file = env("SM4DEPTH_TOKEN_FILE");
       auto client = DepthClient::Create(o);
       if (!client.ok()) return client.status();
       return std::unique_ptr<DepthBackend>(std::move(*client));

@@ -198,7 +198,18 @@ struct ClientOptions {
   int keepalive_time_ms = kClientKeepaliveTimeMs;
   int keepalive_timeout_ms = kKeepaliveTimeoutMs;
   RetryPolicy retry;
-  // Channel credentials; unset: plain text. (TLS and tokens are the security work's.)
+  // Transport security: TLS when `enabled` or any file is given (docs/SECURITY.md).
+  struct Tls {
+    bool enabled = false;     // TLS with the system's roots unless ca_file is given
+    std::string ca_file;      // PEM roots the server's certificate must chain to
+    std::string cert_file;    // PEM client certificate, with key_file (mTLS)
+    std::string key_file;
+    std::string server_name;  // the name the server's certificate must carry (default: host)
+  } tls;
+  // A bearer token (the file's first line that is not empty or a '#' comment), sent as
+  // "authorization: Bearer <token>" with every call. Needs TLS: gRPC sends none in plain text.
+  std::string token_file;
+  // Channel credentials, instead of `tls` and `token_file` (tests, custom authentication).
   std::function<std::shared_ptr<grpc::ChannelCredentials>()> credentials;
   // Metadata sent with every call (e.g. {"authorization", "Bearer ..."}).
   std::vector<std::pair<std::string, std::string>> metadata;

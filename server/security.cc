@@ -1,0 +1,265 @@
+#include "security.h"
+
+#include <grpcpp/security/auth_metadata_processor.h>
+#include <grpcpp/security/tls_certificate_provider.h>
+#include <grpcpp/security/tls_credentials_options.h>
+#include <sys/stat.h>
+
+#include <chrono>
+#include <fstream>
+#include <mutex>
+#include <sstream>
+#include <vector>
+
+#include "absl/strings/ascii.h"
+#include "absl/strings/match.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_split.h"
+#include "spdlog/spdlog.h"
+
+namespace sm4depth::server {
+namespace {
+
+absl::StatusOr<std::string> ReadSmallFile(const std::string& path, const char* flag) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return absl::InvalidArgumentError(absl::StrCat(flag, " ", path, ": cannot be read"));
+  std::ostringstream s;
+  s << in.rdbuf();
+  std::string text = s.str();
+  if (text.size() > (1 << 20)) {
+    return absl::InvalidArgumentError(absl::StrCat(flag, " ", path, ": larger than 1 MiB"));
+  }
+  return text;
+}
+
+// The files are checked once here so that a wrong path or a swapped certificate and key fail
+// at start-up with the flag's name; gRPC's file watcher itself only logs and then fails every
+// handshake.
+absl::Status CheckPem(const std::string& path, const char* flag, bool key) {
+  auto text = ReadSmallFile(path, flag);
+  if (!text.ok()) return text.status();
+  const bool has_cert = absl::StrContains(*text, "-----BEGIN CERTIFICATE-----");
+  const bool has_key = absl::StrContains(*text, "PRIVATE KEY-----");
+  if (key && !has_key) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(flag, " ", path, ": no PEM private key in it (-----BEGIN ... PRIVATE KEY)"));
+  }
+  if (!key && !has_cert) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        flag, " ", path, ": no PEM certificate in it (-----BEGIN CERTIFICATE-----)",
+        has_key ? "; it holds a private key: are --tls-cert and --tls-key swapped?" : ""));
+  }
+  return absl::OkStatus();
+}
+
+// Time depends on the presented token's length only, never on where it first differs.
+bool ConstantTimeEquals(absl::string_view presented, absl::string_view known) {
+  unsigned char diff = presented.size() == known.size() ? 0 : 1;
+  const size_t n = known.empty() ? 1 : known.size();
+  for (size_t i = 0; i < presented.size(); ++i) {
+    const unsigned char k = known.empty() ? 0 : static_cast<unsigned char>(known[i % n]);
+    diff |= static_cast<unsigned char>(presented[i]) ^ k;
+  }
+  return diff == 0;
+}
+
+absl::StatusOr<std::vector<std::string>> ParseTokenFile(const std::string& path) {
+  auto text = ReadSmallFile(path, "--auth-token-file");
+  if (!text.ok()) return text.status();
+  std::vector<std::string> tokens;
+  int line_no = 0;
+  for (absl::string_view line : absl::StrSplit(*text, '\n')) {
+    ++line_no;
+    line = absl::StripAsciiWhitespace(line);
+    if (line.empty() || line.front() == '#') continue;
+    for (char c : line) {
+      // What an HTTP/2 header value may carry after "Bearer " without quoting.
+      if (c <= 0x20 || c >= 0x7f) {
+        return absl::InvalidArgumentError(
+            absl::StrCat("--auth-token-file ", path, " line ", line_no,
+                         ": a token is printable ASCII without spaces"));
+      }
+    }
+    if (line.size() < 16) {
+      spdlog::warn("--auth-token-file {} line {}: a token of {} characters is easy to guess; use "
+                   "at least 32 random ones (openssl rand -hex 32)",
+                   path, line_no, line.size());
+    }
+    tokens.emplace_back(line);
+  }
+  if (tokens.empty()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--auth-token-file ", path, ": no token in it (one per line)"));
+  }
+  return tokens;
+}
+
+// Bearer tokens, checked by gRPC for every call before any handler (or reflection) sees it.
+// The file is re-read when it changes (looked at most once a second), so tokens rotate without
+// a restart; a file that cannot be read then keeps the tokens in force and says so.
+class TokenAuthProcessor : public grpc::AuthMetadataProcessor {
+ public:
+  TokenAuthProcessor(std::string path, std::vector<std::string> tokens, struct stat st)
+      : path_(std::move(path)), tokens_(std::move(tokens)), stat_(st) {}
+
+  // Cheap and never waits: runs on gRPC's own thread, not a separate pool.
+  bool IsBlocking() const override { return false; }
+
+  grpc::Status Process(const InputMetadata& auth_metadata, grpc::AuthContext*,
+                       OutputMetadata* consumed, OutputMetadata*) override {
+    // Health answers without a token: probes (kubelet, the image's HEALTHCHECK) carry none.
+    auto path = auth_metadata.find(":path");
+    if (path != auth_metadata.end() &&
+        absl::StartsWith(absl::string_view(path->second.data(), path->second.size()),
+                         "/grpc.health.v1.Health/")) {
+      return grpc::Status::OK;
+    }
+    auto header = auth_metadata.find(kAuthorizationHeader);
+    if (header == auth_metadata.end()) {
+      return grpc::Status(grpc::StatusCode::UNAUTHENTICATED,
+                          "this server needs 'authorization: Bearer <token>' (--token-file)");
+    }
+    absl::string_view value(header->second.data(), header->second.size());
+    if (!absl::ConsumePrefix(&value, "Bearer ")) {
+      return grpc::Status(grpc::StatusCode::UNAUTHENTICATED,
+                          "authorization is not 'Bearer <token>'");
+    }
+    bool match = false;
+    for (const std::string& token : Tokens()) match |= ConstantTimeEquals(value, token);
+    if (!match) {
+      return grpc::Status(grpc::StatusCode::UNAUTHENTICATED, "the token is not known here");
+    }
+    // Handlers never see the token (nor would a log of the call's metadata).
+    consumed->insert(std::make_pair(std::string(kAuthorizationHeader), std::string(value)));
+    return grpc::Status::OK;
+  }
+
+ private:
+  std::vector<std::string> Tokens() {
+    std::lock_guard<std::mutex> lock(mu_);
+    const auto now = std::chrono::steady_clock::now();
+    if (now - last_check_ < std::chrono::seconds(1)) return tokens_;
+    last_check_ = now;
+    struct stat st {};
+    if (::stat(path_.c_str(), &st) != 0) {
+      if (!missing_reported_) {
+        spdlog::warn("--auth-token-file {} is gone; the tokens read before stay in force", path_);
+        missing_reported_ = true;
+      }
+      return tokens_;
+    }
+    missing_reported_ = false;
+    if (st.st_mtim.tv_sec == stat_.st_mtim.tv_sec && st.st_mtim.tv_nsec == stat_.st_mtim.tv_nsec &&
+        st.st_size == stat_.st_size && st.st_ino == stat_.st_ino) {
+      return tokens_;
+    }
+    auto tokens = ParseTokenFile(path_);
+    if (!tokens.ok()) {
+      spdlog::warn("{}; the tokens read before stay in force",
+                   std::string(tokens.status().message()));
+    } else {
+      tokens_ = std::move(*tokens);
+      spdlog::info("--auth-token-file {} re-read: {} token(s)", path_, tokens_.size());
+    }
+    stat_ = st;
+    return tokens_;
+  }
+
+  const std::string path_;
+  std::mutex mu_;
+  std::vector<std::string> tokens_;
+  struct stat stat_;
+  std::chrono::steady_clock::time_point last_check_ = std::chrono::steady_clock::now();
+  bool missing_reported_ = false;
+};
+
+std::string ListenHost(const std::string& listen) {
+  std::string host = listen;
+  if (absl::StartsWith(host, "ipv4:")) host = host.substr(5);
+  if (absl::StartsWith(host, "ipv6:")) host = host.substr(5);
+  if (!host.empty() && host.front() == '[') {
+    size_t end = host.find(']');
+    return end == std::string::npos ? host : host.substr(1, end - 1);
+  }
+  size_t colon = host.rfind(':');
+  return colon == std::string::npos ? host : host.substr(0, colon);
+}
+
+}  // namespace
+
+bool IsLoopbackListenAddress(const std::string& listen) {
+  if (absl::StartsWith(listen, "unix:") || absl::StartsWith(listen, "unix-abstract:")) return true;
+  const std::string host = absl::AsciiStrToLower(ListenHost(listen));
+  return host == "localhost" || host == "::1" || absl::StartsWith(host, "127.");
+}
+
+absl::StatusOr<ServerCredentials> MakeServerCredentials(const SecurityOptions& o,
+                                                        const std::string& listen) {
+  ServerCredentials out;
+  const bool tls = !o.tls_cert.empty() || !o.tls_key.empty();
+  if (tls && (o.tls_cert.empty() || o.tls_key.empty())) {
+    return absl::InvalidArgumentError("--tls-cert and --tls-key go together");
+  }
+  if (!tls && !o.tls_client_ca.empty()) {
+    return absl::InvalidArgumentError("--tls-client-ca needs TLS: give --tls-cert and --tls-key");
+  }
+  if (!tls && !o.auth_token_file.empty()) {
+    return absl::InvalidArgumentError(
+        "--auth-token-file needs TLS (--tls-cert and --tls-key): over plain text a token is "
+        "readable by anyone on the path, and gRPC clients refuse to send one");
+  }
+  if (o.tls_reload_interval_s < 1 || o.tls_reload_interval_s > 86400) {
+    return absl::InvalidArgumentError("--tls-reload-interval-s must be 1..86400");
+  }
+  if (!tls) {
+    if (!IsLoopbackListenAddress(listen)) {
+      if (!o.insecure) {
+        return absl::InvalidArgumentError(absl::StrCat(
+            "plain text on ", listen,
+            ", which is not loopback: give --tls-cert and --tls-key, or --insecure to serve "
+            "unencrypted and unauthenticated (behind a trusted network boundary only)"));
+      }
+      spdlog::warn("serving PLAIN TEXT on {} (--insecure): frames, depth and metadata travel "
+                   "unencrypted and any client is accepted",
+                   listen);
+    }
+    out.credentials = grpc::InsecureServerCredentials();
+    out.description = "plain text";
+    return out;
+  }
+  if (absl::Status st = CheckPem(o.tls_cert, "--tls-cert", false); !st.ok()) return st;
+  if (absl::Status st = CheckPem(o.tls_key, "--tls-key", true); !st.ok()) return st;
+  if (!o.tls_client_ca.empty()) {
+    if (absl::Status st = CheckPem(o.tls_client_ca, "--tls-client-ca", false); !st.ok()) return st;
+  }
+  // The watcher re-reads the files every interval: a renewed certificate (cert-manager, a
+  // Secret's projected volume) is served to new connections without a restart. TRAP: write
+  // the new key and certificate atomically (rename), or a connection in between may get a key
+  // that does not match the certificate; Kubernetes' projected volumes already swap them so.
+  auto provider = std::make_shared<grpc::experimental::FileWatcherCertificateProvider>(
+      o.tls_key, o.tls_cert, o.tls_client_ca, static_cast<unsigned>(o.tls_reload_interval_s));
+  grpc::experimental::TlsServerCredentialsOptions options(provider);
+  options.watch_identity_key_cert_pairs();
+  if (!o.tls_client_ca.empty()) {
+    options.watch_root_certs();
+    options.set_cert_request_type(GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY);
+  } else {
+    options.set_cert_request_type(GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE);
+  }
+  out.credentials = grpc::experimental::TlsServerCredentials(options);
+  if (!out.credentials) return absl::InternalError("gRPC could not build TLS credentials");
+  out.tls = true;
+  out.description = o.tls_client_ca.empty() ? "TLS" : "mTLS";
+  if (!o.auth_token_file.empty()) {
+    auto tokens = ParseTokenFile(o.auth_token_file);
+    if (!tokens.ok()) return tokens.status();
+    struct stat st {};
+    ::stat(o.auth_token_file.c_str(), &st);
+    out.credentials->SetAuthMetadataProcessor(
+        std::make_shared<TokenAuthProcessor>(o.auth_token_file, std::move(*tokens), st));
+    absl::StrAppend(&out.description, ", tokens");
+  }
+  return out;
+}
+
+}  // namespace sm4depth::server

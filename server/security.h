@@ -1,0 +1,46 @@
+// Transport security and authentication of sm4depth-server: TLS (certificates re-read from
+// their files while serving), mTLS, bearer tokens, and the rule for plain text.
+#ifndef SM4DEPTH_SERVER_SECURITY_H_
+#define SM4DEPTH_SERVER_SECURITY_H_
+
+#include <grpcpp/security/server_credentials.h>
+
+#include <memory>
+#include <string>
+
+#include "absl/status/statusor.h"
+
+namespace sm4depth::server {
+
+struct SecurityOptions {
+  std::string tls_cert;       // PEM certificate chain; with tls_key: TLS
+  std::string tls_key;        // PEM private key
+  std::string tls_client_ca;  // PEM roots: client certificates required and verified (mTLS)
+  int tls_reload_interval_s = 60;  // how often the three files are checked for new contents
+  bool insecure = false;           // plain text accepted on an address that is not loopback
+  std::string auth_token_file;     // one token per line ('#' comments); re-read when it changes
+};
+
+// True for 127.0.0.0/8, [::1] and localhost (what a plain-text server may listen on without
+// --insecure).
+bool IsLoopbackListenAddress(const std::string& listen);
+
+struct ServerCredentials {
+  std::shared_ptr<grpc::ServerCredentials> credentials;
+  bool tls = false;
+  std::string description;  // "TLS", "mTLS", "plain text"; ", tokens" appended
+};
+
+// Checks the options and the files (readable, PEM of the right kind), then builds the
+// credentials. Refused: a key without a certificate (or the reverse), a client CA or tokens
+// without TLS (gRPC sends no token over plain text, and a token there is readable on the wire),
+// and plain text on an address that is not loopback unless `insecure`.
+absl::StatusOr<ServerCredentials> MakeServerCredentials(const SecurityOptions& options,
+                                                        const std::string& listen);
+
+// The header every RPC but health must carry when tokens are on.
+inline constexpr char kAuthorizationHeader[] = "authorization";
+
+}  // namespace sm4depth::server
+
+#endif  // SM4DEPTH_SERVER_SECURITY_H_

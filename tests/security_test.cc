@@ -1,0 +1,396 @@
+// TLS, mTLS, certificate rotation, bearer tokens, the plain-text rule and the connection and
+// stream limits, against an in-process server with seeded tiny weights. Certificates come from
+// scripts/make-dev-certs.sh (openssl), made fresh for each test.
+#include <grpcpp/generic/generic_stub.h>
+#include <grpcpp/grpcpp.h>
+#include <grpcpp/security/credentials.h>
+#include <gtest/gtest.h>
+#include <poll.h>
+#include <sys/socket.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <cstdio>
+#include <future>
+#include <thread>
+
+#include "absl/strings/match.h"
+#include "grpc/health/v1/health.grpc.pb.h"
+#include "service_test_support.h"
+#include "sm4depth/client.h"
+#include "test_support.h"
+
+namespace sm4depth::testing {
+namespace {
+
+using namespace std::chrono_literals;
+
+// A fresh CA with a server and a client certificate in DIR (scripts/make-dev-certs.sh).
+std::string MakeCerts(const std::string& name) {
+  const std::string dir = MakeTempDir(name);
+  std::string out;
+  EXPECT_EQ(RunCommand("bash " + std::string(SM4DEPTH_SOURCE_DIR) + "/scripts/make-dev-certs.sh " +
+                           dir + " 2>&1",
+                       &out),
+            0)
+      << out;
+  return dir;
+}
+
+server::ServerOptions TlsOptions(const std::string& certs) {
+  server::ServerOptions o = TestServerOptions();
+  o.security.tls_cert = certs + "/server.pem";
+  o.security.tls_key = certs + "/server.key";
+  return o;
+}
+
+std::shared_ptr<grpc::Channel> TlsChannel(int port, const std::string& certs,
+                                          const std::string& client_certs = "") {
+  grpc::SslCredentialsOptions ssl;
+  ssl.pem_root_certs = ReadFileBytes(certs + "/ca.pem");
+  if (!client_certs.empty()) {
+    ssl.pem_cert_chain = ReadFileBytes(client_certs + "/client.pem");
+    ssl.pem_private_key = ReadFileBytes(client_certs + "/client.key");
+  }
+  grpc::ChannelArguments args;
+  // A new connection per channel: certificate checks must not ride on a cached session.
+  args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
+  return grpc::CreateCustomChannel("127.0.0.1:" + std::to_string(port),
+                                   grpc::SslCredentials(ssl), args);
+}
+
+// GetModelInfo's status on the channel, with this authorization header (empty: none).
+grpc::Status Info(const std::shared_ptr<grpc::Channel>& channel, const std::string& auth = "") {
+  auto stub = v1::DepthService::NewStub(channel);
+  grpc::ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() + 5s);
+  if (!auth.empty()) ctx.AddMetadata("authorization", auth);
+  v1::GetModelInfoRequest req;
+  v1::ModelInfo info;
+  return stub->GetModelInfo(&ctx, req, &info);
+}
+
+// One frame through StreamDepth; the call's final status (and the frame's, when answered).
+grpc::Status StreamOneFrame(const std::shared_ptr<grpc::Channel>& channel,
+                            const std::string& auth = "", bool* answered = nullptr) {
+  auto stub = v1::DepthService::NewStub(channel);
+  grpc::ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() + 30s);
+  if (!auth.empty()) ctx.AddMetadata("authorization", auth);
+  auto stream = stub->StreamDepth(&ctx);
+  stream->Write(GoodRequest(1, SyntheticImage(96, 64, 1)));
+  stream->WritesDone();
+  v1::DepthResponse resp;
+  bool got = false;
+  while (stream->Read(&resp)) got = got || resp.status().code() == 0;
+  if (answered) *answered = got;
+  return stream->Finish();
+}
+
+grpc::Status Health(const std::shared_ptr<grpc::Channel>& channel) {
+  auto stub = grpc::health::v1::Health::NewStub(channel);
+  grpc::ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() + 5s);
+  grpc::health::v1::HealthCheckRequest req;
+  req.set_service("sm4depth.v1.DepthService");
+  grpc::health::v1::HealthCheckResponse resp;
+  grpc::Status st = stub->Check(&ctx, req, &resp);
+  if (st.ok() && resp.status() != grpc::health::v1::HealthCheckResponse::SERVING) {
+    return grpc::Status(grpc::StatusCode::UNAVAILABLE, "not SERVING");
+  }
+  return st;
+}
+
+// A call to any method by name (reflection here), with raw bytes: its status.
+grpc::Status GenericCall(const std::shared_ptr<grpc::Channel>& channel, const std::string& method,
+                         const std::string& auth) {
+  grpc::GenericStub stub(channel);
+  grpc::ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() + 5s);
+  if (!auth.empty()) ctx.AddMetadata("authorization", auth);
+  grpc::Slice slice("", 0);
+  grpc::ByteBuffer request(&slice, 1), response;
+  std::promise<grpc::Status> done;
+  stub.UnaryCall(&ctx, method, grpc::StubOptions(), &request, &response,
+                 [&done](grpc::Status s) { done.set_value(s); });
+  return done.get_future().get();
+}
+
+TEST(Security, PlainTextOnlyOnLoopbackOrWithInsecureAndTokensOnlyWithTls) {
+  const std::string certs = MakeCerts("sec-rules");
+  server::ServerOptions o = TestServerOptions();
+  o.listen = "0.0.0.0:0";
+  auto refused = server::DepthServer::Start(o);
+  ASSERT_FALSE(refused.ok());
+  EXPECT_TRUE(absl::StrContains(refused.status().message(), "--insecure")) << refused.status();
+  o.security.insecure = true;
+  auto insecure = server::DepthServer::Start(o);
+  ASSERT_TRUE(insecure.ok()) << insecure.status();
+  (*insecure)->Shutdown();
+
+  server::ServerOptions t = TestServerOptions();
+  t.security.auth_token_file = certs + "/ca.pem";
+  EXPECT_TRUE(absl::StrContains(server::DepthServer::Start(t).status().message(), "needs TLS"));
+  t = TestServerOptions();
+  t.security.tls_cert = certs + "/server.pem";
+  EXPECT_TRUE(absl::StrContains(server::DepthServer::Start(t).status().message(), "go together"));
+  t = TestServerOptions();
+  t.security.tls_client_ca = certs + "/ca.pem";
+  EXPECT_TRUE(absl::StrContains(server::DepthServer::Start(t).status().message(), "needs TLS"));
+  t = TlsOptions(certs);
+  std::swap(t.security.tls_cert, t.security.tls_key);
+  EXPECT_TRUE(absl::StrContains(server::DepthServer::Start(t).status().message(), "swapped"));
+  t = TlsOptions(certs);
+  t.security.tls_cert = certs + "/missing.pem";
+  EXPECT_TRUE(
+      absl::StrContains(server::DepthServer::Start(t).status().message(), "cannot be read"));
+
+  EXPECT_TRUE(server::IsLoopbackListenAddress("127.0.0.1:50051"));
+  EXPECT_TRUE(server::IsLoopbackListenAddress("[::1]:50051"));
+  EXPECT_TRUE(server::IsLoopbackListenAddress("localhost:1"));
+  EXPECT_FALSE(server::IsLoopbackListenAddress("0.0.0.0:50051"));
+  EXPECT_FALSE(server::IsLoopbackListenAddress("[::]:50051"));
+  EXPECT_FALSE(server::IsLoopbackListenAddress("10.1.2.3:50051"));
+}
+
+TEST(Security, ATlsServerRefusesAPlainTextClientAndServesATlsOne) {
+  const std::string certs = MakeCerts("sec-tls");
+  auto server = StartTestServer(TlsOptions(certs));
+  ASSERT_NE(server, nullptr);
+  EXPECT_FALSE(Info(Channel(server->port())).ok());
+  EXPECT_FALSE(Health(Channel(server->port())).ok());
+  EXPECT_TRUE(Info(TlsChannel(server->port(), certs)).ok());
+  bool answered = false;
+  EXPECT_TRUE(StreamOneFrame(TlsChannel(server->port(), certs), "", &answered).ok());
+  EXPECT_TRUE(answered);
+  // A client trusting another CA refuses the server.
+  const std::string other = MakeCerts("sec-tls-other");
+  EXPECT_FALSE(Info(TlsChannel(server->port(), other)).ok());
+
+  // The client library: --tls-ca works; without it the server is never reached.
+  ClientOptions co;
+  co.targets = "127.0.0.1:" + std::to_string(server->port());
+  co.connect_timeout = 1500ms;
+  co.tls.ca_file = certs + "/ca.pem";
+  auto client = DepthClient::Create(co);
+  ASSERT_TRUE(client.ok()) << client.status();
+  EXPECT_TRUE((*client)->Describe().ok());
+  co.tls = {};
+  auto plain = DepthClient::Create(co);
+  ASSERT_TRUE(plain.ok());
+  EXPECT_FALSE((*plain)->WaitForServing(1500ms).ok());
+  EXPECT_TRUE(NothingLeaked(*server));
+}
+
+TEST(Security, MtlsRequiresAClientCertificateFromItsCa) {
+  const std::string certs = MakeCerts("sec-mtls");
+  const std::string other = MakeCerts("sec-mtls-other");
+  server::ServerOptions o = TlsOptions(certs);
+  o.security.tls_client_ca = certs + "/ca.pem";
+  auto server = StartTestServer(o);
+  ASSERT_NE(server, nullptr);
+  const int port = server->port();
+  EXPECT_FALSE(Info(TlsChannel(port, certs)).ok()) << "no client certificate";
+  EXPECT_FALSE(Info(TlsChannel(port, certs, other)).ok()) << "a certificate of another CA";
+  EXPECT_FALSE(Health(TlsChannel(port, certs, other)).ok());
+  EXPECT_TRUE(Info(TlsChannel(port, certs, certs)).ok());
+  bool answered = false;
+  EXPECT_TRUE(StreamOneFrame(TlsChannel(port, certs, certs), "", &answered).ok());
+  EXPECT_TRUE(answered);
+
+  ClientOptions co;
+  co.targets = "127.0.0.1:" + std::to_string(port);
+  co.connect_timeout = 1500ms;
+  co.tls.ca_file = certs + "/ca.pem";
+  co.tls.cert_file = certs + "/client.pem";
+  co.tls.key_file = certs + "/client.key";
+  auto client = DepthClient::Create(co);
+  ASSERT_TRUE(client.ok()) << client.status();
+  EXPECT_TRUE((*client)->Describe().ok());
+  co.tls.key_file.clear();
+  EXPECT_TRUE(absl::StrContains(DepthClient::Create(co).status().message(), "go together"));
+}
+
+TEST(Security, ARenewedCertificateIsServedWithoutARestart) {
+  const std::string certs = MakeCerts("sec-rotate");
+  const std::string renewed = MakeCerts("sec-rotate-new");  // another CA: tells them apart
+  const std::string served = MakeTempDir("sec-rotate-served");
+  WriteFileBytes(served + "/server.pem", ReadFileBytes(certs + "/server.pem"));
+  WriteFileBytes(served + "/server.key", ReadFileBytes(certs + "/server.key"));
+  server::ServerOptions o = TestServerOptions();
+  o.security.tls_cert = served + "/server.pem";
+  o.security.tls_key = served + "/server.key";
+  o.security.tls_reload_interval_s = 1;
+  auto server = StartTestServer(o);
+  ASSERT_NE(server, nullptr);
+  const int port = server->port();
+  ASSERT_TRUE(Info(TlsChannel(port, certs)).ok());
+  EXPECT_FALSE(Info(TlsChannel(port, renewed)).ok());
+
+  // As a Secret's volume swaps them: both files renamed into place.
+  WriteFileBytes(served + "/server.key.new", ReadFileBytes(renewed + "/server.key"));
+  WriteFileBytes(served + "/server.pem.new", ReadFileBytes(renewed + "/server.pem"));
+  ASSERT_EQ(std::rename((served + "/server.key.new").c_str(), (served + "/server.key").c_str()), 0);
+  ASSERT_EQ(std::rename((served + "/server.pem.new").c_str(), (served + "/server.pem").c_str()), 0);
+  EXPECT_TRUE(WaitFor([&] { return Info(TlsChannel(port, renewed)).ok(); }, 10s))
+      << "the renewed certificate was not served within 10 s";
+  EXPECT_FALSE(Info(TlsChannel(port, certs)).ok()) << "the old certificate is still served";
+}
+
+TEST(Security, TokensAreRequiredByEveryCallButHealth) {
+  const std::string certs = MakeCerts("sec-tokens");
+  const std::string dir = MakeTempDir("sec-token-files");
+  WriteFileBytes(dir + "/tokens", "# studio clients\nalpha-0123456789abcdef0123\n\nbeta-0123456789abcdef01234\n");
+  WriteFileBytes(dir + "/other-server", "gamma-0123456789abcdef0123\n");
+  server::ServerOptions o = TlsOptions(certs);
+  o.security.auth_token_file = dir + "/tokens";
+  o.reflection = true;
+  auto server = StartTestServer(o);
+  ASSERT_NE(server, nullptr);
+  auto channel = TlsChannel(server->port(), certs);
+
+  for (const std::string& auth :
+       {std::string(), std::string("Bearer wrong-0123456789abcdef012"),
+        std::string("Bearer gamma-0123456789abcdef0123"),  // another server's token
+        std::string("alpha-0123456789abcdef0123"),         // no "Bearer "
+        std::string("Bearer alpha-0123456789abcdef012")}) {  // one character short
+    SCOPED_TRACE(auth);
+    EXPECT_EQ(Info(channel, auth).error_code(), grpc::StatusCode::UNAUTHENTICATED);
+    EXPECT_EQ(StreamOneFrame(channel, auth).error_code(), grpc::StatusCode::UNAUTHENTICATED);
+    EXPECT_EQ(GenericCall(channel, "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
+                          auth)
+                  .error_code(),
+              grpc::StatusCode::UNAUTHENTICATED);
+  }
+  EXPECT_TRUE(Health(channel).ok()) << "health answers without a token";
+  EXPECT_TRUE(Info(channel, "Bearer alpha-0123456789abcdef0123").ok());
+  bool answered = false;
+  EXPECT_TRUE(StreamOneFrame(channel, "Bearer beta-0123456789abcdef01234", &answered).ok());
+  EXPECT_TRUE(answered);
+  EXPECT_NE(GenericCall(channel, "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
+                        "Bearer alpha-0123456789abcdef0123")
+                .error_code(),
+            grpc::StatusCode::UNAUTHENTICATED);
+
+  // The client library: --token-file.
+  ClientOptions co;
+  co.targets = "127.0.0.1:" + std::to_string(server->port());
+  co.connect_timeout = 3s;
+  co.tls.ca_file = certs + "/ca.pem";
+  co.token_file = dir + "/other-server";
+  auto wrong = DepthClient::Create(co);
+  ASSERT_TRUE(wrong.ok()) << wrong.status();
+  EXPECT_EQ((*wrong)->Describe().status().code(), absl::StatusCode::kUnauthenticated);
+  WriteFileBytes(dir + "/mine", "alpha-0123456789abcdef0123\n");
+  co.token_file = dir + "/mine";
+  auto right = DepthClient::Create(co);
+  ASSERT_TRUE(right.ok()) << right.status();
+  EXPECT_TRUE((*right)->Describe().ok());
+  co.tls = {};
+  EXPECT_TRUE(absl::StrContains(DepthClient::Create(co).status().message(), "needs TLS"));
+
+  // Tokens rotate without a restart: the file is re-read when it changes.
+  WriteFileBytes(dir + "/tokens.new", "gamma-0123456789abcdef0123\n");
+  ASSERT_EQ(std::rename((dir + "/tokens.new").c_str(), (dir + "/tokens").c_str()), 0);
+  EXPECT_TRUE(WaitFor([&] { return Info(channel, "Bearer gamma-0123456789abcdef0123").ok(); }, 5s));
+  EXPECT_EQ(Info(channel, "Bearer alpha-0123456789abcdef0123").error_code(),
+            grpc::StatusCode::UNAUTHENTICATED);
+  EXPECT_TRUE(NothingLeaked(*server));
+}
+
+// ---- Limits --------------------------------------------------------------------------------
+
+TEST(Limits, AStreamOverMaxStreamsIsRefusedAndItsPlaceComesBack) {
+  server::ServerOptions o = TestServerOptions();
+  o.max_streams = 1;
+  auto server = StartTestServer(o);
+  ASSERT_NE(server, nullptr);
+  auto stub = v1::DepthService::NewStub(Channel(server->port()));
+  grpc::ClientContext first_ctx;
+  auto first = stub->StreamDepth(&first_ctx);
+  ASSERT_TRUE(first->Write(GoodRequest(1, SyntheticImage(96, 64, 1))));
+  v1::DepthResponse resp;
+  ASSERT_TRUE(first->Read(&resp));  // open and served
+  grpc::Status second = StreamOneFrame(Channel(server->port()));
+  EXPECT_EQ(second.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
+  EXPECT_TRUE(absl::StrContains(second.error_message(), "--max-streams")) << second.error_message();
+  first->WritesDone();
+  EXPECT_TRUE(first->Finish().ok());
+  bool answered = false;
+  EXPECT_TRUE(WaitFor([&] { return StreamOneFrame(Channel(server->port()), "", &answered).ok(); },
+                      5s));
+  EXPECT_TRUE(answered);
+  EXPECT_GE(ScrapeMetrics(server->metrics_port())["sm4depth_streams_refused_total"], 1);
+  EXPECT_TRUE(NothingLeaked(*server));
+}
+
+TEST(Limits, StreamsOverThePerConnectionLimitWaitForAPlace) {
+  server::ServerOptions o = TestServerOptions();
+  o.max_streams_per_connection = 1;
+  auto server = StartTestServer(o);
+  ASSERT_NE(server, nullptr);
+  auto channel = Channel(server->port());
+  auto stub = v1::DepthService::NewStub(channel);
+  grpc::ClientContext first_ctx;
+  auto first = stub->StreamDepth(&first_ctx);
+  ASSERT_TRUE(first->Write(GoodRequest(1, SyntheticImage(96, 64, 1))));
+  v1::DepthResponse resp;
+  ASSERT_TRUE(first->Read(&resp));
+  // The second stream on the same connection is not started while the first is open.
+  auto second = std::async(std::launch::async, [&] { return StreamOneFrame(channel); });
+  EXPECT_EQ(second.wait_for(1500ms), std::future_status::timeout);
+  EXPECT_EQ(ScrapeMetrics(server->metrics_port())["sm4depth_streams_active"], 1);
+  first->WritesDone();
+  EXPECT_TRUE(first->Finish().ok());
+  ASSERT_EQ(second.wait_for(20s), std::future_status::ready);
+  EXPECT_TRUE(second.get().ok());
+}
+
+TEST(Limits, AConnectionThatNeverFinishesItsHandshakeIsClosed) {
+  const std::string certs = MakeCerts("sec-handshake");
+  server::ServerOptions o = TlsOptions(certs);
+  o.handshake_timeout_ms = 500;
+  auto server = StartTestServer(o);
+  ASSERT_NE(server, nullptr);
+  const int fd = ConnectLoopback(server->port());  // sends nothing
+  ASSERT_GE(fd, 0);
+  const auto t0 = std::chrono::steady_clock::now();
+  pollfd p{fd, POLLIN, 0};
+  char byte;
+  bool closed = false;
+  while (std::chrono::steady_clock::now() - t0 < 10s) {
+    if (::poll(&p, 1, 100) > 0 && ::recv(fd, &byte, 1, 0) <= 0) {
+      closed = true;
+      break;
+    }
+  }
+  const double seconds =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  ::close(fd);
+  EXPECT_TRUE(closed) << "still open after 10 s";
+  EXPECT_LT(seconds, 3.0);
+  EXPECT_TRUE(Info(TlsChannel(server->port(), certs)).ok());
+}
+
+TEST(Limits, InconsistentOrNonPositiveLimitsAreRefusedAtStartUp) {
+  auto refused = [](void (*set)(server::ServerOptions&)) {
+    server::ServerOptions o = TestServerOptions();
+    set(o);
+    return !server::DepthServer::Start(o).ok();
+  };
+  EXPECT_TRUE(refused([](server::ServerOptions& o) { o.max_streams = 0; }));
+  EXPECT_TRUE(refused([](server::ServerOptions& o) { o.max_streams_per_connection = 0; }));
+  EXPECT_TRUE(refused([](server::ServerOptions& o) { o.handshake_timeout_ms = 0; }));
+  EXPECT_TRUE(refused([](server::ServerOptions& o) { o.max_connection_age_ms = 0; }));
+  EXPECT_TRUE(refused([](server::ServerOptions& o) { o.grpc_max_threads = 1; }));
+  // Pings the client library sends every 20 s would all be strikes.
+  EXPECT_TRUE(refused([](server::ServerOptions& o) { o.keepalive_min_ping_interval_ms = 30000; }));
+  // gRPC's memory quota must hold a message each way.
+  EXPECT_TRUE(refused([](server::ServerOptions& o) {
+    o.max_message_bytes = 512 << 20;
+    o.grpc_memory_bytes = 512 << 20;
+  }));
+}
+
+}  // namespace
+}  // namespace sm4depth::testing
