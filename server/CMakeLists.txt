@@ -19,5 +19,18 @@ target_link_libraries(sm4depth_service
          gRPC::grpc++_reflection spdlog::spdlog
   PRIVATE PkgConfig::MICROHTTPD)
 
+# The same library with the fault-injection points live (fault_injection.h), for
+# tests/fault_injection_test.cc only: the server never links it.
+if(SM4DEPTH_BUILD_TESTS)
+  get_target_property(_service_sources sm4depth_service SOURCES)
+  add_library(sm4depth_service_faults STATIC ${_service_sources} fault_injection.cc)
+  target_compile_definitions(sm4depth_service_faults PUBLIC SM4DEPTH_FAULT_INJECTION)
+  target_include_directories(sm4depth_service_faults PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+  target_link_libraries(sm4depth_service_faults
+    PUBLIC sm4depth_scheduler sm4depth_core sm4depth_proto gRPC::grpc++
+           gRPC::grpc++_reflection spdlog::spdlog
+    PRIVATE PkgConfig::MICROHTTPD)
+endif()
+
 add_executable(sm4depth-server server_main.cc)
 target_link_libraries(sm4depth-server PRIVATE sm4depth_service CLI11::CLI11)

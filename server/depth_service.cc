@@ -5,6 +5,7 @@
 
 #include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
+#include "fault_injection.h"
 #include "spdlog/spdlog.h"
 
 namespace sm4depth::server {
@@ -109,6 +110,7 @@ Admission ServiceCore::Submit(const std::shared_ptr<FrameState>& frame) {
     Complete(frame, absl::UnavailableError(absl::StrCat("not serving: ", why)));
     return Admission::kRejected;
   }
+  SM4DEPTH_FAULT_POINT(kAdmission, frame->stream_id());
   const Admission a = scheduler_.Admit(frame);
   if (a == Admission::kQueued) Preprocess(frame);
   return a;
@@ -116,6 +118,7 @@ Admission ServiceCore::Submit(const std::shared_ptr<FrameState>& frame) {
 
 void ServiceCore::Preprocess(const std::shared_ptr<FrameState>& frame) {
   pool_.Submit([this, frame] {
+    SM4DEPTH_FAULT_POINT(kDecode, frame->stream_id());
     const SteadyTime t0 = clock_.Now();
     const std::shared_ptr<DepthModel> m = model();
     const int w = m ? m->info().input_width : kAlignedWidth;
@@ -159,6 +162,7 @@ void ServiceCore::Execute(Batch batch) {
     o.flip_tta = frame->request.flip_tta();
     options.push_back(o);
   }
+  for (const auto& frame : frames) SM4DEPTH_FAULT_POINT(kRun, frame->stream_id());
   const std::shared_ptr<DepthModel> m = model();
   const SteadyTime t0 = clock_.Now();
   absl::StatusOr<std::vector<DepthPrediction>> predictions =
@@ -405,6 +409,7 @@ void StreamState::Advance() {
       action = kFinish;
     }
   }
+  if (action == kWrite) SM4DEPTH_FAULT_POINT(kWrite, id_);
   if (action == kWrite &&
       !WithReactor([this](StreamReactor* r) { r->StartWrite(&write_buffer_); })) {
     // Cancelled meanwhile: the answer will never be written.

@@ -50,6 +50,12 @@ add_dependencies(cli_test sm4depth)
   sm4depth_test(service_test service_test.cc)
   target_link_libraries(service_test PRIVATE sm4depth_service_test_support)
   add_dependencies(service_test sm4depth sm4depth-server stream_client_for_tests)
+  # Cancellation races on purpose: the service built with its fault-injection points live.
+  add_library(sm4depth_service_test_support_faults STATIC service_test_support.cc)
+  target_link_libraries(sm4depth_service_test_support_faults
+                        PUBLIC sm4depth_service_faults GTest::gtest)
+  sm4depth_test(fault_injection_test fault_injection_test.cc)
+  target_link_libraries(fault_injection_test PRIVATE sm4depth_service_test_support_faults)
   # TLS, mTLS, rotation, tokens and the connection limits (certificates from openssl).
   sm4depth_test(security_test security_test.cc)
   target_link_libraries(security_test PRIVATE sm4depth_service_test_support sm4depth_client)
