@@ -56,6 +56,13 @@ add_dependencies(cli_test sm4depth)
                         PUBLIC sm4depth_service_faults GTest::gtest)
   sm4depth_test(fault_injection_test fault_injection_test.cc)
   target_link_libraries(fault_injection_test PRIVATE sm4depth_service_test_support_faults)
+  # The soak (2 minutes in CI) and its positive control: a deliberate leak it must catch.
+  add_executable(soak soak.cc)
+  target_link_libraries(soak PRIVATE sm4depth_service_test_support_faults)
+  add_test(NAME soak COMMAND soak --seconds 120)
+  add_test(NAME soak_positive_control
+           COMMAND soak --seconds 45 --leak-bytes-per-frame 2097152 --expect-leak)
+  set_tests_properties(soak soak_positive_control PROPERTIES TIMEOUT 400)
   # TLS, mTLS, rotation, tokens and the connection limits (certificates from openssl).
   sm4depth_test(security_test security_test.cc)
   target_link_libraries(security_test PRIVATE sm4depth_service_test_support sm4depth_client)

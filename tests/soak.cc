@@ -1,0 +1,276 @@
+// Soak: streams open, send, cancel and close at random against an in-process server for a
+// while, with oversized, corrupt and truncated frames among good ones, while the process's
+// resident memory is sampled. It fails when memory grows after the warm-up by more than the
+// threshold, when any frame is answered out of order, twice, or with the wrong status, or when
+// frame and stream states are not all released at the end.
+//   soak [--seconds 120] [--clients 4] [--threshold-mib 24] [--seed N]
+//   soak --leak-bytes-per-frame 2097152 --expect-leak ...   the positive control: a deliberate
+//        leak at the decode point (the fault-injection build's hook) must be caught.
+// CTest runs both (soak, soak_positive_control); docs/SECURITY.md gives the longer run.
+#include <grpcpp/grpcpp.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <fstream>
+#include <map>
+#include <mutex>
+#include <random>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "fault_injection.h"
+#include "service_test_support.h"
+
+namespace sm4depth::testing {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+int64_t ResidentBytes() {
+  std::ifstream status("/proc/self/status");
+  std::string line;
+  while (std::getline(status, line)) {
+    if (line.rfind("VmRSS:", 0) == 0) return std::atoll(line.c_str() + 6) * 1024;
+  }
+  return 0;
+}
+
+enum class Kind { kGood, kOversized, kCorrupt, kTruncated };
+
+struct Frame {
+  v1::DepthRequest request;
+  int expected_code;
+};
+
+// A PNG whose header says 20000 x 20000: over the pixel limit, refused before decoding.
+std::string OversizedPngHeader() {
+  std::string png = EncodePng(SyntheticImage(64, 48, 1));
+  auto put32 = [&](size_t at, uint32_t v) {
+    for (int i = 0; i < 4; ++i) png[at + i] = static_cast<char>((v >> (24 - 8 * i)) & 0xff);
+  };
+  put32(16, 20000);  // IHDR width
+  put32(20, 20000);  // IHDR height
+  return png;
+}
+
+Frame MakeFrame(Kind kind, uint64_t id, std::mt19937& rng) {
+  const int w = 64 + 32 * static_cast<int>(rng() % 8);
+  const int h = 48 + 24 * static_cast<int>(rng() % 8);
+  Frame f{GoodRequest(id, SyntheticImage(w, h, static_cast<int>(rng() % 1000))), 0};
+  switch (kind) {
+    case Kind::kGood:
+      if (rng() % 2 == 0) f.request.set_encoded(EncodeJpeg(SyntheticImage(w, h, static_cast<int>(id))));
+      break;
+    case Kind::kOversized:
+      f.request.set_encoded(OversizedPngHeader());
+      f.expected_code = static_cast<int>(grpc::StatusCode::RESOURCE_EXHAUSTED);
+      break;
+    case Kind::kCorrupt: {
+      std::string bytes(200 + rng() % 2000, '\0');
+      for (char& c : bytes) c = static_cast<char>(rng());
+      f.request.set_encoded(bytes);
+      f.expected_code = static_cast<int>(grpc::StatusCode::INVALID_ARGUMENT);
+      break;
+    }
+    case Kind::kTruncated: {
+      std::string jpeg = EncodeJpeg(SyntheticImage(w, h, 3));
+      f.request.set_encoded(jpeg.substr(0, jpeg.size() / 2));
+      f.expected_code = static_cast<int>(grpc::StatusCode::INVALID_ARGUMENT);
+      break;
+    }
+  }
+  return f;
+}
+
+struct Totals {
+  std::atomic<int64_t> streams{0}, cancelled_streams{0}, frames{0}, answered{0}, errors{0};
+  std::mutex mu;
+  std::vector<std::string> problems;
+  void Problem(const std::string& p) {
+    std::lock_guard<std::mutex> lock(mu);
+    if (problems.size() < 20) problems.push_back(p);
+    errors.fetch_add(1);
+  }
+};
+
+// One stream: 1..8 frames of random kinds; a quarter of the streams are cancelled midway.
+void OneStream(v1::DepthService::Stub* stub, std::mt19937& rng, Totals* totals) {
+  grpc::ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
+  auto stream = stub->StreamDepth(&ctx);
+  const int n = 1 + static_cast<int>(rng() % 8);
+  const bool cancel = rng() % 4 == 0;
+  const int cancel_after = static_cast<int>(rng() % n);
+  std::vector<int> expected;
+  totals->streams.fetch_add(1);
+  for (int i = 0; i < n; ++i) {
+    const unsigned r = rng() % 10;
+    const Kind kind = r < 7 ? Kind::kGood : r == 7 ? Kind::kOversized : r == 8 ? Kind::kCorrupt
+                                                                              : Kind::kTruncated;
+    Frame f = MakeFrame(kind, static_cast<uint64_t>(i + 1), rng);
+    if (cancel && i == cancel_after) break;
+    if (!stream->Write(f.request)) break;
+    expected.push_back(f.expected_code);
+    totals->frames.fetch_add(1);
+  }
+  if (cancel) {
+    // Sometimes after reading an answer, sometimes at once: frames at every stage are cut.
+    v1::DepthResponse first;
+    if (rng() % 2 == 0 && !expected.empty()) stream->Read(&first);
+    ctx.TryCancel();
+    totals->cancelled_streams.fetch_add(1);
+    v1::DepthResponse r;
+    while (stream->Read(&r)) {
+    }
+    stream->Finish();
+    return;
+  }
+  stream->WritesDone();
+  v1::DepthResponse r;
+  size_t got = 0;
+  while (stream->Read(&r)) {
+    if (got >= expected.size()) {
+      totals->Problem("an answer more than frames sent");
+      break;
+    }
+    if (r.frame_id() != got + 1) {
+      totals->Problem("frame " + std::to_string(r.frame_id()) + " answered where " +
+                      std::to_string(got + 1) + " was due");
+    }
+    if (r.status().code() != expected[got]) {
+      totals->Problem("frame " + std::to_string(got + 1) + ": status " +
+                      std::to_string(r.status().code()) + " (" + r.status().message() +
+                      "), expected " + std::to_string(expected[got]));
+    }
+    ++got;
+    totals->answered.fetch_add(1);
+  }
+  grpc::Status st = stream->Finish();
+  if (!st.ok()) totals->Problem("stream ended " + st.error_message());
+  if (got != expected.size()) {
+    totals->Problem(std::to_string(expected.size() - got) + " frames of a stream unanswered");
+  }
+}
+
+int Run(int argc, char** argv) {
+  double seconds = 120;
+  int clients = 4;
+  double threshold_mib = 24;
+  int64_t leak_bytes = 0;
+  bool expect_leak = false;
+  unsigned seed = 1;
+  for (int i = 1; i < argc; ++i) {
+    const std::string a = argv[i];
+    auto next = [&]() -> const char* {
+      if (i + 1 >= argc) {
+        std::fprintf(stderr, "soak: %s needs a value\n", a.c_str());
+        std::exit(2);
+      }
+      return argv[++i];
+    };
+    if (a == "--seconds") seconds = std::atof(next());
+    else if (a == "--clients") clients = std::atoi(next());
+    else if (a == "--threshold-mib") threshold_mib = std::atof(next());
+    else if (a == "--leak-bytes-per-frame") leak_bytes = std::atoll(next());
+    else if (a == "--expect-leak") expect_leak = true;
+    else if (a == "--seed") seed = static_cast<unsigned>(std::atoi(next()));
+    else {
+      std::fprintf(stderr, "soak: unknown argument %s\n", a.c_str());
+      return 2;
+    }
+  }
+  if (!(seconds >= 10) || clients < 1) {
+    std::fprintf(stderr, "soak: --seconds >= 10 and --clients >= 1\n");
+    return 2;
+  }
+  if (leak_bytes > 0) {
+    // The positive control: every decoded frame leaks, touched so that it is resident.
+    server::fault::SetHook([leak_bytes](server::fault::Point p, uint64_t) {
+      if (p != server::fault::Point::kDecode) return;
+      char* leak = static_cast<char*>(std::malloc(static_cast<size_t>(leak_bytes)));
+      std::memset(leak, 1, static_cast<size_t>(leak_bytes));
+    });
+  }
+  server::ServerOptions o = TestServerOptions();
+  o.max_frame_pixels = 4'000'000;
+  o.max_batch_size = 4;
+  o.max_queue_delay_us = 5000;
+  auto server = server::DepthServer::Start(o);
+  if (!server.ok() || !(*server)->WaitUntilServing(std::chrono::seconds(120)).ok()) {
+    std::fprintf(stderr, "soak: the server did not start\n");
+    return 1;
+  }
+  auto channel = Channel((*server)->port());
+  Totals totals;
+  const auto start = Clock::now();
+  const auto end = start + std::chrono::duration_cast<Clock::duration>(
+                               std::chrono::duration<double>(seconds));
+  std::vector<std::thread> workers;
+  for (int c = 0; c < clients; ++c) {
+    workers.emplace_back([&, c] {
+      std::mt19937 rng(seed * 7919 + static_cast<unsigned>(c));
+      auto stub = v1::DepthService::NewStub(channel);
+      while (Clock::now() < end) OneStream(stub.get(), rng, &totals);
+    });
+  }
+  // One sample a second; the first quarter is the warm-up (allocator pools, OpenCV, gRPC).
+  std::vector<std::pair<double, int64_t>> samples;
+  while (Clock::now() < end) {
+    std::this_thread::sleep_for(std::chrono::seconds(1));
+    samples.emplace_back(std::chrono::duration<double>(Clock::now() - start).count(),
+                         ResidentBytes());
+  }
+  for (auto& w : workers) w.join();
+  const bool released = WaitFor([&] { return NothingLeaked(**server); }, std::chrono::seconds(20));
+  (*server)->Shutdown();
+
+  // Growth: the least-squares slope of resident memory over the samples after the warm-up,
+  // times their span (a slope, not two single samples: the allocator breathes with the load).
+  const size_t n = samples.size();
+  const size_t warm = n / 4;
+  double sx = 0, sy = 0, sxx = 0, sxy = 0;
+  for (size_t i = warm; i < n; ++i) {
+    const double x = samples[i].first, y = static_cast<double>(samples[i].second);
+    sx += x;
+    sy += y;
+    sxx += x * x;
+    sxy += x * y;
+  }
+  const double m = static_cast<double>(n - warm);
+  const double denom = m * sxx - sx * sx;
+  const double slope = m >= 2 && denom > 0 ? (m * sxy - sx * sy) / denom : 0;  // bytes per s
+  const double span = n > warm ? samples[n - 1].first - samples[warm].first : 0;
+  const double growth_mib = slope * span / (1 << 20);
+  const double after_warmup = n > warm ? static_cast<double>(samples[warm].second) : 0;
+  const double final_rss = n > 0 ? static_cast<double>(samples[n - 1].second) : 0;
+  std::printf(
+      "soak: %.0f s, %d clients: %lld streams (%lld cancelled), %lld frames sent, %lld "
+      "answered; resident %.1f MiB after warm-up, %.1f MiB at the end; growth after the "
+      "warm-up (fitted) %.1f MiB (threshold %.1f)%s\n",
+      seconds, clients, static_cast<long long>(totals.streams.load()),
+      static_cast<long long>(totals.cancelled_streams.load()),
+      static_cast<long long>(totals.frames.load()), static_cast<long long>(totals.answered.load()),
+      after_warmup / (1 << 20), final_rss / (1 << 20), growth_mib, threshold_mib,
+      leak_bytes > 0 ? ", with a deliberate leak" : "");
+  for (const std::string& p : totals.problems) std::printf("soak: PROBLEM: %s\n", p.c_str());
+  if (!released) std::printf("soak: PROBLEM: frame or stream states not all released\n");
+  const bool grew = growth_mib > threshold_mib;
+  if (expect_leak) {
+    std::printf("soak: positive control: the leak was %s\n", grew ? "caught" : "NOT caught");
+    return grew ? 0 : 1;
+  }
+  const bool ok = !grew && totals.errors.load() == 0 && released && totals.answered.load() > 0;
+  std::printf("soak: %s\n", ok ? "PASSED" : "FAILED");
+  return ok ? 0 : 1;
+}
+
+}  // namespace
+}  // namespace sm4depth::testing
+
+int main(int argc, char** argv) { return sm4depth::testing::Run(argc, argv); }
