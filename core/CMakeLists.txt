@@ -7,6 +7,7 @@ add_library(sm4depth_imaging STATIC
   image_decode.cc
   json.cc
   point_cloud.cc
+  video_stabilizer.cc
 )
 target_include_directories(sm4depth_imaging PUBLIC ${PROJECT_SOURCE_DIR}/include)
 target_link_libraries(sm4depth_imaging

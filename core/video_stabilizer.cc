@@ -1,0 +1,193 @@
+#include "sm4depth/video_stabilizer.h"
+
+#include <algorithm>
+#include <cmath>
+
+#include <opencv2/imgproc.hpp>
+
+namespace sm4depth {
+namespace {
+
+// Centres below 1 mm (possible only with untrained weights: bin widths may be negative) are
+// averaged as 1 mm: the average is in log-depth.
+constexpr double kMinCenterM = 1e-3;
+constexpr int kHistogramBins = 32;
+
+cv::Mat ToGrey(const cv::Mat& image) {
+  cv::Mat grey;
+  if (image.channels() == 3) {
+    cv::cvtColor(image, grey, cv::COLOR_BGR2GRAY);
+  } else if (image.channels() == 4) {
+    cv::cvtColor(image, grey, cv::COLOR_BGRA2GRAY);
+  } else {
+    grey = image;
+  }
+  cv::Mat out;
+  const bool unit = grey.depth() == CV_32F || grey.depth() == CV_64F;
+  grey.convertTo(out, CV_32F, unit ? 255.0 : 1.0);
+  return out;
+}
+
+cv::Mat Histogram(const cv::Mat& grey) {
+  cv::Mat h = cv::Mat::zeros(1, kHistogramBins, CV_64F);
+  double* bins = h.ptr<double>();
+  for (int y = 0; y < grey.rows; ++y) {
+    const float* row = grey.ptr<float>(y);
+    for (int x = 0; x < grey.cols; ++x) {
+      const int b = std::clamp(static_cast<int>(row[x] * kHistogramBins / 256.0f), 0,
+                               kHistogramBins - 1);
+      bins[b] += 1;
+    }
+  }
+  const double total = std::max(1.0, static_cast<double>(grey.total()));
+  return h / total;
+}
+
+double Hellinger(const cv::Mat& p, const cv::Mat& q) {
+  double bc = 0;
+  for (int i = 0; i < kHistogramBins; ++i) bc += std::sqrt(p.at<double>(i) * q.at<double>(i));
+  return std::sqrt(std::max(0.0, 1.0 - bc));
+}
+
+double JensenShannon(const std::vector<float>& p, const std::vector<float>& q) {
+  double js = 0;
+  for (size_t i = 0; i < p.size(); ++i) {
+    const double m = 0.5 * (p[i] + q[i]);
+    if (p[i] > 0) js += 0.5 * p[i] * std::log(p[i] / m);
+    if (q[i] > 0) js += 0.5 * q[i] * std::log(q[i] / m);
+  }
+  return js;
+}
+
+double Median(std::vector<float> v) {
+  if (v.empty()) return 0;
+  const size_t mid = v.size() / 2;
+  std::nth_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(mid), v.end());
+  return v[mid];
+}
+
+}  // namespace
+
+VideoStabilizer::VideoStabilizer(const StabilizerOptions& options)
+    : options_(options),
+      alpha_(1.0 - std::pow(0.5, 1.0 / std::max(1e-3, options.half_life_frames))) {}
+
+std::vector<float> VideoStabilizer::StabilizeCenters(
+    const std::vector<float>& raw, const std::vector<float>& domains, const cv::Mat& image,
+    int64_t timestamp_us, StabilizerReport* report) {
+  StabilizerReport r;
+  r.raw_median_m = Median(raw);
+  last_grey_ = grey_;
+  grey_ = image.empty() ? cv::Mat() : ToGrey(image);
+  cv::Mat histogram = grey_.empty() ? cv::Mat() : Histogram(grey_);
+
+  const char* reason = nullptr;
+  const auto& o = options_;
+  if (!have_state_ || log_centers_.size() != raw.size()) {
+    reason = "first frame";
+  } else if (o.max_gap_us > 0 && timestamp_us > 0 && last_timestamp_us_ > 0 &&
+             std::llabs(timestamp_us - last_timestamp_us_) > o.max_gap_us) {
+    reason = "gap";
+  } else if (o.max_domain_divergence > 0 && domains.size() == last_domains_.size() &&
+             JensenShannon(domains, last_domains_) > o.max_domain_divergence) {
+    reason = "range domains";
+  } else if (o.max_median_jump > 0 && r.raw_median_m > 0 && last_raw_median_ > 0 &&
+             std::abs(std::log(r.raw_median_m / last_raw_median_)) > o.max_median_jump) {
+    reason = "scale";
+  } else if (o.max_histogram_distance > 0 && !histogram.empty() && !last_histogram_.empty() &&
+             Hellinger(histogram, last_histogram_) > o.max_histogram_distance) {
+    reason = "image";
+  }
+  reset_now_ = reason != nullptr;
+  if (reset_now_) {
+    r.reset = true;
+    r.reset_reason = reason;
+    log_centers_.assign(raw.size(), 0);
+    for (size_t i = 0; i < raw.size(); ++i) {
+      log_centers_[i] = std::log(std::max<double>(raw[i], kMinCenterM));
+    }
+    last_depth_.release();
+  } else {
+    for (size_t i = 0; i < raw.size(); ++i) {
+      log_centers_[i] += alpha_ * (std::log(std::max<double>(raw[i], kMinCenterM)) - log_centers_[i]);
+    }
+  }
+  have_state_ = true;
+  last_domains_ = domains;
+  last_raw_median_ = r.raw_median_m;
+  last_histogram_ = histogram;
+  last_timestamp_us_ = timestamp_us;
+
+  std::vector<float> used = raw;
+  if (o.scale && !reset_now_) {
+    for (size_t i = 0; i < raw.size(); ++i) used[i] = static_cast<float>(std::exp(log_centers_[i]));
+    r.scale_applied = true;
+  }
+  r.used_median_m = Median(used);
+  if (report != nullptr) *report = r;
+  return used;
+}
+
+cv::Mat VideoStabilizer::FilterDepth(const cv::Mat& depth, StabilizerReport* report) {
+  CV_Assert(depth.type() == CV_32F);
+  if (!options_.pixels || reset_now_ || last_depth_.empty() || last_depth_.size() != depth.size() ||
+      grey_.empty() || last_grey_.empty() || grey_.size() != last_grey_.size()) {
+    if (options_.pixels) last_depth_ = depth.clone();
+    return depth;
+  }
+  cv::Mat now = grey_, before = last_grey_;
+  if (now.size() != depth.size()) {
+    cv::resize(grey_, now, depth.size(), 0, 0, cv::INTER_AREA);
+    cv::resize(last_grey_, before, depth.size(), 0, 0, cv::INTER_AREA);
+  }
+  const float blend = static_cast<float>(options_.blend);
+  const float threshold = static_cast<float>(options_.motion_threshold);
+  cv::Mat out = depth.clone();
+  for (int y = 0; y < depth.rows; ++y) {
+    const float* g = now.ptr<float>(y);
+    const float* g0 = before.ptr<float>(y);
+    const float* prev = last_depth_.ptr<float>(y);
+    float* d = out.ptr<float>(y);
+    for (int x = 0; x < depth.cols; ++x) {
+      // Moving pixels (and invalid ones) pass through exactly as the network gave them.
+      if (std::abs(g[x] - g0[x]) < threshold && d[x] > 0 && prev[x] > 0) {
+        d[x] = blend * prev[x] + (1 - blend) * d[x];
+      }
+    }
+  }
+  last_depth_ = out;
+  if (report != nullptr) report->pixels_applied = true;
+  return out;
+}
+
+double Flicker(const std::vector<cv::Mat>& images, const std::vector<cv::Mat>& depths,
+               double static_grey) {
+  double sum = 0;
+  int frames = 0;
+  cv::Mat previous_grey;
+  for (size_t t = 0; t < images.size() && t < depths.size(); ++t) {
+    cv::Mat grey = ToGrey(images[t]);
+    if (t > 0) {
+      std::vector<float> rel;
+      for (int y = 0; y < grey.rows; ++y) {
+        const float* g = grey.ptr<float>(y);
+        const float* g0 = previous_grey.ptr<float>(y);
+        const float* d = depths[t].ptr<float>(y);
+        const float* d0 = depths[t - 1].ptr<float>(y);
+        for (int x = 0; x < grey.cols; ++x) {
+          if (std::abs(g[x] - g0[x]) < static_grey && d[x] > 0 && d0[x] > 0) {
+            rel.push_back(std::abs(d[x] - d0[x]) / d0[x]);
+          }
+        }
+      }
+      if (!rel.empty()) {
+        sum += Median(std::move(rel));
+        ++frames;
+      }
+    }
+    previous_grey = grey;
+  }
+  return frames > 0 ? sum / frames : 0;
+}
+
+}  // namespace sm4depth

@@ -1,0 +1,87 @@
+// Per-stream stabilisation of video depth (issue 15, first part: the mechanism, not yet wired
+// into the network's forward pass or the service).
+//
+// Two parts, each optional:
+//  - scale: SM4Depth's depth is per-pixel bin probabilities times one set of N bin centres per
+//    image, so the scene's scale lives in the centres. StabilizeCenters keeps an exponential
+//    average of log(centre) per bin with a half-life in frames; the decoder is meant to run
+//    with the averaged centres (every stage's PredictHead).
+//  - pixels: FilterDepth blends the previous stabilised depth into the new one only where the
+//    image did not change (|grey_t - grey_{t-1}| under the motion threshold), so moving objects
+//    and a moving camera pass through unfiltered.
+// A scene cut or gap resets both (the frame is then passed through as it came): a jump of the
+// range-domain distribution (Jensen-Shannon divergence), of the raw centres' median (|log
+// ratio|), of the image's grey histogram (Hellinger distance), or of the timestamp.
+// Frames must be given in stream order; one object per stream; not thread-safe.
+#ifndef SM4DEPTH_VIDEO_STABILIZER_H_
+#define SM4DEPTH_VIDEO_STABILIZER_H_
+
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include <opencv2/core/mat.hpp>
+
+namespace sm4depth {
+
+struct StabilizerOptions {
+  bool scale = true;
+  bool pixels = true;
+  double half_life_frames = 8;     // of the centres' average (> 0)
+  double blend = 0.7;              // weight of the previous stabilised depth on static pixels
+  double motion_threshold = 2.0;   // grey levels (of 255) under which a pixel counts as static
+  // Resets (a value <= 0 turns that test off).
+  double max_domain_divergence = 0.15;  // Jensen-Shannon divergence, nats (at most ln 2)
+  double max_median_jump = 0.5;         // |ln(median_t / median_{t-1})| of the raw centres
+  double max_histogram_distance = 0.3;  // Hellinger distance of 32-bin grey histograms
+  int64_t max_gap_us = 1'000'000;       // timestamp gap (timestamps <= 0: not checked)
+};
+
+struct StabilizerReport {
+  bool scale_applied = false;
+  bool pixels_applied = false;
+  double raw_median_m = 0;   // median of the raw centres
+  double used_median_m = 0;  // median of the centres returned
+  bool reset = false;        // the state was reset at this frame (or this is the first frame)
+  std::string reset_reason;  // "first frame", "range domains", "scale", "image", "gap"
+};
+
+class VideoStabilizer {
+ public:
+  explicit VideoStabilizer(const StabilizerOptions& options);
+
+  // Step 1 of a frame: cut detection and the centres to decode with. `image` is the frame the
+  // network saw (any size; 8-bit or float in [0, 1], 1 or 3 channels); `timestamp_us` <= 0 when
+  // unknown. With scale off, returns raw_centers unchanged.
+  std::vector<float> StabilizeCenters(const std::vector<float>& raw_centers,
+                                      const std::vector<float>& range_domain_probabilities,
+                                      const cv::Mat& image, int64_t timestamp_us,
+                                      StabilizerReport* report);
+
+  // Step 2 of the same frame: the depth map (CV_32F, metres; 0 = invalid) after the decoder.
+  // With pixels off, or at a reset, returns `depth` itself (not a copy).
+  cv::Mat FilterDepth(const cv::Mat& depth, StabilizerReport* report);
+
+ private:
+  StabilizerOptions options_;
+  double alpha_;  // per-frame weight of the new log-centres
+  bool have_state_ = false;
+  bool reset_now_ = false;
+  std::vector<double> log_centers_;
+  std::vector<float> last_domains_;
+  double last_raw_median_ = 0;
+  cv::Mat last_histogram_;  // 32 bins, sums to 1
+  int64_t last_timestamp_us_ = 0;
+  cv::Mat grey_, last_grey_;  // CV_32F, 0..255, at the image's own size
+  cv::Mat last_depth_;        // the previous stabilised depth
+};
+
+// Flicker of a depth sequence on a static camera: over consecutive frames, the median over
+// static pixels (image change under `static_grey` grey levels, both depths valid) of
+// |D_t - D_{t-1}| / D_{t-1}, averaged over frames. Images and depths must have one size.
+double Flicker(const std::vector<cv::Mat>& images, const std::vector<cv::Mat>& depths,
+               double static_grey = 2.0);
+
+}  // namespace sm4depth
+
+#endif  // SM4DEPTH_VIDEO_STABILIZER_H_
