@@ -16,6 +16,7 @@
 #include <deque>
 #include <memory>
 #include <string>
+#include <unordered_map>
 #include <vector>
 
 #include "absl/strings/match.h"
@@ -228,13 +229,13 @@ class RestrictedUnpickler {
   absl::Status Put(uint64_t idx) {
     if (stack_.empty()) return Fail("memo put with an empty stack");
     if (idx > kMaxMemo) return Fail("memo index beyond the limit");
-    if (memo_.size() <= idx) memo_.resize(idx + 1, nullptr);
     memo_[idx] = stack_.back();
     return absl::OkStatus();
   }
   absl::Status Get(uint64_t idx) {
-    if (idx >= memo_.size() || memo_[idx] == nullptr) return Fail("memo get of an unset index");
-    return Push(memo_[idx]);
+    auto it = memo_.find(idx);
+    if (it == memo_.end()) return Fail("memo get of an unset index");
+    return Push(it->second);
   }
 
   absl::Status Global(const std::string& module, const std::string& name) {
@@ -538,7 +539,11 @@ class RestrictedUnpickler {
   std::deque<Value> arena_;  // stable addresses
   std::vector<Value*> stack_;
   std::vector<size_t> marks_;
-  std::vector<Value*> memo_;
+  // TRAP: a map, not a vector indexed by the memo key. With a vector, one LONG_BINPUT of
+  // index 2^24 - 1 (a 7-byte pickle) allocated and zeroed 128 MiB (1.6 s under ASan; found by
+  // fuzz/pickle_fuzzer as its slowest inputs). The map holds only the keys that were put, and
+  // MEMOIZE's key is the number of entries, as in Python's unpickler (len(self.memo)).
+  std::unordered_map<uint64_t, Value*> memo_;
 };
 
 bool AllTensors(const Value* dict) {

@@ -119,6 +119,13 @@ absl::Status CheckExtent(const std::string& path, const std::string& name, const
     return absl::InvalidArgumentError(absl::StrCat(path, ": tensor ", name, ": negative offset"));
   }
   bool empty = false;
+  // TRAP: shapes and strides are each at most 2^40, but their products are not: a torch
+  // pickle with size and stride (2^40, 2^40) overflowed int64 here (undefined behaviour;
+  // wrapped, a tensor reaching far past its storage could pass); a 188-byte input to
+  // fuzz/pickle_fuzzer shows it. Every product and sum is checked, and the bytes of the non-zero
+  // dimensions must fit 63 bits too, so that numel() of an accepted tensor cannot overflow.
+  bool overflow = false;
+  int64_t bytes_bound = DTypeSize(t.dtype);
   for (size_t d = 0; d < t.shape.size(); ++d) {
     if (t.shape[d] < 0 || t.strides[d] < 0 || t.shape[d] > (int64_t{1} << 40) ||
         t.strides[d] > (int64_t{1} << 40)) {
@@ -126,11 +133,27 @@ absl::Status CheckExtent(const std::string& path, const std::string& name, const
                                                      ShapeString(t.shape), " and strides ",
                                                      ShapeString(t.strides)));
     }
-    if (t.shape[d] == 0) empty = true;
-    else last += (t.shape[d] - 1) * t.strides[d];
+    if (t.shape[d] == 0) {
+      empty = true;
+      continue;
+    }
+    int64_t span = 0;
+    overflow |= __builtin_mul_overflow(bytes_bound, t.shape[d], &bytes_bound);
+    overflow |= __builtin_mul_overflow(t.shape[d] - 1, t.strides[d], &span);
+    overflow |= __builtin_add_overflow(last, span, &last);
+  }
+  int64_t end_bytes = 0;
+  if (!empty) {
+    overflow |= __builtin_add_overflow(last, 1, &end_bytes);
+    overflow |= __builtin_mul_overflow(end_bytes, int64_t{DTypeSize(t.dtype)}, &end_bytes);
+  }
+  if (overflow) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        path, ": tensor ", name, " ", ShapeString(t.shape), " with strides ",
+        ShapeString(t.strides), " and offset ", t.storage_offset, " is over 2^63 bytes"));
   }
   if (!empty) {
-    uint64_t end = static_cast<uint64_t>(last + 1) * DTypeSize(t.dtype);
+    const uint64_t end = static_cast<uint64_t>(end_bytes);
     if (end > t.storage_bytes) {
       return absl::InvalidArgumentError(absl::StrCat(
           path, ": tensor ", name, " ", ShapeString(t.shape), " reaches byte ", end,
@@ -252,6 +275,17 @@ absl::StatusOr<StateDict> ReadSafetensors(std::shared_ptr<const MappedFile> file
       t.shape.push_back(s.as_int());
     }
     if (t.shape.size() > 8) return bad(absl::StrCat("entry ", name, " has rank > 8"));
+    // TRAP: each dimension is at most 2^40, but their product (numel(), the strides below, the
+    // byte count) overflowed int64 for a shape such as [219902325534, 71048576], which is
+    // undefined behaviour (found by fuzz/safetensors_fuzzer); wrapped, a huge tensor could
+    // claim 0 bytes. Bound the bytes of the non-zero dimensions first: no file comes near 2^63.
+    int64_t bytes_bound = DTypeSize(t.dtype);
+    for (int64_t s : t.shape) {
+      if (s != 0 && __builtin_mul_overflow(bytes_bound, s, &bytes_bound)) {
+        return bad(
+            absl::StrCat("entry ", name, " has shape ", ShapeString(t.shape), ", over 2^63 bytes"));
+      }
+    }
     t.strides.assign(t.shape.size(), 1);
     for (size_t k = t.shape.size(); k-- > 1;) t.strides[k - 1] = t.strides[k] * t.shape[k];
     const JsonValue& b = offsets->as_array()[0];

@@ -57,7 +57,12 @@ absl::StatusOr<ZipArchive> ZipArchive::Open(std::shared_ptr<const MappedFile> fi
       return corrupt("ZIP64 locator missing");
     }
     uint64_t z64 = U64(d + eocd - 20 + 8);
-    if (z64 + 56 > n || U32(d + z64) != kZip64EndSig) return corrupt("bad ZIP64 record");
+    // TRAP: offsets read from the file are 64-bit; "z64 + 56 > n" wraps for z64 near 2^64 and
+    // lets U32(d + z64) read before the mapping (found by fuzz/zip_fuzzer). Compare against
+    // n - z64 instead, after z64 <= n.
+    if (z64 > n || n - z64 < 56 || U32(d + z64) != kZip64EndSig) {
+      return corrupt("bad ZIP64 record");
+    }
     count = U64(d + z64 + 32);
     cd_size = U64(d + z64 + 40);
     cd_offset = U64(d + z64 + 48);
@@ -108,7 +113,9 @@ absl::StatusOr<ZipArchive> ZipArchive::Open(std::shared_ptr<const MappedFile> fi
     if (flags & 1) {
       return absl::InvalidArgumentError(absl::StrCat(path, ": entry ", name, " is encrypted"));
     }
-    if (local + 30 > n || U32(d + local) != kLocalHeaderSig) {
+    // The same trap as the ZIP64 record's offset above: `local` may come from a ZIP64 extra
+    // field, so "local + 30 > n" can wrap (found by fuzz/zip_fuzzer).
+    if (local > n || n - local < 30 || U32(d + local) != kLocalHeaderSig) {
       return corrupt(absl::StrCat("bad local header for ", name));
     }
     uint64_t data = local + 30 + U16(d + local + 26) + U16(d + local + 28);

@@ -21,6 +21,9 @@ packages="build-essential cmake ninja-build ccache pkg-config ca-certificates
   libabsl-dev libspdlog-dev libfmt-dev libcli11-dev libmicrohttpd-dev frei0r-plugins-dev"
 if [ "$deps" = all ]; then
   packages="$packages git libgtest-dev libgmock-dev libbenchmark-dev ffmpeg melt opencv-doc"
+  # The fuzzers (scripts/fuzz.sh): clang with libFuzzer and the sanitizer runtimes; llvm-14
+  # for llvm-symbolizer (symbolised reports).
+  packages="$packages clang-14 libclang-rt-14-dev llvm-14"
   # The deployment tests: docker-compose checks deploy/compose.yaml; Node.js and npm run the
   # Kubernetes schema validation (deploy/test-manifests.sh). Debian's nodejs/npm only where no
   # Node.js is installed (another one, e.g. NodeSource's, bundles its own npm and conflicts).
