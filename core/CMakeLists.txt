@@ -1,11 +1,10 @@
-# libsm4depth_imaging: FOV alignment, image decoding, depth encodings and files, point clouds,
-# JSON. No LibTorch: the client library and the CLI's file outputs use it without the network.
+# libsm4depth_imaging: FOV alignment, image decoding, depth encodings and files, point clouds.
+# No LibTorch: the client library and the CLI's file outputs use it without the network.
 add_library(sm4depth_imaging STATIC
   atomic_file.cc
   depth_encoding.cc
   fov_alignment.cc
   image_decode.cc
-  json.cc
   point_cloud.cc
 )
 target_include_directories(sm4depth_imaging PUBLIC ${PROJECT_SOURCE_DIR}/include)
@@ -36,7 +35,7 @@ target_include_directories(sm4depth_core
   PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(sm4depth_core
   PUBLIC sm4depth_imaging Threads::Threads
-  PRIVATE ${TORCH_LIBRARIES})
+  PRIVATE ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json)
 target_include_directories(sm4depth_core SYSTEM PRIVATE ${TORCH_INCLUDE_DIRS})
 
 # The fused window attention calls the Fortran BLAS sgemm_ that LibTorch links (Debian's

@@ -6,8 +6,9 @@
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
-#include "sm4depth/json.h"
 #include "zip_archive.h"
+
+#include <nlohmann/json.hpp>
 
 namespace sm4depth {
 
@@ -192,8 +193,81 @@ absl::StatusOr<StateDict> ReadStateDict(const std::string& path) {
 // ---- safetensors ---------------------------------------------------------------------------
 // Why hand-written: the format is an 8-byte length, a JSON header and raw little-endian data;
 // no Debian package reads it (the reference implementation is Hugging Face's Rust crate). The
-// header (its length checked against the file) is parsed with the project's JSON reader, and
-// every tensor's data_offsets are checked against the data and its dtype and shape before use.
+// header (its length checked against the file) is parsed with nlohmann::json under the limits
+// below, and every tensor's data_offsets are checked against the data and its dtype and shape
+// before use.
+
+namespace {
+
+// Insertion-ordered: the tensors keep the order the file lists them in, and the writer keeps
+// the order of the state dict.
+using HeaderJson = nlohmann::ordered_json;
+
+// A real header nests three levels (header, entry, shape); anything deeper is not safetensors.
+constexpr int kMaxHeaderDepth = 8;
+
+// nlohmann's parser has no nesting limit of its own. It is iterative, so deep nesting cannot
+// overflow the stack, but a 100 MiB header of '[' would still build millions of nested values
+// before failing. The parser callback below refuses nesting deeper than kMaxHeaderDepth the
+// moment it opens, and a key repeated inside one object when the object closes: nlohmann keeps
+// the last value silently, and a file that names a tensor twice is ambiguous (other readers may
+// take the first). The callback throws to stop the parse; ParseHeader turns both this and
+// nlohmann's parse_error into the message.
+struct HeaderRefused {
+  std::string why;
+};
+
+absl::StatusOr<HeaderJson> ParseHeader(absl::string_view text) {
+  std::vector<size_t> keys_seen;  // per open object, innermost last
+  auto check = [&keys_seen](int depth, nlohmann::json::parse_event_t event,
+                            HeaderJson& parsed) {
+    using Event = nlohmann::json::parse_event_t;
+    switch (event) {
+      case Event::object_start:
+      case Event::array_start:
+        // depth: the containers around this one (0 for the header object itself).
+        if (depth > kMaxHeaderDepth) throw HeaderRefused{"nesting deeper than the limit"};
+        if (event == Event::object_start) keys_seen.push_back(0);
+        break;
+      case Event::key: ++keys_seen.back(); break;
+      case Event::object_end:
+        // Members are stored by key: fewer of them than keys read means a key came twice.
+        if (parsed.size() != keys_seen.back()) throw HeaderRefused{"duplicate key"};
+        keys_seen.pop_back();
+        break;
+      default: break;
+    }
+    return true;
+  };
+  try {
+    return HeaderJson::parse(text.begin(), text.end(), check);
+  } catch (const HeaderRefused& e) {
+    return absl::InvalidArgumentError(absl::StrCat("invalid JSON: ", e.why));
+  } catch (const nlohmann::json::parse_error& e) {
+    // what() is "[json.exception.parse_error.101] parse error at line 1, column 21: <why>"; the
+    // byte offset says where, the reason follows. Its "last read" quotes the header, so it is
+    // cut short: a hostile header must not make a 100 MiB error message.
+    std::string why = e.what();
+    const size_t colon = why.find(": ");
+    if (colon != std::string::npos) why.erase(0, colon + 2);
+    constexpr size_t kMaxWhy = 200;
+    if (why.size() > kMaxWhy) why = absl::StrCat(why.substr(0, kMaxWhy), "...");
+    return absl::InvalidArgumentError(absl::StrCat("invalid JSON at byte ", e.byte, ": ", why));
+  }
+}
+
+// A JSON integer >= 0, exactly. nlohmann stores non-negative integers as uint64 (all of its
+// range exact) and negative ones as int64 ("-0" among them); fractions and exponents ("3.0",
+// "1e3") are floating point and refused, as is anything past uint64.
+std::optional<uint64_t> NonNegativeInteger(const HeaderJson& v) {
+  if (v.is_number_unsigned()) return v.get<uint64_t>();
+  if (v.is_number_integer() && v.get<int64_t>() >= 0) {
+    return static_cast<uint64_t>(v.get<int64_t>());
+  }
+  return std::nullopt;
+}
+
+}  // namespace
 
 absl::StatusOr<StateDict> ReadSafetensors(std::shared_ptr<const MappedFile> file) {
   const std::string& path = file->path();
@@ -210,8 +284,8 @@ absl::StatusOr<StateDict> ReadSafetensors(std::shared_ptr<const MappedFile> file
                             " after the length (truncated?)"));
   }
   if (header_len > (100u << 20)) return bad("header larger than 100 MiB");
-  auto header = ParseJson(
-      absl::string_view(reinterpret_cast<const char*>(d + 8), header_len), JsonParseLimits{8});
+  auto header =
+      ParseHeader(absl::string_view(reinterpret_cast<const char*>(d + 8), header_len));
   if (!header.ok()) return bad(std::string(header.status().message()));
   if (!header->is_object()) return bad("header is not a JSON object");
   const uint8_t* data = d + 8 + header_len;
@@ -220,56 +294,59 @@ absl::StatusOr<StateDict> ReadSafetensors(std::shared_ptr<const MappedFile> file
   StateDict out;
   out.format = WeightsFormat::kSafetensors;
   out.file = file;
-  for (const auto& [name, entry] : header->as_object()) {
+  for (const auto& [name, entry] : header->items()) {
     if (name == "__metadata__") {
       if (!entry.is_object()) return bad("__metadata__ is not an object");
-      for (const auto& [k, v] : entry.as_object()) {
+      for (const auto& [k, v] : entry.items()) {
         if (!v.is_string()) return bad("__metadata__ values must be strings");
-        out.metadata[k] = v.as_string();
+        out.metadata[k] = v.get<std::string>();
       }
       continue;
     }
-    const JsonValue* dtype = entry.Find("dtype");
-    const JsonValue* shape = entry.Find("shape");
-    const JsonValue* offsets = entry.Find("data_offsets");
-    if (!entry.is_object() || !dtype || !dtype->is_string() || !shape || !shape->is_array() ||
-        !offsets || !offsets->is_array() || offsets->as_array().size() != 2) {
+    // find() on a value that is not an object finds nothing (end()); is_object() is checked
+    // first all the same.
+    if (!entry.is_object()) {
       return bad(absl::StrCat("entry ", name, " lacks dtype, shape or data_offsets"));
     }
-    auto dt = DTypeFromSafetensorsName(dtype->as_string());
+    const auto dtype = entry.find("dtype"), shape = entry.find("shape"),
+               offsets = entry.find("data_offsets");
+    if (dtype == entry.end() || !dtype->is_string() || shape == entry.end() ||
+        !shape->is_array() || offsets == entry.end() || !offsets->is_array() ||
+        offsets->size() != 2) {
+      return bad(absl::StrCat("entry ", name, " lacks dtype, shape or data_offsets"));
+    }
+    const std::string& dtype_name = dtype->get_ref<const std::string&>();
+    auto dt = DTypeFromSafetensorsName(dtype_name);
     if (!dt) {
       return absl::InvalidArgumentError(absl::StrCat(
-          path, ": tensor ", name, " has dtype ", dtype->as_string(),
+          path, ": tensor ", name, " has dtype ", dtype_name,
           ", which the loader does not know (known: F32, F64, F16, BF16, I64, I32, I16, I8, U8, "
           "BOOL)"));
     }
     TensorRecord t;
     t.dtype = *dt;
-    for (const JsonValue& s : shape->as_array()) {
-      if (!s.is_int() || s.as_int() < 0 || s.as_int() > (int64_t{1} << 40)) {
+    for (const HeaderJson& s : *shape) {
+      const std::optional<uint64_t> size = NonNegativeInteger(s);
+      if (!size || *size > (uint64_t{1} << 40)) {
         return bad(absl::StrCat("entry ", name, " has a bad shape"));
       }
-      t.shape.push_back(s.as_int());
+      t.shape.push_back(static_cast<int64_t>(*size));
     }
     if (t.shape.size() > 8) return bad(absl::StrCat("entry ", name, " has rank > 8"));
     t.strides.assign(t.shape.size(), 1);
     for (size_t k = t.shape.size(); k-- > 1;) t.strides[k - 1] = t.strides[k] * t.shape[k];
-    const JsonValue& b = offsets->as_array()[0];
-    const JsonValue& e = offsets->as_array()[1];
-    if (!b.is_int() || !e.is_int() || b.as_int() < 0 || e.as_int() < b.as_int()) {
-      return bad(absl::StrCat("entry ", name, " has bad data_offsets"));
-    }
-    uint64_t begin = static_cast<uint64_t>(b.as_int());
-    uint64_t end = static_cast<uint64_t>(e.as_int());
+    const std::optional<uint64_t> b = NonNegativeInteger((*offsets)[0]),
+                                  e = NonNegativeInteger((*offsets)[1]);
+    if (!b || !e || *e < *b) return bad(absl::StrCat("entry ", name, " has bad data_offsets"));
+    const uint64_t begin = *b, end = *e;
     if (end > data_size) {
       return bad(absl::StrCat("entry ", name, " ends at byte ", end, " of ", data_size,
                               " data bytes (truncated?)"));
     }
     uint64_t expect = static_cast<uint64_t>(t.numel()) * DTypeSize(t.dtype);
     if (end - begin != expect) {
-      return bad(absl::StrCat("entry ", name, " ", ShapeString(t.shape), " ",
-                              dtype->as_string(), " needs ", expect, " bytes, data_offsets span ",
-                              end - begin));
+      return bad(absl::StrCat("entry ", name, " ", ShapeString(t.shape), " ", dtype_name,
+                              " needs ", expect, " bytes, data_offsets span ", end - begin));
     }
     t.storage = data + begin;
     t.storage_bytes = end - begin;
@@ -280,24 +357,29 @@ absl::StatusOr<StateDict> ReadSafetensors(std::shared_ptr<const MappedFile> file
 
 absl::Status WriteSafetensors(const StateDict& dict, const std::string& path,
                               const std::map<std::string, std::string>& metadata) {
-  JsonValue header;
+  HeaderJson header = HeaderJson::object();
   if (!metadata.empty()) {
-    JsonValue meta;
-    for (const auto& [k, v] : metadata) meta.Set(k, v);
-    header.Set("__metadata__", std::move(meta));
+    HeaderJson meta = HeaderJson::object();
+    for (const auto& [k, v] : metadata) meta[k] = v;
+    header["__metadata__"] = std::move(meta);
   }
   uint64_t offset = 0;
   for (const auto& [name, t] : dict.tensors) {
     uint64_t bytes = static_cast<uint64_t>(t.numel()) * DTypeSize(t.dtype);
-    JsonValue entry;
-    entry.Set("dtype", DTypeSafetensorsName(t.dtype));
-    entry.Set("shape", JsonValue::FromVector(t.shape));
-    entry.Set("data_offsets", JsonValue(JsonValue::Array{JsonValue(offset),
-                                                         JsonValue(offset + bytes)}));
-    header.Set(name, std::move(entry));
+    header[name] = {{"dtype", DTypeSafetensorsName(t.dtype)},
+                    {"shape", t.shape},
+                    {"data_offsets", {offset, offset + bytes}}};
     offset += bytes;
   }
-  std::string text = header.Dump();
+  std::string text;
+  try {
+    text = header.dump();
+  } catch (const nlohmann::json::type_error& e) {
+    // dump() refuses strings that are not UTF-8 (a name from a torch.save pickle can be any
+    // bytes), and the reader would refuse the header: fail here instead of writing that file.
+    return absl::InvalidArgumentError(absl::StrCat(
+        "cannot write ", path, ": a tensor name or metadata value is not UTF-8 (", e.what(), ")"));
+  }
   // The data section starts 8-byte aligned, as the reference implementation writes it.
   while ((8 + text.size()) % 8 != 0) text.push_back(' ');
   std::string tmp = path + ".partial";

@@ -22,6 +22,7 @@ function(sm4depth_test name)
 endfunction()
 
 sm4depth_test(parity_test parity_test.cc)
+target_link_libraries(parity_test PRIVATE nlohmann_json::nlohmann_json)
 add_library(sm4depth_torch_zip_writer STATIC torch_zip_writer.cc)
 sm4depth_test(checkpoint_loader_test checkpoint_loader_test.cc)
 target_link_libraries(checkpoint_loader_test PRIVATE sm4depth_torch_zip_writer GTest::gmock)
@@ -35,6 +36,7 @@ target_link_libraries(precision_test PRIVATE opencv_videoio)
 sm4depth_test(image_decode_test image_decode_test.cc)
 sm4depth_test(depth_encoding_test depth_encoding_test.cc)
 sm4depth_test(cli_test cli_test.cc)
+target_link_libraries(cli_test PRIVATE nlohmann_json::nlohmann_json)
 add_dependencies(cli_test sm4depth)
   sm4depth_test(scheduler_test scheduler_test.cc)
   target_link_libraries(scheduler_test PRIVATE sm4depth_scheduler)
@@ -95,7 +97,8 @@ target_compile_definitions(frei0r_host_test PRIVATE
   SM4DEPTH_FREI0R_DIR="${PROJECT_BINARY_DIR}/lib/frei0r-1")
 add_dependencies(frei0r_host_test sm4depth_frei0r sm4depth sm4depth-server)
 sm4depth_test(bench_command_test bench_command_test.cc SERIAL)
-target_link_libraries(bench_command_test PRIVATE sm4depth_client_test_support)
+target_link_libraries(bench_command_test PRIVATE sm4depth_client_test_support
+                      nlohmann_json::nlohmann_json)
 add_dependencies(bench_command_test sm4depth sm4depth-server)
 
 # deploy/k8s and deploy/compose.yaml against what sm4depth-server really exposes (flags, ports,

@@ -7,8 +7,9 @@
 #include <fstream>
 #include <string>
 
+#include <nlohmann/json.hpp>
+
 #include "server_process.h"
-#include "sm4depth/json.h"
 #include "test_support.h"
 
 namespace sm4depth {
@@ -24,7 +25,7 @@ const std::string kVideo = "/usr/share/doc/opencv-doc/examples/data/vtest.avi";
 struct BenchRun {
   int code = 0;
   std::string output;
-  JsonValue json;
+  nlohmann::json json;  // null when the command wrote none
 };
 
 BenchRun Bench(const std::string& args, const std::string& name) {
@@ -34,24 +35,24 @@ BenchRun Bench(const std::string& args, const std::string& name) {
                                    "/sm4depth bench " + args + " --json " + json,
                                &r.output);
   if (std::ifstream(json).good()) {
-    auto parsed = ParseJson(testing::ReadFileBytes(json));
-    EXPECT_TRUE(parsed.ok()) << parsed.status();
-    if (parsed.ok()) r.json = std::move(*parsed);
+    auto parsed = nlohmann::json::parse(testing::ReadFileBytes(json), nullptr, false);
+    EXPECT_FALSE(parsed.is_discarded()) << json << " is not JSON";
+    if (!parsed.is_discarded()) r.json = std::move(parsed);
   }
   return r;
 }
 
-double Num(const JsonValue& j, const char* a, const char* b = nullptr) {
-  const JsonValue* v = j.Find(a);
-  if (v && b) v = v->Find(b);
-  EXPECT_TRUE(v != nullptr) << a << (b ? std::string(".") + b : "");
-  return v ? v->as_double() : -1;
+double Num(const nlohmann::json& j, const char* a, const char* b = nullptr) {
+  const nlohmann::json* v = j.contains(a) ? &j.at(a) : nullptr;
+  if (v && b) v = v->contains(b) ? &v->at(b) : nullptr;
+  EXPECT_TRUE(v != nullptr && v->is_number()) << a << (b ? std::string(".") + b : "");
+  return v && v->is_number() ? v->get<double>() : -1;
 }
 
-void ExpectSaneResult(const JsonValue& result, int streams) {
+void ExpectSaneResult(const nlohmann::json& result, int streams) {
   EXPECT_GT(Num(result, "frames"), 0);
   EXPECT_EQ(Num(result, "errors"), 0);
-  EXPECT_EQ(result.Find("per_stream_fps")->as_array().size(), static_cast<size_t>(streams));
+  EXPECT_EQ(result.at("per_stream_fps").size(), static_cast<size_t>(streams));
   const double p50 = Num(result, "latency_ms", "p50"), p90 = Num(result, "latency_ms", "p90"),
                p99 = Num(result, "latency_ms", "p99");
   EXPECT_GT(p50, 0);
@@ -71,11 +72,11 @@ TEST(BenchCommand, InProcessClosedLoopIsStableAndKeepsTheNetworkBusy) {
   ASSERT_EQ(r.code, 0) << r.output;
   EXPECT_NE(r.output.find("stable after"), std::string::npos) << r.output;
   EXPECT_NE(r.output.find("throughput"), std::string::npos) << r.output;
-  EXPECT_TRUE(r.json.Find("stable")->as_bool());
-  EXPECT_EQ(r.json.Find("backend")->as_string(), "in process");
-  EXPECT_EQ(r.json.Find("mode")->as_string(), "max");
-  EXPECT_GE(r.json.Find("windows")->as_array().size(), 3u);
-  const JsonValue& result = *r.json.Find("result");
+  EXPECT_TRUE(r.json.at("stable").get<bool>());
+  EXPECT_EQ(r.json.at("backend").get<std::string>(), "in process");
+  EXPECT_EQ(r.json.at("mode").get<std::string>(), "max");
+  EXPECT_GE(r.json.at("windows").size(), 3u);
+  const nlohmann::json& result = r.json.at("result");
   ExpectSaneResult(result, 2);
   // Two streams with a window of 4 each: the network never waits for a frame.
   EXPECT_GE(Num(result, "network_busy"), 0.95);
@@ -89,8 +90,8 @@ TEST(BenchCommand, FourStreamsThroughAServerShareItFairly) {
   ASSERT_TRUE(server.ok()) << server.log();
   BenchRun r = Bench("--server " + server.address() + " --streams 4 --seconds 3", "server");
   ASSERT_EQ(r.code, 0) << r.output;
-  EXPECT_NE(r.json.Find("backend")->as_string(), "in process");
-  const JsonValue& result = *r.json.Find("result");
+  EXPECT_NE(r.json.at("backend").get<std::string>(), "in process");
+  const nlohmann::json& result = r.json.at("result");
   ExpectSaneResult(result, 4);
   EXPECT_GE(Num(result, "network_busy"), 0.95);
   // No stream starved: per-stream throughput within 10 % of each other.
@@ -105,8 +106,8 @@ TEST(BenchCommand, FixedRateIsHeld) {
   // fresh machine: 2.5 s windows, 10 % band, 10 windows without three agreeing).
   BenchRun r = Bench("--random-weights tiny:5 --fps 4 --seconds 5 --stability 25", "rate");
   ASSERT_EQ(r.code, 0) << r.output;
-  EXPECT_EQ(r.json.Find("mode")->as_string(), "fps");
-  const JsonValue& result = *r.json.Find("result");
+  EXPECT_EQ(r.json.at("mode").get<std::string>(), "fps");
+  const nlohmann::json& result = r.json.at("result");
   ExpectSaneResult(result, 1);
   EXPECT_NEAR(Num(result, "throughput_fps"), 4.0, 0.4);
   EXPECT_LT(Num(result, "network_busy"), 0.9);
@@ -118,8 +119,8 @@ TEST(BenchCommand, NoStableMeasurementIsAFailureWithTheWindowsReported) {
                 "unstable");
   EXPECT_EQ(r.code, 1) << r.output;
   EXPECT_NE(r.output.find("no stable measurement in 3 windows"), std::string::npos) << r.output;
-  EXPECT_FALSE(r.json.Find("stable")->as_bool());
-  EXPECT_EQ(r.json.Find("windows")->as_array().size(), 3u);
+  EXPECT_FALSE(r.json.at("stable").get<bool>());
+  EXPECT_EQ(r.json.at("windows").size(), 3u);
 }
 
 TEST(BenchCommand, BadArgumentsGiveOneLineAndExitCode2) {

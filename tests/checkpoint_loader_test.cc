@@ -274,6 +274,45 @@ TEST(SafetensorsLoader, RefusesTruncatedFileAndBadHeader) {
   EXPECT_THAT(st.message(), HasSubstr("bad safetensors file: invalid JSON"));
 }
 
+// A safetensors file by hand: the 8-byte little-endian header length, the header, the data.
+std::string SafetensorsBytes(const std::string& header, size_t data_bytes) {
+  std::string out;
+  for (int k = 0; k < 8; ++k) out.push_back(static_cast<char>(header.size() >> (8 * k)));
+  return out + header + std::string(data_bytes, '\0');
+}
+
+absl::Status ReadSafetensorsHeader(const std::string& name, const std::string& header) {
+  const std::string path = TempFile(name + ".safetensors");
+  WriteFileBytes(path, SafetensorsBytes(header, 16));
+  return ReadStateDict(path).status();
+}
+
+TEST(SafetensorsLoader, HeaderNestingDuplicatesAndIntegersAreChecked) {
+  const std::string entry = R"({"dtype":"F32","shape":[2,2],"data_offsets":[0,16]})";
+  // The control: the same header well formed loads.
+  EXPECT_TRUE(ReadSafetensorsHeader("ok", "{\"a\":" + entry + "}").ok());
+  // Nesting past the limit (8) is refused, not built.
+  absl::Status st = ReadSafetensorsHeader(
+      "deep", "{\"__metadata__\":" + std::string(20, '[') + std::string(20, ']') + "}");
+  EXPECT_THAT(st.message(), HasSubstr("bad safetensors file: invalid JSON: nesting deeper"));
+  // A key twice in one object is ambiguous: refused, in the header and inside an entry.
+  st = ReadSafetensorsHeader("dup", "{\"a\":" + entry + ",\"a\":" + entry + "}");
+  EXPECT_THAT(st.message(), HasSubstr("invalid JSON: duplicate key"));
+  st = ReadSafetensorsHeader(
+      "dup_inner", R"({"a":{"dtype":"F32","dtype":"F16","shape":[2],"data_offsets":[0,8]}})");
+  EXPECT_THAT(st.message(), HasSubstr("invalid JSON: duplicate key"));
+  // Offsets are read exactly up to 2^64 - 1 (then refused for the data the file lacks).
+  st = ReadSafetensorsHeader(
+      "huge", R"({"a":{"dtype":"F32","shape":[2,2],"data_offsets":[0,18446744073709551615]}})");
+  EXPECT_THAT(st.message(), HasSubstr("ends at byte 18446744073709551615 of 16 data bytes"));
+  st = ReadSafetensorsHeader(
+      "negative", R"({"a":{"dtype":"F32","shape":[2,2],"data_offsets":[-1,16]}})");
+  EXPECT_THAT(st.message(), HasSubstr("entry a has bad data_offsets"));
+  st = ReadSafetensorsHeader(
+      "fraction", R"({"a":{"dtype":"F32","shape":[2.0,2],"data_offsets":[0,16]}})");
+  EXPECT_THAT(st.message(), HasSubstr("entry a has a bad shape"));
+}
+
 TEST(SafetensorsLoader, ConvertedFileRoundTripsEveryTensor) {
   SM4DEPTH_REQUIRE_FIXTURE(dir);
   std::string out = TempFile("converted.safetensors");

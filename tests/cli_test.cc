@@ -6,10 +6,10 @@
 
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
+#include <nlohmann/json.hpp>
 
 #include "sm4depth/depth_encoding.h"
 #include "sm4depth/depth_model.h"
-#include "sm4depth/json.h"
 #include "test_support.h"
 
 namespace sm4depth {
@@ -76,9 +76,9 @@ TEST(CliInfer, Bf16WhereTheCpuHasItAndAClearErrorWhereNot) {
   ASSERT_TRUE(depth.ok()) << depth.status();
   auto e = testing::CompareRelative(*depth, testing::ReadFloats(dir + "/depth.f32"));
   EXPECT_LE(e.mean, 0.01);  // precision_test holds the bf16 accuracy check proper
-  auto meta = ParseJson(testing::ReadFileBytes(out + ".json"));
-  ASSERT_TRUE(meta.ok()) << meta.status();
-  EXPECT_EQ(meta->Find("model")->Find("precision")->as_string(), "bf16");
+  const auto meta = nlohmann::json::parse(testing::ReadFileBytes(out + ".json"), nullptr, false);
+  ASSERT_FALSE(meta.is_discarded());
+  EXPECT_EQ(meta.at("model").at("precision").get<std::string>(), "bf16");
 }
 
 TEST(CliInfer, OriginalFrameWithJsonPngExrAndPreview) {
@@ -95,20 +95,20 @@ TEST(CliInfer, OriginalFrameWithJsonPngExrAndPreview) {
   EXPECT_LE(e.mean, 1e-5);
   EXPECT_LE(e.max, 5e-4);
 
-  auto meta = ParseJson(testing::ReadFileBytes(base + ".json"));
-  ASSERT_TRUE(meta.ok()) << meta.status();
-  const auto& probs = meta->Find("range_domain_probabilities")->as_array();
+  const auto meta = nlohmann::json::parse(testing::ReadFileBytes(base + ".json"), nullptr, false);
+  ASSERT_FALSE(meta.is_discarded());
+  const auto& probs = meta.at("range_domain_probabilities");
   ASSERT_EQ(probs.size(), 4u);
   double sum = 0;
-  for (const auto& p : probs) sum += p.as_double();
+  for (const auto& p : probs) sum += p.get<double>();
   EXPECT_NEAR(sum, 1.0, 1e-5);
-  EXPECT_EQ(meta->Find("bin_centers_m")->as_array().size(), 64u);
-  const auto& rect = meta->Find("alignment")->Find("source_rect")->as_array();
-  EXPECT_EQ(rect[0].as_int(), 160);
-  EXPECT_EQ(rect[2].as_int(), 982);
-  EXPECT_EQ(meta->Find("range_domain_upper_bounds_m")->as_array()[3].as_double(), 80.0);
-  EXPECT_FALSE(meta->Find("model")->Find("random_weights")->as_bool());
-  EXPECT_GT(meta->Find("timings_ms")->Find("network")->as_double(), 0.0);
+  EXPECT_EQ(meta.at("bin_centers_m").size(), 64u);
+  const auto& rect = meta.at("alignment").at("source_rect");
+  EXPECT_EQ(rect.at(0).get<int64_t>(), 160);
+  EXPECT_EQ(rect.at(2).get<int64_t>(), 982);
+  EXPECT_EQ(meta.at("range_domain_upper_bounds_m").at(3).get<double>(), 80.0);
+  EXPECT_FALSE(meta.at("model").at("random_weights").get<bool>());
+  EXPECT_GT(meta.at("timings_ms").at("network").get<double>(), 0.0);
 
   cv::Mat preview = cv::imread(base + "_preview.png");
   EXPECT_EQ(preview.size(), cv::Size(1282, 1110));
@@ -189,13 +189,13 @@ TEST(CliCheckpoint, ConvertThenInfo) {
   EXPECT_NE(r.output.find("tiny, 451 tensors"), std::string::npos) << r.output;
   r = RunCli("info " + out + " --json");
   ASSERT_EQ(r.code, 0) << r.output;
-  auto info = ParseJson(r.output);
-  ASSERT_TRUE(info.ok()) << r.output;
-  EXPECT_EQ(info->Find("variant")->as_string(), "tiny");
-  EXPECT_EQ(info->Find("format")->as_string(), "safetensors");
-  EXPECT_EQ(info->Find("parameters")->as_int(), 1585558);
-  EXPECT_EQ(info->Find("range_domains")->as_int(), 4);
-  EXPECT_EQ(info->Find("bins")->as_int(), 64);
+  const auto info = nlohmann::json::parse(r.output, nullptr, false);
+  ASSERT_FALSE(info.is_discarded()) << r.output;
+  EXPECT_EQ(info.at("variant").get<std::string>(), "tiny");
+  EXPECT_EQ(info.at("format").get<std::string>(), "safetensors");
+  EXPECT_EQ(info.at("parameters").get<int64_t>(), 1585558);
+  EXPECT_EQ(info.at("range_domains").get<int64_t>(), 4);
+  EXPECT_EQ(info.at("bins").get<int64_t>(), 64);
   r = RunCli("info " + dir + "/checkpoint.pth");
   ASSERT_EQ(r.code, 0);
   EXPECT_NE(r.output.find("format: torch-zip"), std::string::npos) << r.output;

@@ -6,10 +6,11 @@
 #include <map>
 #include <memory>
 
+#include <nlohmann/json.hpp>
+
 #include "sm4depth/depth_model.h"
 #include "sm4depth/fov_alignment.h"
 #include "sm4depth/image_decode.h"
-#include "sm4depth/json.h"
 #include "test_support.h"
 
 namespace sm4depth {
@@ -94,19 +95,22 @@ TEST(FixtureAlignment, BaboonPadsWhiteOnEverySide) {
 
 TEST(FixtureAlignment, AllTenCamerasMatchReferenceRectangles) {
   SM4DEPTH_REQUIRE_FIXTURE(dir);
-  auto cases = ParseJson(testing::ReadFileBytes(dir + "/fov_cases.json"));
-  ASSERT_TRUE(cases.ok()) << cases.status();
-  ASSERT_EQ(cases->as_array().size(), 10u);
-  for (const JsonValue& c : cases->as_array()) {
-    Intrinsics k{c.Find("fx")->as_double(), c.Find("fy")->as_double()};
-    if (!c.Find("cx")->is_null()) k.cx = c.Find("cx")->as_double();
-    if (!c.Find("cy")->is_null()) k.cy = c.Find("cy")->as_double();
-    const int w = static_cast<int>(c.Find("width")->as_int());
-    const int h = static_cast<int>(c.Find("height")->as_int());
+  const auto cases =
+      nlohmann::json::parse(testing::ReadFileBytes(dir + "/fov_cases.json"), nullptr, false);
+  ASSERT_FALSE(cases.is_discarded());
+  ASSERT_TRUE(cases.is_array());
+  ASSERT_EQ(cases.size(), 10u);
+  for (const nlohmann::json& c : cases) {
+    Intrinsics k{c.at("fx").get<double>(), c.at("fy").get<double>()};
+    if (!c.at("cx").is_null()) k.cx = c.at("cx").get<double>();
+    if (!c.at("cy").is_null()) k.cy = c.at("cy").get<double>();
+    const int w = c.at("width").get<int>();
+    const int h = c.at("height").get<int>();
     auto a = ComputeFovAlignment(w, h, k);
     ASSERT_TRUE(a.ok()) << a.status();
-    const auto& r = c.Find("source_rect")->as_array();
-    EXPECT_EQ(a->source, (PixelRect{r[0].as_int(), r[1].as_int(), r[2].as_int(), r[3].as_int()}))
+    const auto& r = c.at("source_rect");
+    EXPECT_EQ(a->source, (PixelRect{r.at(0).get<int64_t>(), r.at(1).get<int64_t>(),
+                                    r.at(2).get<int64_t>(), r.at(3).get<int64_t>()}))
         << w << "x" << h << " fx=" << k.fx;
   }
 }

@@ -20,9 +20,9 @@
 #include "exit_codes.h"
 #include "frame_source.h"
 #include "interrupt.h"
+#include "json_output.h"
 #include "sm4depth/atomic_file.h"
 #include "sm4depth/client.h"
-#include "sm4depth/json.h"
 
 namespace sm4depth::cli {
 namespace {
@@ -162,31 +162,31 @@ bool Stable(const std::vector<WindowStats>& w, double percent) {
          within([](const WindowStats& s) { return s.p50; });
 }
 
-JsonValue ToJson(const WindowStats& w) {
-  JsonValue j;
-  j.Set("seconds", w.seconds);
-  j.Set("frames", w.frames);
-  j.Set("errors", w.errors);
-  j.Set("throughput_fps", w.throughput);
-  j.Set("per_stream_fps", JsonValue::FromVector(w.per_stream));
+Json ToJson(const WindowStats& w) {
+  Json j;
+  j["seconds"] = w.seconds;
+  j["frames"] = w.frames;
+  j["errors"] = w.errors;
+  j["throughput_fps"] = w.throughput;
+  j["per_stream_fps"] = w.per_stream;
   const auto [lo, hi] = std::minmax_element(w.per_stream.begin(), w.per_stream.end());
-  j.Set("slowest_over_fastest", *hi > 0 ? *lo / *hi : 0.0);
-  JsonValue lat;
-  lat.Set("p50", w.p50);
-  lat.Set("p90", w.p90);
-  lat.Set("p99", w.p99);
-  lat.Set("mean", w.mean_latency);
-  j.Set("latency_ms", std::move(lat));
-  JsonValue server;
-  server.Set("queue", w.queue);
-  server.Set("preprocess", w.preprocess);
-  server.Set("inference", w.inference);
-  server.Set("postprocess", w.postprocess);
-  server.Set("total", w.server);
-  j.Set("server_ms", std::move(server));
-  j.Set("mean_batch_size", w.batch);
-  j.Set("network_busy", w.device_busy);
-  j.Set("network_fps", w.network_fps);
+  j["slowest_over_fastest"] = *hi > 0 ? *lo / *hi : 0.0;
+  Json lat;
+  lat["p50"] = w.p50;
+  lat["p90"] = w.p90;
+  lat["p99"] = w.p99;
+  lat["mean"] = w.mean_latency;
+  j["latency_ms"] = std::move(lat);
+  Json server;
+  server["queue"] = w.queue;
+  server["preprocess"] = w.preprocess;
+  server["inference"] = w.inference;
+  server["postprocess"] = w.postprocess;
+  server["total"] = w.server;
+  j["server_ms"] = std::move(server);
+  j["mean_batch_size"] = w.batch;
+  j["network_busy"] = w.device_busy;
+  j["network_fps"] = w.network_fps;
   return j;
 }
 
@@ -336,26 +336,26 @@ int RunBench(const BenchFlags& f) {
   if (used > 0) PrintReport(result, std::cout);
 
   if (!f.json.empty()) {
-    JsonValue j;
-    j.Set("backend", backend->second.where);
-    j.Set("variant", backend->second.variant);
-    j.Set("random_weights", backend->second.random_weights);
-    j.Set("device", backend->second.device);
-    j.Set("precision", backend->second.precision);
-    j.Set("video", f.video);
-    j.Set("streams", f.streams);
-    j.Set("mode", f.fps > 0 ? "fps" : "max");
-    if (f.fps > 0) j.Set("fps_per_stream", f.fps);
-    j.Set("window_frames", f.backend.window);
-    j.Set("max_batch_size", f.backend.max_batch_size);
-    j.Set("window_seconds", f.seconds);
-    j.Set("stability_percent", f.stability_percent);
-    j.Set("stable", stable);
-    JsonValue::Array all;
+    Json j;
+    j["backend"] = backend->second.where;
+    j["variant"] = backend->second.variant;
+    j["random_weights"] = backend->second.random_weights;
+    j["device"] = backend->second.device;
+    j["precision"] = backend->second.precision;
+    j["video"] = f.video;
+    j["streams"] = f.streams;
+    j["mode"] = f.fps > 0 ? "fps" : "max";
+    if (f.fps > 0) j["fps_per_stream"] = f.fps;
+    j["window_frames"] = f.backend.window;
+    j["max_batch_size"] = f.backend.max_batch_size;
+    j["window_seconds"] = f.seconds;
+    j["stability_percent"] = f.stability_percent;
+    j["stable"] = stable;
+    Json all = Json::array();
     for (const WindowStats& w : windows) all.push_back(ToJson(w));
-    j.Set("windows", JsonValue(std::move(all)));
-    if (used > 0) j.Set("result", ToJson(result));
-    const std::string text = j.Dump(2) + "\n";
+    j["windows"] = std::move(all);
+    if (used > 0) j["result"] = ToJson(result);
+    const std::string text = DumpJson(j);
     if (f.json == "-") {
       std::cout << text;
     } else if (absl::Status st = WriteFileAtomically(f.json, text); !st.ok()) {

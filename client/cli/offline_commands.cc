@@ -21,6 +21,7 @@
 #include "absl/strings/str_split.h"
 #include "depth_outputs.h"
 #include "exit_codes.h"
+#include "json_output.h"
 #include "weights_flags.h"
 #include "sm4depth/atomic_file.h"
 #include "sm4depth/checkpoint.h"
@@ -28,7 +29,6 @@
 #include "sm4depth/depth_model.h"
 #include "sm4depth/fov_alignment.h"
 #include "sm4depth/image_decode.h"
-#include "sm4depth/json.h"
 #include "sm4depth/point_cloud.h"
 
 #include <opencv2/imgcodecs.hpp>
@@ -41,26 +41,17 @@ double SecondsSince(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
 }
 
-JsonValue RectJson(const PixelRect& r) {
-  return JsonValue(JsonValue::Array{JsonValue(r.x), JsonValue(r.y), JsonValue(r.width),
-                                    JsonValue(r.height)});
-}
+Json RectJson(const PixelRect& r) { return Json::array({r.x, r.y, r.width, r.height}); }
 
-JsonValue FloatsJson(const std::vector<float>& v) {
-  JsonValue::Array a;
-  for (float x : v) a.emplace_back(static_cast<double>(x));
-  return JsonValue(std::move(a));
-}
-
-// Min, median and max over valid (> 0, finite) pixels.
-JsonValue DepthStats(const cv::Mat& depth) {
+// Min, median and max over valid (> 0, finite) pixels: values of the float map, written as
+// floats.
+Json DepthStats(const cv::Mat& depth) {
   const DepthSummary d = SummarizeDepth(depth);
-  JsonValue s;
-  s.Set("valid_pixels", d.valid_pixels);
+  Json s = {{"valid_pixels", d.valid_pixels}};
   if (d.valid_pixels == 0) return s;
-  s.Set("median_m", d.median_m);
-  s.Set("min_m", d.min_m);
-  s.Set("max_m", d.max_m);
+  s["median_m"] = FloatForJson(static_cast<float>(d.median_m));
+  s["min_m"] = FloatForJson(static_cast<float>(d.min_m));
+  s["max_m"] = FloatForJson(static_cast<float>(d.max_m));
   return s;
 }
 
@@ -174,54 +165,52 @@ int RunInfer(const InferFlags& f) {
 
   const ModelInfo& info = (*model)->info();
   if (!f.json.empty()) {
-    JsonValue meta;
-    meta.Set("image", f.image);
-    meta.Set("image_size", JsonValue(JsonValue::Array{JsonValue(image->cols), JsonValue(image->rows)}));
-    JsonValue intr;
-    intr.Set("fx", f.fx);
-    intr.Set("fy", f.fy);
-    intr.Set("cx", k.cx ? JsonValue(*k.cx) : JsonValue(image->cols / 2.0));
-    intr.Set("cy", k.cy ? JsonValue(*k.cy) : JsonValue(image->rows / 2.0));
-    meta.Set("intrinsics", std::move(intr));
-    meta.Set("output", f.out);
-    meta.Set("frame", f.frame);
-    meta.Set("output_size", JsonValue(JsonValue::Array{JsonValue(depth.cols), JsonValue(depth.rows)}));
-    meta.Set("flip_tta", f.flip_tta);
-    JsonValue m;
-    m.Set("variant", info.variant);
-    m.Set("source", info.source);
-    m.Set("format", info.format);
-    m.Set("random_weights", info.random_weights);
-    m.Set("parameters", info.parameters);
-    m.Set("device", info.device);
-    m.Set("precision", PrecisionName(info.precision));
-    m.Set("threads", info.threads);
-    meta.Set("model", std::move(m));
-    JsonValue a;
-    a.Set("source_rect", RectJson(alignment->source));
-    a.Set("valid_rect", RectJson(alignment->valid_region()));
-    a.Set("aligned_size", JsonValue(JsonValue::Array{JsonValue(alignment->aligned_width),
-                                                     JsonValue(alignment->aligned_height)}));
-    a.Set("scale", JsonValue(JsonValue::Array{JsonValue(alignment->scale_x()),
-                                              JsonValue(alignment->scale_y())}));
-    a.Set("aligned_fx", alignment->aligned_fx(f.fx));
-    a.Set("aligned_fy", alignment->aligned_fy(f.fy));
-    a.Set("padded", alignment->needs_padding());
-    meta.Set("alignment", std::move(a));
-    meta.Set("range_domain_probabilities", FloatsJson(p.range_domain_probabilities));
-    meta.Set("range_domain_upper_bounds_m", JsonValue::FromVector(info.range_domain_upper_bounds_m));
-    meta.Set("bin_centers_m", FloatsJson(p.bin_centers));
-    meta.Set("depth", DepthStats(depth));
-    if (!f.pointcloud.empty()) meta.Set("pointcloud_points", points);
-    JsonValue t;
-    t.Set("decode", decode_s * 1e3);
-    t.Set("align", align_s * 1e3);
-    t.Set("model_load", load_s * 1e3);
-    t.Set("network", network_s * 1e3);
-    t.Set("postprocess", post_s * 1e3);
-    t.Set("total", SecondsSince(t_start) * 1e3);
-    meta.Set("timings_ms", std::move(t));
-    if (absl::Status st = WriteText(f.json, meta.Dump(2) + "\n"); !st.ok()) return Fail(st);
+    Json meta;
+    meta["image"] = f.image;
+    meta["image_size"] = Json::array({image->cols, image->rows});
+    Json intr;
+    intr["fx"] = f.fx;
+    intr["fy"] = f.fy;
+    intr["cx"] = k.cx ? *k.cx : image->cols / 2.0;
+    intr["cy"] = k.cy ? *k.cy : image->rows / 2.0;
+    meta["intrinsics"] = std::move(intr);
+    meta["output"] = f.out;
+    meta["frame"] = f.frame;
+    meta["output_size"] = Json::array({depth.cols, depth.rows});
+    meta["flip_tta"] = f.flip_tta;
+    Json m;
+    m["variant"] = info.variant;
+    m["source"] = info.source;
+    m["format"] = info.format;
+    m["random_weights"] = info.random_weights;
+    m["parameters"] = info.parameters;
+    m["device"] = info.device;
+    m["precision"] = PrecisionName(info.precision);
+    m["threads"] = info.threads;
+    meta["model"] = std::move(m);
+    Json a;
+    a["source_rect"] = RectJson(alignment->source);
+    a["valid_rect"] = RectJson(alignment->valid_region());
+    a["aligned_size"] = Json::array({alignment->aligned_width, alignment->aligned_height});
+    a["scale"] = Json::array({alignment->scale_x(), alignment->scale_y()});
+    a["aligned_fx"] = alignment->aligned_fx(f.fx);
+    a["aligned_fy"] = alignment->aligned_fy(f.fy);
+    a["padded"] = alignment->needs_padding();
+    meta["alignment"] = std::move(a);
+    meta["range_domain_probabilities"] = FloatsForJson(p.range_domain_probabilities);
+    meta["range_domain_upper_bounds_m"] = info.range_domain_upper_bounds_m;
+    meta["bin_centers_m"] = FloatsForJson(p.bin_centers);
+    meta["depth"] = DepthStats(depth);
+    if (!f.pointcloud.empty()) meta["pointcloud_points"] = points;
+    Json t;
+    t["decode"] = decode_s * 1e3;
+    t["align"] = align_s * 1e3;
+    t["model_load"] = load_s * 1e3;
+    t["network"] = network_s * 1e3;
+    t["postprocess"] = post_s * 1e3;
+    t["total"] = SecondsSince(t_start) * 1e3;
+    meta["timings_ms"] = std::move(t);
+    if (absl::Status st = WriteText(f.json, DumpJson(meta)); !st.ok()) return Fail(st);
   }
   std::vector<std::string> domains;
   for (size_t i = 0; i < p.range_domain_probabilities.size(); ++i) {
@@ -310,25 +299,25 @@ std::function<int()> AddInfoCommand(CLI::App& app) {
     auto s = InspectCheckpoint(*path);
     if (!s.ok()) return Fail(s.status());
     const NetworkConfig& c = s->config;
-    JsonValue j;
-    j.Set("path", s->path);
-    j.Set("format", WeightsFormatName(s->format));
-    j.Set("variant", s->variant);
-    j.Set("parameters", s->parameters);
-    j.Set("tensors", s->tensors);
-    j.Set("bytes", s->bytes);
-    j.Set("range_domains", c.range_domains);
-    j.Set("bins", c.bins);
-    j.Set("input_size", JsonValue(JsonValue::Array{JsonValue(kAlignedWidth), JsonValue(kAlignedHeight)}));
-    j.Set("embed_dim", c.embed_dim);
-    j.Set("depths", JsonValue(JsonValue::Array{c.depths[0], c.depths[1], c.depths[2], c.depths[3]}));
-    j.Set("heads", JsonValue(JsonValue::Array{c.heads[0], c.heads[1], c.heads[2], c.heads[3]}));
-    j.Set("window", c.window);
-    j.Set("range_domain_upper_bounds_m", JsonValue::FromVector(RangeDomainUpperBounds(c.range_domains)));
-    if (s->global_step) j.Set("global_step", *s->global_step);
-    j.Set("module_prefix", s->stripped_module_prefix);
+    Json j;
+    j["path"] = s->path;
+    j["format"] = WeightsFormatName(s->format);
+    j["variant"] = s->variant;
+    j["parameters"] = s->parameters;
+    j["tensors"] = s->tensors;
+    j["bytes"] = s->bytes;
+    j["range_domains"] = c.range_domains;
+    j["bins"] = c.bins;
+    j["input_size"] = Json::array({kAlignedWidth, kAlignedHeight});
+    j["embed_dim"] = c.embed_dim;
+    j["depths"] = Json::array({c.depths[0], c.depths[1], c.depths[2], c.depths[3]});
+    j["heads"] = Json::array({c.heads[0], c.heads[1], c.heads[2], c.heads[3]});
+    j["window"] = c.window;
+    j["range_domain_upper_bounds_m"] = RangeDomainUpperBounds(c.range_domains);
+    if (s->global_step) j["global_step"] = *s->global_step;
+    j["module_prefix"] = s->stripped_module_prefix;
     if (*json) {
-      std::cout << j.Dump(2) << "\n";
+      std::cout << DumpJson(j);
       return kExitOk;
     }
     std::cout << absl::StrFormat(
