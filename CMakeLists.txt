@@ -31,6 +31,8 @@ find_package(Protobuf REQUIRED)
 find_package(gRPC CONFIG REQUIRED)
 # Header-only (Debian's nlohmann-json3-dev): the safetensors header and the CLI's --json.
 find_package(nlohmann_json 3.10 CONFIG REQUIRED)
+# EXR depth files (Debian's libopenexr-dev, OpenEXR 3.1).
+find_package(OpenEXR 3 CONFIG REQUIRED)
 
 # Torch's exported flags carry -D_GLIBCXX_USE_CXX11_ABI; keep them on torch users only.
 add_compile_options(-Wall -Wextra)

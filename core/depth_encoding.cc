@@ -10,9 +10,19 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include <Iex.h>
+#include <ImfChannelList.h>
+#include <ImfFrameBuffer.h>
+#include <ImfHeader.h>
+#include <ImfIO.h>
+#include <ImfInputFile.h>
+#include <ImfOutputFile.h>
+
 #include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
+#include "absl/strings/str_replace.h"
 #include "sm4depth/atomic_file.h"
 
 namespace sm4depth {
@@ -111,121 +121,133 @@ std::string Extension(absl::string_view path) {
   return absl::AsciiStrToLower(path.substr(dot));
 }
 
-void PutU32(std::string* s, uint32_t v) {
-  for (int k = 0; k < 4; ++k) s->push_back(static_cast<char>(v >> (8 * k)));
-}
-void PutU64(std::string* s, uint64_t v) {
-  for (int k = 0; k < 8; ++k) s->push_back(static_cast<char>(v >> (8 * k)));
-}
-void PutF32(std::string* s, float f) {
-  uint32_t v;
-  std::memcpy(&v, &f, 4);
-  PutU32(s, v);
-}
-void PutAttribute(std::string* s, const char* name, const char* type, const std::string& value) {
-  s->append(name);
-  s->push_back('\0');
-  s->append(type);
-  s->push_back('\0');
-  PutU32(s, static_cast<uint32_t>(value.size()));
-  s->append(value);
-}
+// ---- EXR (OpenEXR) ---------------------------------------------------------------------------
+// Depth goes out as one FLOAT channel "Y" (OpenEXR's name for a luminance-only image, which is
+// what viewers show a single channel as), single part, uncompressed scanlines (why: at
+// DepthFileFormat::kExr), data window = display window = the map. OpenEXR reports every
+// failure by throwing (Iex::BaseExc, a std::exception); nothing here lets one escape: each
+// becomes an absl::Status.
 
-// OpenEXR 2, single part, scanline, no compression, one FLOAT channel "Y".
-std::string EncodeExr(const cv::Mat& d) {
-  const int w = d.cols, h = d.rows;
-  std::string out;
-  PutU32(&out, 20000630);  // magic
-  PutU32(&out, 2);         // version 2, flags 0
-  std::string channels = "Y";
-  channels.push_back('\0');
-  PutU32(&channels, 2);                           // FLOAT
-  channels.append(std::string("\0\0\0\0", 4));    // pLinear + reserved
-  PutU32(&channels, 1);                           // x sampling
-  PutU32(&channels, 1);                           // y sampling
-  channels.push_back('\0');
-  PutAttribute(&out, "channels", "chlist", channels);
-  PutAttribute(&out, "compression", "compression", std::string(1, '\0'));
-  std::string box;
-  PutU32(&box, 0);
-  PutU32(&box, 0);
-  PutU32(&box, static_cast<uint32_t>(w - 1));
-  PutU32(&box, static_cast<uint32_t>(h - 1));
-  PutAttribute(&out, "dataWindow", "box2i", box);
-  PutAttribute(&out, "displayWindow", "box2i", box);
-  PutAttribute(&out, "lineOrder", "lineOrder", std::string(1, '\0'));
-  std::string one;
-  PutF32(&one, 1.0f);
-  PutAttribute(&out, "pixelAspectRatio", "float", one);
-  std::string center;
-  PutF32(&center, 0.0f);
-  PutF32(&center, 0.0f);
-  PutAttribute(&out, "screenWindowCenter", "v2f", center);
-  PutAttribute(&out, "screenWindowWidth", "float", one);
-  out.push_back('\0');  // end of header
-  const uint64_t line_bytes = 8 + 4 * static_cast<uint64_t>(w);
-  const uint64_t first = out.size() + 8 * static_cast<uint64_t>(h);
-  for (int y = 0; y < h; ++y) PutU64(&out, first + y * line_bytes);
-  for (int y = 0; y < h; ++y) {
-    PutU32(&out, static_cast<uint32_t>(y));
-    PutU32(&out, static_cast<uint32_t>(4 * w));
-    out.append(reinterpret_cast<const char*>(d.ptr<float>(y)), 4 * static_cast<size_t>(w));
+// Larger data windows are refused before any allocation: 2^28 pixels are 1 GiB of floats,
+// far past any depth map, and a hostile header may claim anything.
+constexpr int64_t kMaxExrPixels = int64_t{1} << 28;
+
+// Imf::OutputFile into memory: EncodeDepthFile returns the file's bytes. OpenEXR writes the
+// header and a placeholder line-offset table, then the blocks, and seeks back to fill in the
+// table when the OutputFile is destroyed: write() must overwrite at the position rather than
+// append, and the bytes are complete only after the file object is gone.
+class MemoryOStream final : public Imf::OStream {
+ public:
+  MemoryOStream() : Imf::OStream("<memory>") {}
+  void write(const char c[], int n) override {
+    const size_t end = pos_ + static_cast<size_t>(n);
+    if (end > bytes_.size()) bytes_.resize(end);
+    std::memcpy(&bytes_[pos_], c, static_cast<size_t>(n));
+    pos_ = end;
   }
-  return out;
+  uint64_t tellp() override { return pos_; }
+  void seekp(uint64_t pos) override { pos_ = static_cast<size_t>(pos); }
+  std::string Take() { return std::move(bytes_); }
+
+ private:
+  std::string bytes_;
+  size_t pos_ = 0;
+};
+
+// Imf::InputFile from bytes in memory. OpenEXR seeks to the offsets the file names, which may
+// point anywhere: a read past the end throws, as IStream's contract asks.
+class MemoryIStream final : public Imf::IStream {
+ public:
+  MemoryIStream(const std::string& name, absl::string_view bytes)
+      : Imf::IStream(name.c_str()), bytes_(bytes) {}
+  bool read(char c[], int n) override {
+    if (n < 0 || pos_ > bytes_.size() || bytes_.size() - pos_ < static_cast<uint64_t>(n)) {
+      throw Iex::InputExc("unexpected end of file");
+    }
+    std::memcpy(c, bytes_.data() + pos_, static_cast<size_t>(n));
+    pos_ += static_cast<uint64_t>(n);
+    return pos_ < bytes_.size();  // false once the last byte is read
+  }
+  uint64_t tellg() override { return pos_; }
+  void seekg(uint64_t pos) override { pos_ = pos; }  // past the end: the next read throws
+
+ private:
+  absl::string_view bytes_;
+  uint64_t pos_ = 0;
+};
+
+// Exception messages as one line of an error.
+std::string OneLine(const char* what) {
+  return absl::StrReplaceAll(what, {{"\r\n", " "}, {"\n", " "}, {"\r", " "}});
 }
 
-// Reads single-part scanline EXRs with one uncompressed FLOAT channel, as EncodeExr writes.
-absl::StatusOr<cv::Mat> DecodeOwnExr(const std::string& path, const std::string& bytes) {
-  auto bad = [&](const char* why) {
+absl::StatusOr<std::string> EncodeExr(const cv::Mat& d) {
+  try {
+    Imf::Header header(d.cols, d.rows);  // data window = display window, pixel aspect 1
+    header.compression() = Imf::NO_COMPRESSION;  // Header's default is ZIP
+    header.channels().insert("Y", Imf::Channel(Imf::FLOAT));
+    Imf::FrameBuffer frame;
+    frame.insert("Y", Imf::Slice::Make(Imf::FLOAT, d.data, header.dataWindow(), sizeof(float),
+                                       d.step[0]));
+    MemoryOStream out;
+    {
+      Imf::OutputFile file(out, header);
+      file.setFrameBuffer(frame);
+      file.writePixels(d.rows);
+    }  // here the line-offset table is written
+    return out.Take();
+  } catch (const std::exception& e) {
+    return absl::InternalError(absl::StrCat("EXR encoding failed: ", OneLine(e.what())));
+  }
+}
+
+// Any EXR OpenEXR reads as scanlines (scanline or tiled, any compression; of a multi-part file
+// the first part) whose depth is a channel "Y", or its only channel, of FLOAT or HALF (HALF is
+// widened to float by OpenEXR). The map is the data window.
+absl::StatusOr<cv::Mat> DecodeExr(const std::string& path, absl::string_view bytes) {
+  auto unsupported = [&](const std::string& why) {
     return absl::InvalidArgumentError(absl::StrCat(path, ": unsupported EXR (", why, ")"));
   };
-  auto u32 = [&](size_t at) {
-    uint32_t v;
-    std::memcpy(&v, bytes.data() + at, 4);
-    return v;
-  };
-  if (bytes.size() < 8 || u32(0) != 20000630) return bad("not an OpenEXR file");
-  if ((u32(4) & 0xff) != 2 || (u32(4) >> 8) != 0) return bad("not a single-part scanline file");
-  size_t p = 8;
-  int32_t win[4] = {0, 0, -1, -1};
-  bool float_channel = false, uncompressed = false;
-  while (true) {
-    size_t name_end = bytes.find('\0', p);
-    if (name_end == std::string::npos) return bad("truncated header");
-    std::string name = bytes.substr(p, name_end - p);
-    p = name_end + 1;
-    if (name.empty()) break;
-    size_t type_end = bytes.find('\0', p);
-    if (type_end == std::string::npos || type_end + 5 > bytes.size()) return bad("truncated header");
-    std::string type = bytes.substr(p, type_end - p);
-    const uint32_t size = u32(type_end + 1);
-    p = type_end + 5;
-    if (p + size > bytes.size()) return bad("truncated header");
-    if (name == "channels") {
-      // one channel: name\0, pixel type, pLinear+reserved, sampling x, y; then \0
-      size_t ch_end = bytes.find('\0', p);
-      if (ch_end == std::string::npos || ch_end + 17 + 1 != p + size) return bad("not one channel");
-      float_channel = u32(ch_end + 1) == 2;
-    } else if (name == "compression") {
-      uncompressed = size == 1 && bytes[p] == 0;
-    } else if (name == "dataWindow" && size == 16) {
-      std::memcpy(win, bytes.data() + p, 16);
+  try {
+    MemoryIStream in(path, bytes);
+    Imf::InputFile file(in);
+    const Imath::Box2i window = file.header().dataWindow();
+    const int64_t w = int64_t{window.max.x} - window.min.x + 1;
+    const int64_t h = int64_t{window.max.y} - window.min.y + 1;
+    if (w <= 0 || h <= 0 || w * h > kMaxExrPixels) {
+      return unsupported(absl::StrCat("data window of ", w, " x ", h, " pixels"));
     }
-    p += size;
+    const Imf::ChannelList& channels = file.header().channels();
+    std::string name = "Y";
+    const Imf::Channel* channel = channels.findChannel(name);
+    std::vector<std::string> names;
+    for (auto it = channels.begin(); it != channels.end(); ++it) names.emplace_back(it.name());
+    if (channel == nullptr && names.size() == 1) {
+      name = names[0];
+      channel = channels.findChannel(name);
+    }
+    if (channel == nullptr) {
+      return unsupported(absl::StrCat("no channel Y and ", names.size(), " channels (",
+                                      absl::StrJoin(names, ", "),
+                                      "): depth is a channel Y or the only channel"));
+    }
+    if (channel->type != Imf::FLOAT && channel->type != Imf::HALF) {
+      return unsupported(absl::StrCat("channel ", name, " holds integers; depth is FLOAT or HALF"));
+    }
+    if (channel->xSampling != 1 || channel->ySampling != 1) {
+      return unsupported(absl::StrCat("channel ", name, " is subsampled"));
+    }
+    cv::Mat out(static_cast<int>(h), static_cast<int>(w), CV_32F);
+    Imf::FrameBuffer frame;
+    // Slice::Make takes the data window's origin into account (it may be anywhere).
+    frame.insert(name, Imf::Slice::Make(Imf::FLOAT, out.data, window, sizeof(float), out.step[0]));
+    file.setFrameBuffer(frame);
+    file.readPixels(window.min.y, window.max.y);
+    return out;
+  } catch (const std::exception& e) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(path, ": not a readable EXR file (", OneLine(e.what()), ")"));
   }
-  if (!float_channel) return bad("channel is not FLOAT");
-  if (!uncompressed) return bad("compressed");
-  const int64_t w = int64_t{win[2]} - win[0] + 1, h = int64_t{win[3]} - win[1] + 1;
-  if (w <= 0 || h <= 0 || w * h > (int64_t{1} << 28)) return bad("bad data window");
-  p += 8 * static_cast<size_t>(h);  // offset table; chunks follow in order
-  cv::Mat out(static_cast<int>(h), static_cast<int>(w), CV_32F);
-  for (int y = 0; y < h; ++y) {
-    if (p + 8 + 4 * static_cast<size_t>(w) > bytes.size()) return bad("truncated pixel data");
-    if (u32(p + 4) != 4 * w) return bad("unexpected scanline size");
-    std::memcpy(out.ptr<float>(y), bytes.data() + p + 8, 4 * static_cast<size_t>(w));
-    p += 8 + 4 * static_cast<size_t>(w);
-  }
-  return out;
 }
 
 }  // namespace
@@ -252,7 +274,7 @@ absl::StatusOr<std::string> EncodeDepthFile(const cv::Mat& depth_m, DepthFileFor
   try {
     std::vector<uchar> bytes;
     switch (format) {
-      case DepthFileFormat::kExr: return EncodeExr(Continuous32F(depth_m));
+      case DepthFileFormat::kExr: return EncodeExr(depth_m);
       case DepthFileFormat::kPfm:
         if (!cv::imencode(".pfm", depth_m, bytes)) break;
         return std::string(bytes.begin(), bytes.end());
@@ -300,7 +322,7 @@ absl::StatusOr<cv::Mat> ReadDepthFile(const std::string& path) {
     std::ifstream f(path, std::ios::binary);
     if (!f) return absl::NotFoundError(absl::StrCat("cannot read ", path));
     std::string bytes((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
-    return DecodeOwnExr(path, bytes);
+    return DecodeExr(path, bytes);
   }
   cv::Mat m = cv::imread(path, cv::IMREAD_UNCHANGED);
   if (m.empty()) return absl::NotFoundError(absl::StrCat("cannot read ", path));

@@ -3,9 +3,20 @@
 #include <gtest/gtest.h>
 
 #include <cstdlib>
+#include <utility>
+#include <vector>
 
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
+
+#include <half.h>
+#include <ImfChannelList.h>
+#include <ImfFrameBuffer.h>
+#include <ImfHeader.h>
+#include <ImfInputFile.h>
+#include <ImfOutputFile.h>
+#include <ImfTiledOutputFile.h>
+#include <ImfVersion.h>
 
 #include "test_support.h"
 
@@ -67,7 +78,7 @@ TEST(DepthFiles, PfmPngAndExrRoundTrip) {
 }
 
 TEST(DepthFiles, ExrIsReadableByOpenExr) {
-  // OpenCV's OpenEXR reader is an independent check of the hand-written EXR writer.
+  // OpenCV's EXR reader: the way other tools open these files.
   setenv("OPENCV_IO_ENABLE_OPENEXR", "1", 1);
   const std::string path = testing::MakeTempDir("exr") + "/d.exr";
   cv::Mat d = SampleDepth();
@@ -76,6 +87,105 @@ TEST(DepthFiles, ExrIsReadableByOpenExr) {
   ASSERT_FALSE(back.empty()) << "OpenEXR could not read " << path;
   ASSERT_EQ(back.type(), CV_32F);
   EXPECT_EQ(cv::norm(back, d, cv::NORM_INF), 0.0);
+}
+
+TEST(DepthFiles, ExrIsOneFloatChannelYInUncompressedScanlines) {
+  const std::string path = testing::MakeTempDir("exr_format") + "/d.exr";
+  ASSERT_TRUE(WriteDepthFile(path, SampleDepth()).ok());
+  Imf::InputFile file(path.c_str());
+  EXPECT_FALSE(Imf::isMultiPart(file.version()));
+  EXPECT_FALSE(Imf::isTiled(file.version()));
+  EXPECT_EQ(file.header().compression(), Imf::NO_COMPRESSION);
+  const Imf::ChannelList& channels = file.header().channels();
+  ASSERT_NE(channels.findChannel("Y"), nullptr);
+  EXPECT_EQ(channels.findChannel("Y")->type, Imf::FLOAT);
+  int count = 0;
+  for (auto it = channels.begin(); it != channels.end(); ++it) ++count;
+  EXPECT_EQ(count, 1);
+  EXPECT_EQ(file.header().dataWindow(), file.header().displayWindow());
+  EXPECT_EQ(file.header().dataWindow().max, Imath::V2i(8, 6));
+}
+
+// An EXR as other tools write them, with OpenEXR directly: each channel holds `depth` in its
+// own type, over `window`. (OpenEXR converts pixel types when it reads, not when it writes: the
+// frame buffer must hold the channel's type.)
+void WriteOtherExr(const std::string& path,
+                   const std::vector<std::pair<const char*, Imf::PixelType>>& channels,
+                   const cv::Mat& depth, Imath::V2i origin, bool tiled) {
+  const Imath::Box2i window(origin, origin + Imath::V2i(depth.cols - 1, depth.rows - 1));
+  Imf::Header header(Imath::Box2i(Imath::V2i(0, 0), window.max + Imath::V2i(2, 2)), window);
+  header.compression() = tiled ? Imf::PIZ_COMPRESSION : Imf::NO_COMPRESSION;
+  const cv::Mat floats = depth.clone();  // continuous
+  std::vector<Imath::half> halves(floats.ptr<float>(), floats.ptr<float>() + floats.total());
+  std::vector<uint32_t> uints(floats.ptr<float>(), floats.ptr<float>() + floats.total());
+  Imf::FrameBuffer frame;
+  for (const auto& [name, type] : channels) {
+    header.channels().insert(name, Imf::Channel(type));
+    const void* data = type == Imf::HALF   ? static_cast<const void*>(halves.data())
+                       : type == Imf::UINT ? static_cast<const void*>(uints.data())
+                                           : static_cast<const void*>(floats.data);
+    const size_t size = type == Imf::HALF ? sizeof(Imath::half) : 4;
+    frame.insert(name, Imf::Slice::Make(type, data, window, size, size * depth.cols));
+  }
+  if (tiled) {
+    header.setTileDescription(Imf::TileDescription(4, 4));
+    Imf::TiledOutputFile file(path.c_str(), header);
+    file.setFrameBuffer(frame);
+    file.writeTiles(0, file.numXTiles() - 1, 0, file.numYTiles() - 1);
+  } else {
+    Imf::OutputFile file(path.c_str(), header);
+    file.setFrameBuffer(frame);
+    file.writePixels(depth.rows);
+  }
+}
+
+TEST(DepthFiles, ReadsOtherToolsExrWithADepthChannel) {
+  const std::string dir = testing::MakeTempDir("exr_other");
+  const cv::Mat d = SampleDepth();
+  // HALF "Y" in PIZ tiles, its data window away from the origin: the map is the data window.
+  WriteOtherExr(dir + "/half.exr", {{"Y", Imf::HALF}}, d, Imath::V2i(3, 5), true);
+  auto half = ReadDepthFile(dir + "/half.exr");
+  ASSERT_TRUE(half.ok()) << half.status();
+  ASSERT_EQ(half->size(), d.size());
+  EXPECT_LE(cv::norm(*half, d, cv::NORM_INF), 0.04);  // half has 11 significant bits
+  EXPECT_EQ(half->at<float>(0, 0), 0.0f);
+  // One FLOAT channel of another name.
+  WriteOtherExr(dir + "/z.exr", {{"Z", Imf::FLOAT}}, d, Imath::V2i(0, 0), false);
+  auto z = ReadDepthFile(dir + "/z.exr");
+  ASSERT_TRUE(z.ok()) << z.status();
+  EXPECT_EQ(cv::norm(*z, d, cv::NORM_INF), 0.0);
+  // "Y" among others.
+  WriteOtherExr(dir + "/ya.exr", {{"A", Imf::HALF}, {"Y", Imf::FLOAT}}, d, Imath::V2i(0, 0),
+                false);
+  auto ya = ReadDepthFile(dir + "/ya.exr");
+  ASSERT_TRUE(ya.ok()) << ya.status();
+  EXPECT_EQ(cv::norm(*ya, d, cv::NORM_INF), 0.0);
+}
+
+TEST(DepthFiles, ExrWithoutADepthChannelOrBrokenIsAOneLineError) {
+  const std::string dir = testing::MakeTempDir("exr_bad");
+  const cv::Mat d = SampleDepth();
+  auto expect_error = [](const std::string& path, const std::string& what) {
+    auto r = ReadDepthFile(path);
+    ASSERT_FALSE(r.ok()) << path;
+    EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument) << r.status();
+    EXPECT_NE(r.status().message().find(path), absl::string_view::npos) << r.status();
+    EXPECT_NE(r.status().message().find(what), absl::string_view::npos) << r.status();
+    EXPECT_EQ(r.status().message().find('\n'), absl::string_view::npos) << r.status();
+  };
+  WriteOtherExr(dir + "/rgb.exr", {{"R", Imf::HALF}, {"G", Imf::HALF}, {"B", Imf::HALF}}, d,
+                Imath::V2i(0, 0), false);
+  expect_error(dir + "/rgb.exr", "unsupported EXR (no channel Y and 3 channels (B, G, R)");
+  WriteOtherExr(dir + "/uint.exr", {{"Y", Imf::UINT}}, d, Imath::V2i(0, 0), false);
+  expect_error(dir + "/uint.exr", "channel Y holds integers");
+  // Not an EXR, and this writer's file cut short: OpenEXR's exceptions become errors.
+  testing::WriteFileBytes(dir + "/text.exr", "not an EXR file at all");
+  expect_error(dir + "/text.exr", "not a readable EXR file");
+  auto bytes = EncodeDepthFile(d, DepthFileFormat::kExr);
+  ASSERT_TRUE(bytes.ok());
+  testing::WriteFileBytes(dir + "/cut.exr", bytes->substr(0, bytes->size() - 20));
+  expect_error(dir + "/cut.exr", "not a readable EXR file");
+  EXPECT_EQ(ReadDepthFile(dir + "/missing.exr").status().code(), absl::StatusCode::kNotFound);
 }
 
 TEST(Colorize, UsesTheFixedRangeNotTheFramesMinMax) {

@@ -33,7 +33,12 @@ enum class DepthFileFormat {
   kPfm,       // float32 metres (OpenCV's PFM writer)
   kPng256,    // 16-bit PNG, depth x 256: the KITTI convention the authors use (to 255.996 m)
   kPngMm,     // 16-bit PNG, millimetres (to 65.535 m)
-  kExr,       // float32 metres, one channel "Y", uncompressed scanlines (OpenEXR 2)
+  kExr,       // float32 metres, one FLOAT channel "Y", single part, uncompressed scanlines,
+              // written with the OpenEXR library. Uncompressed on purpose: ZIP would halve the
+              // file (2.8 instead of 5.7 MB at 1282 x 1110) but took 150 ms of CPU per such
+              // frame against 13 ms on the 2-core development machine, and the streaming
+              // commands write one per frame on the cores the network runs on. Recompress
+              // afterwards where disk matters.
 };
 const char* DepthFileExtension(DepthFileFormat f);  // .pfm, .png, .png, .exr
 // The file's bytes.
@@ -45,7 +50,10 @@ absl::StatusOr<std::string> EncodeDepthFile(const cv::Mat& depth_m, DepthFileFor
 absl::Status WriteDepthFile(const std::string& path, const cv::Mat& depth_m);
 absl::Status WriteDepthFile(const std::string& path, const cv::Mat& depth_m,
                             DepthFileFormat format);
-// Reads what WriteDepthFile wrote (.pfm, .png x256; .exr of this writer) back to metres.
+// Reads what WriteDepthFile wrote (.pfm, .png x256) back to metres. An .exr may be any file
+// the OpenEXR library reads (scanline or tiled, any compression, the first part of a
+// multi-part file) whose depth is a FLOAT or HALF channel "Y" or its only channel; the map is
+// its data window. Anything else is a one-line InvalidArgument error naming the path.
 // (Millimetre PNGs read as x256 would be wrong: read those with cv::imread and divide.)
 absl::StatusOr<cv::Mat> ReadDepthFile(const std::string& path);
 bool IsDepthFileExtension(absl::string_view path);
