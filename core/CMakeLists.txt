@@ -1,18 +1,18 @@
-# libsm4depth_imaging: FOV alignment, image decoding, depth encodings and files, point clouds,
-# JSON. No LibTorch: the client library and the CLI's file outputs use it without the network.
+# libsm4depth_imaging: FOV alignment, image decoding, depth encodings and files, point clouds.
+# No LibTorch: the client library and the CLI's file outputs use it without the network.
 add_library(sm4depth_imaging STATIC
   atomic_file.cc
   depth_encoding.cc
   fov_alignment.cc
   image_decode.cc
-  json.cc
   point_cloud.cc
   video_stabilizer.cc
 )
 target_include_directories(sm4depth_imaging PUBLIC ${PROJECT_SOURCE_DIR}/include)
 target_link_libraries(sm4depth_imaging
   PUBLIC absl::status absl::statusor absl::strings absl::str_format absl::span
-         opencv_core opencv_imgproc opencv_imgcodecs)
+         opencv_core opencv_imgproc opencv_imgcodecs
+  PRIVATE OpenEXR::OpenEXR)
 target_include_directories(sm4depth_imaging SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 
 # libsm4depth_core: the network and weight files, on top of the imaging library.
@@ -37,7 +37,7 @@ target_include_directories(sm4depth_core
   PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(sm4depth_core
   PUBLIC sm4depth_imaging Threads::Threads
-  PRIVATE ${TORCH_LIBRARIES})
+  PRIVATE ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json)
 target_include_directories(sm4depth_core SYSTEM PRIVATE ${TORCH_INCLUDE_DIRS})
 
 # The fused window attention calls the Fortran BLAS sgemm_ that LibTorch links (Debian's

@@ -9,7 +9,7 @@
 # -fsanitize=fuzzer,address,undefined. No LibTorch: none of the parsers under test uses it.
 #
 # TRAP: the source lists below name files of core/ and server/ one by one. A file renamed or
-# replaced there (e.g. core/json.cc by a library) must be changed here too; `scripts/fuzz.sh
+# replaced there (as core/json.cc was, by nlohmann-json) must be changed here too; `scripts/fuzz.sh
 # replay`, run by scripts/test.sh, fails to build when it is not.
 cmake_minimum_required(VERSION 3.18)
 project(sm4depth_fuzz LANGUAGES CXX)
@@ -42,6 +42,8 @@ find_package(absl REQUIRED)
 find_package(Threads REQUIRED)
 find_package(Protobuf REQUIRED)
 find_package(gRPC CONFIG REQUIRED)  # proto/CMakeLists.txt generates the gRPC stubs as well
+find_package(OpenEXR CONFIG REQUIRED)      # depth_encoding.cc's EXR files
+find_package(nlohmann_json CONFIG REQUIRED)  # the safetensors header (state_dict.cc)
 
 add_compile_options(-Wall -Wextra)
 # Everything compiled here is instrumented, generated protobuf code included (its parser gives
@@ -56,19 +58,18 @@ set(CMAKE_RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/bin)
 # The wire contract, generated exactly as the main build does it.
 add_subdirectory(${SM4DEPTH_ROOT}/proto ${PROJECT_BINARY_DIR}/proto)
 
-# Image decoding and FOV alignment (a subset of libsm4depth_imaging; json.cc for safetensors).
+# Image decoding and FOV alignment (a subset of libsm4depth_imaging).
 add_library(fuzz_imaging STATIC
   ${SM4DEPTH_ROOT}/core/atomic_file.cc
   ${SM4DEPTH_ROOT}/core/depth_encoding.cc
   ${SM4DEPTH_ROOT}/core/fov_alignment.cc
   ${SM4DEPTH_ROOT}/core/image_decode.cc
-  ${SM4DEPTH_ROOT}/core/json.cc
 )
 target_include_directories(fuzz_imaging PUBLIC ${SM4DEPTH_ROOT}/include)
 target_include_directories(fuzz_imaging SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 target_link_libraries(fuzz_imaging
   PUBLIC absl::status absl::statusor absl::strings absl::str_format absl::span
-         opencv_core opencv_imgproc opencv_imgcodecs)
+         opencv_core opencv_imgproc opencv_imgcodecs OpenEXR::OpenEXR nlohmann_json::nlohmann_json)
 
 # The weight-file readers, with in_memory_file.cc in place of core/mapped_file.cc: the same
 # MappedFile class over an exactly sized heap copy of the fuzzer's input (see that file).
