@@ -276,6 +276,14 @@ absl::StatusOr<HeaderJson> ParseHeader(absl::string_view text) {
     constexpr size_t kMaxWhy = 200;
     if (why.size() > kMaxWhy) why = absl::StrCat(why.substr(0, kMaxWhy), "...");
     return absl::InvalidArgumentError(absl::StrCat("invalid JSON at byte ", e.byte, ": ", why));
+  } catch (const nlohmann::json::exception& e) {
+    // TRAP (found by fuzz/safetensors_fuzzer.cc): parse_error is not nlohmann's only parse-time
+    // exception. A number too large for a double ("461167236e4006430092...") throws
+    // out_of_range.406, which escaped here and terminated the process.
+    std::string why = e.what();
+    constexpr size_t kMaxWhy = 200;
+    if (why.size() > kMaxWhy) why = absl::StrCat(why.substr(0, kMaxWhy), "...");
+    return absl::InvalidArgumentError(absl::StrCat("invalid JSON: ", why));
   }
 }
 
