@@ -65,7 +65,7 @@ add_dependencies(cli_test sm4depth)
   target_link_libraries(soak PRIVATE sm4depth_service_test_support_faults)
   add_test(NAME soak COMMAND soak --seconds 120)
   add_test(NAME soak_positive_control
-           COMMAND soak --seconds 45 --leak-bytes-per-frame 2097152 --expect-leak)
+           COMMAND soak --seconds 45 --leak-bytes-per-frame 262144 --expect-leak)
   set_tests_properties(soak soak_positive_control PROPERTIES TIMEOUT 400)
   # TLS, mTLS, rotation, tokens and the connection limits (certificates from openssl).
   sm4depth_test(security_test security_test.cc)

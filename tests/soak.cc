@@ -4,7 +4,7 @@
 // threshold, when any frame is answered out of order, twice, or with the wrong status, or when
 // frame and stream states are not all released at the end.
 //   soak [--seconds 120] [--clients 4] [--threshold-mib 24] [--seed N]
-//   soak --leak-bytes-per-frame 2097152 --expect-leak ...   the positive control: a deliberate
+//   soak --leak-bytes-per-frame 262144 --expect-leak ...     the positive control: a deliberate
 //        leak at the decode point (the fault-injection build's hook) must be caught.
 // CTest runs both (soak, soak_positive_control); docs/SECURITY.md gives the longer run.
 #include <grpcpp/grpcpp.h>
@@ -165,6 +165,7 @@ int Run(int argc, char** argv) {
   int64_t leak_bytes = 0;
   bool expect_leak = false;
   unsigned seed = 1;
+  bool verbose = false;  // every sample: seconds, resident MiB, frames answered so far
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
     auto next = [&]() -> const char* {
@@ -180,6 +181,7 @@ int Run(int argc, char** argv) {
     else if (a == "--leak-bytes-per-frame") leak_bytes = std::atoll(next());
     else if (a == "--expect-leak") expect_leak = true;
     else if (a == "--seed") seed = static_cast<unsigned>(std::atoi(next()));
+    else if (a == "--verbose") verbose = true;
     else {
       std::fprintf(stderr, "soak: unknown argument %s\n", a.c_str());
       return 2;
@@ -191,10 +193,17 @@ int Run(int argc, char** argv) {
   }
   if (leak_bytes > 0) {
     // The positive control: every decoded frame leaks, touched so that it is resident.
+    // TRAP: a malloc whose block is only memset and dropped may be removed by the compiler
+    // (allocation elision): the first control "leaked" nothing. The blocks are kept in a list
+    // that is never freed, so they stay allocated and resident.
+    static std::mutex leak_mu;
+    static auto* leaked = new std::vector<char*>();
     server::fault::SetHook([leak_bytes](server::fault::Point p, uint64_t) {
       if (p != server::fault::Point::kDecode) return;
       char* leak = static_cast<char*>(std::malloc(static_cast<size_t>(leak_bytes)));
       std::memset(leak, 1, static_cast<size_t>(leak_bytes));
+      std::lock_guard<std::mutex> lock(leak_mu);
+      leaked->push_back(leak);
     });
   }
   server::ServerOptions o = TestServerOptions();
@@ -225,34 +234,51 @@ int Run(int argc, char** argv) {
     std::this_thread::sleep_for(std::chrono::seconds(1));
     samples.emplace_back(std::chrono::duration<double>(Clock::now() - start).count(),
                          ResidentBytes());
+    if (verbose) {
+      std::printf("soak: %.0f s %.1f MiB %lld answered\n", samples.back().first,
+                  samples.back().second / 1048576.0,
+                  static_cast<long long>(totals.answered.load()));
+      std::fflush(stdout);
+    }
   }
   for (auto& w : workers) w.join();
   const bool released = WaitFor([&] { return NothingLeaked(**server); }, std::chrono::seconds(20));
   (*server)->Shutdown();
 
-  // Growth: the least-squares slope of resident memory over the samples after the warm-up,
-  // times their span (a slope, not two single samples: the allocator breathes with the load).
+  // Growth: the floor of resident memory (the minimum of each of six windows after the
+  // warm-up), fitted by least squares, times the span. A floor, not the samples: a batch's
+  // workspace comes and goes by about 100 MiB (seen here: 817 <-> 923 MiB within seconds, the
+  // floor flat), and a fit through those spikes reported 48 MiB of "growth" on a run that
+  // leaked nothing. A leak raises the floor with it.
   const size_t n = samples.size();
   const size_t warm = n / 4;
+  constexpr size_t kWindows = 6;
+  std::vector<std::pair<double, double>> floors;  // (window's mid time, its minimum)
+  const size_t per = (n - warm) / kWindows;
+  for (size_t w = 0; per > 0 && w < kWindows; ++w) {
+    const size_t from = warm + w * per, to = w + 1 == kWindows ? n : from + per;
+    double lo = 1e300;
+    for (size_t i = from; i < to; ++i) lo = std::min(lo, static_cast<double>(samples[i].second));
+    floors.emplace_back(0.5 * (samples[from].first + samples[to - 1].first), lo);
+  }
   double sx = 0, sy = 0, sxx = 0, sxy = 0;
-  for (size_t i = warm; i < n; ++i) {
-    const double x = samples[i].first, y = static_cast<double>(samples[i].second);
+  for (const auto& [x, y] : floors) {
     sx += x;
     sy += y;
     sxx += x * x;
     sxy += x * y;
   }
-  const double m = static_cast<double>(n - warm);
+  const double m = static_cast<double>(floors.size());
   const double denom = m * sxx - sx * sx;
   const double slope = m >= 2 && denom > 0 ? (m * sxy - sx * sy) / denom : 0;  // bytes per s
   const double span = n > warm ? samples[n - 1].first - samples[warm].first : 0;
   const double growth_mib = slope * span / (1 << 20);
-  const double after_warmup = n > warm ? static_cast<double>(samples[warm].second) : 0;
-  const double final_rss = n > 0 ? static_cast<double>(samples[n - 1].second) : 0;
+  const double after_warmup = floors.empty() ? 0 : floors.front().second;
+  const double final_rss = floors.empty() ? 0 : floors.back().second;
   std::printf(
       "soak: %.0f s, %d clients: %lld streams (%lld cancelled), %lld frames sent, %lld "
-      "answered; resident %.1f MiB after warm-up, %.1f MiB at the end; growth after the "
-      "warm-up (fitted) %.1f MiB (threshold %.1f)%s\n",
+      "answered; resident floor %.1f MiB after warm-up, %.1f MiB at the end; its fitted growth "
+      "%.1f MiB (threshold %.1f)%s\n",
       seconds, clients, static_cast<long long>(totals.streams.load()),
       static_cast<long long>(totals.cancelled_streams.load()),
       static_cast<long long>(totals.frames.load()), static_cast<long long>(totals.answered.load()),
