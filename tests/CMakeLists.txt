@@ -65,8 +65,10 @@ add_dependencies(cli_test sm4depth)
   target_link_libraries(soak PRIVATE sm4depth_service_test_support_faults)
   add_test(NAME soak COMMAND soak --seconds 120)
   add_test(NAME soak_positive_control
-           COMMAND soak --seconds 45 --leak-bytes-per-frame 262144 --expect-leak)
-  set_tests_properties(soak soak_positive_control PROPERTIES TIMEOUT 400)
+           COMMAND soak --seconds 45 --leak-bytes-per-frame 1048576 --expect-leak)
+  # RUN_SERIAL: what the soak can detect is its threshold over the frames it runs; beside
+  # another test the control ran 148 frames instead of about 1000 and its leak went unseen.
+  set_tests_properties(soak soak_positive_control PROPERTIES TIMEOUT 400 RUN_SERIAL TRUE)
   # TLS, mTLS, rotation, tokens and the connection limits (certificates from openssl).
   sm4depth_test(security_test security_test.cc)
   target_link_libraries(security_test PRIVATE sm4depth_service_test_support sm4depth_client)

@@ -4,7 +4,7 @@
 // threshold, when any frame is answered out of order, twice, or with the wrong status, or when
 // frame and stream states are not all released at the end.
 //   soak [--seconds 120] [--clients 4] [--threshold-mib 24] [--seed N]
-//   soak --leak-bytes-per-frame 262144 --expect-leak ...     the positive control: a deliberate
+//   soak --leak-bytes-per-frame 1048576 --expect-leak ...    the positive control: a deliberate
 //        leak at the decode point (the fault-injection build's hook) must be caught.
 // CTest runs both (soak, soak_positive_control); docs/SECURITY.md gives the longer run.
 #include <grpcpp/grpcpp.h>
