@@ -18,10 +18,8 @@
 #include <algorithm>
 #include <atomic>
 #include <cmath>
-#include <fstream>
 #include <functional>
 #include <random>
-#include <sstream>
 #include <set>
 #include <thread>
 
@@ -34,6 +32,7 @@
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "ordered_session.h"
 #include "sm4depth/client.h"
+#include "sm4depth/credential_files.h"
 #include "sm4depth/v1/depth_service.grpc.pb.h"
 
 namespace sm4depth {
@@ -152,17 +151,6 @@ absl::StatusOr<std::vector<ChannelTarget>> ChannelTargets(const std::string& tar
   return out;
 }
 
-absl::StatusOr<std::string> ReadClientFile(const std::string& path, const char* flag) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) return absl::InvalidArgumentError(absl::StrCat(flag, " ", path, ": cannot be read"));
-  std::ostringstream text;
-  text << in.rdbuf();
-  if (text.str().size() > (1 << 20)) {
-    return absl::InvalidArgumentError(absl::StrCat(flag, " ", path, ": larger than 1 MiB"));
-  }
-  return text.str();
-}
-
 bool UsesTls(const ClientOptions& o) {
   return o.tls.enabled || !o.tls.ca_file.empty() || !o.tls.cert_file.empty() ||
          !o.tls.key_file.empty() || !o.tls.server_name.empty();
@@ -179,26 +167,11 @@ absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> ChannelCredentials(
   if (o.tls.cert_file.empty() != o.tls.key_file.empty()) {
     return absl::InvalidArgumentError("--tls-cert and --tls-key go together");
   }
-  std::string token;
+  std::string token;  // the file's first
   if (!o.token_file.empty()) {
-    auto text = ReadClientFile(o.token_file, "--token-file");
-    if (!text.ok()) return text.status();
-    for (absl::string_view line : absl::StrSplit(*text, '\n')) {
-      line = absl::StripAsciiWhitespace(line);
-      if (!line.empty() && line.front() != '#') {
-        token = std::string(line);
-        break;
-      }
-    }
-    if (token.empty()) {
-      return absl::InvalidArgumentError(absl::StrCat("--token-file ", o.token_file, ": no token in it"));
-    }
-    for (char c : token) {
-      if (c <= 0x20 || c >= 0x7f) {
-        return absl::InvalidArgumentError(absl::StrCat(
-            "--token-file ", o.token_file, ": a token is printable ASCII without spaces"));
-      }
-    }
+    auto tokens = ReadTokenFile(o.token_file, "--token-file");
+    if (!tokens.ok()) return tokens.status();
+    token = std::move(tokens->front());
   }
   if (!UsesTls(o)) {
     if (!token.empty()) {
@@ -210,27 +183,15 @@ absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> ChannelCredentials(
   }
   grpc::SslCredentialsOptions ssl;  // empty roots: gRPC's default (the system's) roots
   if (!o.tls.ca_file.empty()) {
-    auto ca = ReadClientFile(o.tls.ca_file, "--tls-ca");
+    auto ca = ReadPemFile(o.tls.ca_file, "--tls-ca", PemKind::kCertificate);
     if (!ca.ok()) return ca.status();
-    if (!absl::StrContains(*ca, "-----BEGIN CERTIFICATE-----")) {
-      return absl::InvalidArgumentError(
-          absl::StrCat("--tls-ca ", o.tls.ca_file, ": no PEM certificate in it"));
-    }
     ssl.pem_root_certs = std::move(*ca);
   }
   if (!o.tls.cert_file.empty()) {
-    auto cert = ReadClientFile(o.tls.cert_file, "--tls-cert");
+    auto cert = ReadPemFile(o.tls.cert_file, "--tls-cert", PemKind::kCertificate);
     if (!cert.ok()) return cert.status();
-    auto key = ReadClientFile(o.tls.key_file, "--tls-key");
+    auto key = ReadPemFile(o.tls.key_file, "--tls-key", PemKind::kPrivateKey);
     if (!key.ok()) return key.status();
-    if (!absl::StrContains(*cert, "-----BEGIN CERTIFICATE-----")) {
-      return absl::InvalidArgumentError(
-          absl::StrCat("--tls-cert ", o.tls.cert_file, ": no PEM certificate in it"));
-    }
-    if (!absl::StrContains(*key, "PRIVATE KEY-----")) {
-      return absl::InvalidArgumentError(
-          absl::StrCat("--tls-key ", o.tls.key_file, ": no PEM private key in it"));
-    }
     ssl.pem_cert_chain = std::move(*cert);
     ssl.pem_private_key = std::move(*key);
   }

@@ -2,6 +2,7 @@
 # No LibTorch: the client library and the CLI's file outputs use it without the network.
 add_library(sm4depth_imaging STATIC
   atomic_file.cc
+  credential_files.cc
   depth_encoding.cc
   fov_alignment.cc
   image_decode.cc

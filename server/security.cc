@@ -6,51 +6,18 @@
 #include <sys/stat.h>
 
 #include <chrono>
-#include <fstream>
 #include <mutex>
-#include <sstream>
 #include <vector>
 
 #include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
+#include "sm4depth/credential_files.h"
 #include "spdlog/spdlog.h"
 
 namespace sm4depth::server {
 namespace {
-
-absl::StatusOr<std::string> ReadSmallFile(const std::string& path, const char* flag) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) return absl::InvalidArgumentError(absl::StrCat(flag, " ", path, ": cannot be read"));
-  std::ostringstream s;
-  s << in.rdbuf();
-  std::string text = s.str();
-  if (text.size() > (1 << 20)) {
-    return absl::InvalidArgumentError(absl::StrCat(flag, " ", path, ": larger than 1 MiB"));
-  }
-  return text;
-}
-
-// The files are checked once here so that a wrong path or a swapped certificate and key fail
-// at start-up with the flag's name; gRPC's file watcher itself only logs and then fails every
-// handshake.
-absl::Status CheckPem(const std::string& path, const char* flag, bool key) {
-  auto text = ReadSmallFile(path, flag);
-  if (!text.ok()) return text.status();
-  const bool has_cert = absl::StrContains(*text, "-----BEGIN CERTIFICATE-----");
-  const bool has_key = absl::StrContains(*text, "PRIVATE KEY-----");
-  if (key && !has_key) {
-    return absl::InvalidArgumentError(
-        absl::StrCat(flag, " ", path, ": no PEM private key in it (-----BEGIN ... PRIVATE KEY)"));
-  }
-  if (!key && !has_cert) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        flag, " ", path, ": no PEM certificate in it (-----BEGIN CERTIFICATE-----)",
-        has_key ? "; it holds a private key: are --tls-cert and --tls-key swapped?" : ""));
-  }
-  return absl::OkStatus();
-}
 
 // Time depends on the presented token's length only, never on where it first differs.
 bool ConstantTimeEquals(absl::string_view presented, absl::string_view known) {
@@ -63,33 +30,16 @@ bool ConstantTimeEquals(absl::string_view presented, absl::string_view known) {
   return diff == 0;
 }
 
+// The file's tokens (credential_files.h), with a warning for each short one.
 absl::StatusOr<std::vector<std::string>> ParseTokenFile(const std::string& path) {
-  auto text = ReadSmallFile(path, "--auth-token-file");
-  if (!text.ok()) return text.status();
-  std::vector<std::string> tokens;
-  int line_no = 0;
-  for (absl::string_view line : absl::StrSplit(*text, '\n')) {
-    ++line_no;
-    line = absl::StripAsciiWhitespace(line);
-    if (line.empty() || line.front() == '#') continue;
-    for (char c : line) {
-      // What an HTTP/2 header value may carry after "Bearer " without quoting.
-      if (c <= 0x20 || c >= 0x7f) {
-        return absl::InvalidArgumentError(
-            absl::StrCat("--auth-token-file ", path, " line ", line_no,
-                         ": a token is printable ASCII without spaces"));
-      }
+  auto tokens = ReadTokenFile(path, "--auth-token-file");
+  if (!tokens.ok()) return tokens.status();
+  for (const std::string& token : *tokens) {
+    if (token.size() < 16) {
+      spdlog::warn("--auth-token-file {}: a token of {} characters is easy to guess; use at "
+                   "least 32 random ones (openssl rand -hex 32)",
+                   path, token.size());
     }
-    if (line.size() < 16) {
-      spdlog::warn("--auth-token-file {} line {}: a token of {} characters is easy to guess; use "
-                   "at least 32 random ones (openssl rand -hex 32)",
-                   path, line_no, line.size());
-    }
-    tokens.emplace_back(line);
-  }
-  if (tokens.empty()) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("--auth-token-file ", path, ": no token in it (one per line)"));
   }
   return tokens;
 }
@@ -227,10 +177,18 @@ absl::StatusOr<ServerCredentials> MakeServerCredentials(const SecurityOptions& o
     out.description = "plain text";
     return out;
   }
-  if (absl::Status st = CheckPem(o.tls_cert, "--tls-cert", false); !st.ok()) return st;
-  if (absl::Status st = CheckPem(o.tls_key, "--tls-key", true); !st.ok()) return st;
+  // The files are checked once here so that a wrong path or a swapped certificate and key
+  // fail at start-up with the flag's name; gRPC's file watcher itself only logs and then fails
+  // every handshake.
+  if (auto pem = ReadPemFile(o.tls_cert, "--tls-cert", PemKind::kCertificate); !pem.ok()) {
+    return pem.status();
+  }
+  if (auto pem = ReadPemFile(o.tls_key, "--tls-key", PemKind::kPrivateKey); !pem.ok()) {
+    return pem.status();
+  }
   if (!o.tls_client_ca.empty()) {
-    if (absl::Status st = CheckPem(o.tls_client_ca, "--tls-client-ca", false); !st.ok()) return st;
+    auto pem = ReadPemFile(o.tls_client_ca, "--tls-client-ca", PemKind::kCertificate);
+    if (!pem.ok()) return pem.status();
   }
   // The watcher re-reads the files every interval: a renewed certificate (cert-manager, a
   // Secret's projected volume) is served to new connections without a restart. TRAP: write

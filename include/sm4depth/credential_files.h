@@ -1,0 +1,26 @@
+// The small files TLS and token authentication read, checked the same way by the server and
+// the client library: readable, at most 1 MiB, PEM of the right kind, tokens one per line.
+// Errors are INVALID_ARGUMENT naming the flag and the path.
+#ifndef SM4DEPTH_CREDENTIAL_FILES_H_
+#define SM4DEPTH_CREDENTIAL_FILES_H_
+
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+
+namespace sm4depth {
+
+enum class PemKind { kCertificate, kPrivateKey };
+
+// The file's text when it holds PEM of that kind (a key where a certificate belongs is named:
+// swapped --tls-cert and --tls-key).
+absl::StatusOr<std::string> ReadPemFile(const std::string& path, const char* flag, PemKind kind);
+
+// Every token of the file, in order: one per line, blank lines and '#' comments skipped, each
+// printable ASCII without spaces (what an HTTP/2 header carries after "Bearer "). At least one.
+absl::StatusOr<std::vector<std::string>> ReadTokenFile(const std::string& path, const char* flag);
+
+}  // namespace sm4depth
+
+#endif  // SM4DEPTH_CREDENTIAL_FILES_H_
