@@ -25,6 +25,13 @@ namespace {
 
 using namespace std::chrono_literals;
 
+// The client's Finish() returns as soon as the server sent its status; the server releases the
+// stream's state in OnDone, a moment later on its own thread. So "nothing leaked" is polled for,
+// never read once (CI caught a read-once check failing under load).
+bool Released(server::DepthServer& server) {
+  return WaitFor([&] { return NothingLeaked(server); }, 10s);
+}
+
 // A fresh CA with a server and a client certificate in DIR (scripts/make-dev-certs.sh).
 std::string MakeCerts(const std::string& name) {
   const std::string dir = MakeTempDir(name);
@@ -179,7 +186,7 @@ TEST(Security, ATlsServerRefusesAPlainTextClientAndServesATlsOne) {
   auto plain = DepthClient::Create(co);
   ASSERT_TRUE(plain.ok());
   EXPECT_FALSE((*plain)->WaitForServing(1500ms).ok());
-  EXPECT_TRUE(NothingLeaked(*server));
+  EXPECT_TRUE(Released(*server));
 }
 
 TEST(Security, MtlsRequiresAClientCertificateFromItsCa) {
@@ -295,7 +302,7 @@ TEST(Security, TokensAreRequiredByEveryCallButHealth) {
   EXPECT_TRUE(WaitFor([&] { return Info(channel, "Bearer gamma-0123456789abcdef0123").ok(); }, 5s));
   EXPECT_EQ(Info(channel, "Bearer alpha-0123456789abcdef0123").error_code(),
             grpc::StatusCode::UNAUTHENTICATED);
-  EXPECT_TRUE(NothingLeaked(*server));
+  EXPECT_TRUE(Released(*server));
 }
 
 // ---- Limits --------------------------------------------------------------------------------
@@ -321,7 +328,7 @@ TEST(Limits, AStreamOverMaxStreamsIsRefusedAndItsPlaceComesBack) {
                       5s));
   EXPECT_TRUE(answered);
   EXPECT_GE(ScrapeMetrics(server->metrics_port())["sm4depth_streams_refused_total"], 1);
-  EXPECT_TRUE(NothingLeaked(*server));
+  EXPECT_TRUE(Released(*server));
 }
 
 TEST(Limits, StreamsOverThePerConnectionLimitWaitForAPlace) {
