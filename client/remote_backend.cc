@@ -167,7 +167,7 @@ absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> ChannelCredentials(
   if (o.tls.cert_file.empty() != o.tls.key_file.empty()) {
     return absl::InvalidArgumentError("--tls-cert and --tls-key go together");
   }
-  std::string token;  // the file's first
+  std::string token;  // the file's first token
   if (!o.token_file.empty()) {
     auto tokens = ReadTokenFile(o.token_file, "--token-file");
     if (!tokens.ok()) return tokens.status();
