@@ -41,6 +41,13 @@ add_compile_options(-Wall -Wextra)
 # core stays as it is: LibTorch is not instrumented, and the scheduler, service and client
 # code under test is where the threads and the parsing of outside input are.
 set(SM4DEPTH_SANITIZE "" CACHE STRING "address,undefined or thread (empty: none)")
+# jemalloc for the programs that run the network as a service (include/sm4depth/
+# process_allocator.h says why). Not under sanitizers: they bring their own malloc.
+option(SM4DEPTH_JEMALLOC "Link sm4depth-server, sm4depth, the soak and the benchmarks with jemalloc" ON)
+if(SM4DEPTH_SANITIZE AND SM4DEPTH_JEMALLOC)
+  message(STATUS "SM4DEPTH_SANITIZE=${SM4DEPTH_SANITIZE}: glibc malloc, not jemalloc")
+  set(SM4DEPTH_JEMALLOC OFF)
+endif()
 
 set(CMAKE_RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/bin)
 add_subdirectory(core)

@@ -1,4 +1,7 @@
 find_package(benchmark REQUIRED)
+# Every benchmark runs on the service's heap allocator (include/sm4depth/process_allocator.h),
+# so that what it times is what the server does.
+link_libraries(sm4depth_process_allocator)
 add_executable(bench_forward bench_forward.cc)
 target_link_libraries(bench_forward PRIVATE sm4depth_core benchmark::benchmark absl::strings)
 add_executable(bench_frame_processing bench_frame_processing.cc)

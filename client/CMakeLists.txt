@@ -28,7 +28,7 @@ add_executable(sm4depth
   cli/progress.cc
   cli/stream_commands.cc
   cli/weights_flags.cc)
-target_link_libraries(sm4depth PRIVATE sm4depth_embedded sm4depth_core opencv_videoio
+target_link_libraries(sm4depth PRIVATE sm4depth_embedded sm4depth_core opencv_videoio sm4depth_process_allocator
                       CLI11::CLI11 absl::strings absl::str_format nlohmann_json::nlohmann_json)
 
 # The frei0r filter (FFmpeg -vf frei0r, MLT frei0r.sm4depth): build/lib/frei0r-1/sm4depth.so.

@@ -50,3 +50,19 @@ if(SM4DEPTH_BLAS_LIBRARY)
 else()
   message(WARNING "No BLAS library found: window attention uses the slower ATen path")
 endif()
+
+# The service programs' heap allocator (include/sm4depth/process_allocator.h): an INTERFACE
+# target whose source is compiled into each program that links it, with libjemalloc.
+add_library(sm4depth_process_allocator INTERFACE)
+target_sources(sm4depth_process_allocator INTERFACE ${CMAKE_CURRENT_SOURCE_DIR}/process_allocator.cc)
+target_include_directories(sm4depth_process_allocator INTERFACE ${PROJECT_SOURCE_DIR}/include)
+if(SM4DEPTH_JEMALLOC)
+  # Debian's libjemalloc-dev (jemalloc 5.3), unprefixed: it replaces malloc in the program.
+  find_library(SM4DEPTH_JEMALLOC_LIBRARY NAMES jemalloc REQUIRED)
+  find_path(SM4DEPTH_JEMALLOC_INCLUDE_DIR jemalloc/jemalloc.h REQUIRED)
+  target_include_directories(sm4depth_process_allocator SYSTEM INTERFACE ${SM4DEPTH_JEMALLOC_INCLUDE_DIR})
+  target_compile_definitions(sm4depth_process_allocator INTERFACE SM4DEPTH_JEMALLOC=1)
+  target_link_libraries(sm4depth_process_allocator INTERFACE ${SM4DEPTH_JEMALLOC_LIBRARY})
+else()
+  target_compile_definitions(sm4depth_process_allocator INTERFACE SM4DEPTH_JEMALLOC=0)
+endif()

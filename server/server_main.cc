@@ -11,6 +11,7 @@
 #include "spdlog/sinks/stdout_sinks.h"
 #include "spdlog/spdlog.h"
 #include "sm4depth/depth_model.h"
+#include "sm4depth/process_allocator.h"
 
 namespace {
 
@@ -56,7 +57,8 @@ void ConfigureLogging(const std::string& format) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  // Before any thread starts: the network's heap settings (one arena; see depth_model.h).
+  // Before any thread starts: the network's heap settings (one arena; see depth_model.h) for
+  // glibc's malloc. With jemalloc (process_allocator.h) its malloc_conf does the same.
   sm4depth::RetainFreedMemory();
   sm4depth::server::ServerOptions o;
   std::string log_format = "text";
@@ -176,6 +178,7 @@ int main(int argc, char** argv) {
     return 2;
   }
   ConfigureLogging(log_format);
+  spdlog::info("heap: {}", sm4depth::ProcessHeapState().description);
 
   // Signals go to a waiting thread only: block them before any thread starts.
   sigset_t signals;

@@ -62,7 +62,8 @@ add_dependencies(cli_test sm4depth)
   target_link_libraries(fault_injection_test PRIVATE sm4depth_service_test_support_faults)
   # The soak (2 minutes in CI) and its positive control: a deliberate leak it must catch.
   add_executable(soak soak.cc)
-  target_link_libraries(soak PRIVATE sm4depth_service_test_support_faults)
+  # On the server's heap allocator: what the soak measures is the server's memory.
+  target_link_libraries(soak PRIVATE sm4depth_service_test_support_faults sm4depth_process_allocator)
   add_test(NAME soak COMMAND soak --seconds 120)
   add_test(NAME soak_positive_control
            COMMAND soak --seconds 45 --leak-bytes-per-frame 1048576 --expect-leak)
@@ -99,6 +100,12 @@ add_dependencies(point_cloud_test sm4depth)
 sm4depth_test(video_command_test video_command_test.cc)
 target_link_libraries(video_command_test PRIVATE sm4depth_client_test_support opencv_videoio)
 add_dependencies(video_command_test sm4depth sm4depth-server)
+if(SM4DEPTH_JEMALLOC)
+  sm4depth_test(process_allocator_test process_allocator_test.cc)
+  target_link_libraries(process_allocator_test PRIVATE sm4depth_client_test_support
+                        sm4depth_process_allocator)
+  add_dependencies(process_allocator_test sm4depth sm4depth-server)
+endif()
 sm4depth_test(stereo_command_test stereo_command_test.cc)
 target_link_libraries(stereo_command_test PRIVATE sm4depth_client_test_support opencv_videoio)
 add_dependencies(stereo_command_test sm4depth)

@@ -2,12 +2,17 @@
 // while, with oversized, corrupt and truncated frames among good ones, while the process's
 // resident memory is sampled. It fails when memory grows after the warm-up by more than the
 // threshold, when any frame is answered out of order, twice, or with the wrong status, or when
-// frame and stream states are not all released at the end.
+// frame and stream states are not all released at the end. It is linked with the server's heap
+// allocator (jemalloc, include/sm4depth/process_allocator.h): the memory it measures is the
+// server's. TRAP: on glibc's one untrimmed arena the heap's high-water mark stepped up by 10-60
+// MiB at a time under this load while the bytes in use stayed flat, and the fitted growth
+// ranged from 3.6 to 103 MiB over runs of the same code.
 //   soak [--seconds 120] [--clients 4] [--threshold-mib 24] [--seed N]
 //   soak --leak-bytes-per-frame 1048576 --expect-leak ...    the positive control: a deliberate
 //        leak at the decode point (the fault-injection build's hook) must be caught.
 // CTest runs both (soak, soak_positive_control); docs/SECURITY.md gives the longer run.
 #include <grpcpp/grpcpp.h>
+#include <malloc.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -26,6 +31,7 @@
 
 #include "fault_injection.h"
 #include "service_test_support.h"
+#include "sm4depth/process_allocator.h"
 
 namespace sm4depth::testing {
 namespace {
@@ -210,6 +216,8 @@ int Run(int argc, char** argv) {
   o.max_frame_pixels = 4'000'000;
   o.max_batch_size = 4;
   o.max_queue_delay_us = 5000;
+  // The server's allocator (jemalloc, process_allocator.h): say which one was measured.
+  std::printf("soak: heap: %s\n", ProcessHeapState().description.c_str());
   auto server = server::DepthServer::Start(o);
   if (!server.ok() || !(*server)->WaitUntilServing(std::chrono::seconds(120)).ok()) {
     std::fprintf(stderr, "soak: the server did not start\n");
@@ -235,9 +243,19 @@ int Run(int argc, char** argv) {
     samples.emplace_back(std::chrono::duration<double>(Clock::now() - start).count(),
                          ResidentBytes());
     if (verbose) {
-      std::printf("soak: %.0f s %.1f MiB %lld answered\n", samples.back().first,
-                  samples.back().second / 1048576.0,
-                  static_cast<long long>(totals.answered.load()));
+      // The allocator's view beside the kernel's: the heap it holds and the part of it in use.
+      // A leak raises both; fragmentation raises the heap alone.
+      const HeapState heap = ProcessHeapState();
+      double held = heap.resident_bytes, used = heap.allocated_bytes;
+      if (!heap.jemalloc) {
+        const struct mallinfo2 mi = mallinfo2();
+        held = static_cast<double>(mi.arena + mi.hblkhd);
+        used = static_cast<double>(mi.uordblks + mi.hblkhd);
+      }
+      std::printf("soak: %.0f s %.1f MiB %lld answered; heap %.1f MiB, %.1f MiB in use\n",
+                  samples.back().first, samples.back().second / 1048576.0,
+                  static_cast<long long>(totals.answered.load()), held / 1048576.0,
+                  used / 1048576.0);
       std::fflush(stdout);
     }
   }

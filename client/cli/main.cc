@@ -19,7 +19,8 @@
 #include "sm4depth/depth_model.h"
 
 int main(int argc, char** argv) {
-  // Before any thread starts: the network's heap settings (one arena; see depth_model.h).
+  // Before any thread starts: the network's heap settings (one arena; see depth_model.h) for
+  // glibc's malloc. With jemalloc (process_allocator.h) its malloc_conf does the same.
   sm4depth::RetainFreedMemory();
   // OpenCV's own warnings (camera probing, GStreamer, FileStorage) would break the one-line
   // errors; every failure is reported here. OPENCV_LOG_LEVEL still applies when set.
