@@ -7,3 +7,7 @@ target_link_libraries(bench_frame_processing PRIVATE sm4depth_service benchmark:
 add_executable(profile_forward profile_forward.cc)
 target_link_libraries(profile_forward PRIVATE sm4depth_core ${TORCH_LIBRARIES})
 target_include_directories(profile_forward SYSTEM PRIVATE ${TORCH_INCLUDE_DIRS})
+# Stable video depth: flicker, smear and network time, plain vs stabilised (docs/STABLE_VIDEO.md).
+add_executable(bench_stable_video stable_video.cc)
+target_link_libraries(bench_stable_video PRIVATE sm4depth_embedded opencv_videoio CLI11::CLI11
+                      nlohmann_json::nlohmann_json)

@@ -70,7 +70,7 @@ class EmbeddedSession final : public OrderedSession {
     auto frame = std::make_shared<server::FrameState>(owner_, stream_id_, now, deadline,
                                                       &shared_->metrics);
     frame->SetRequest(*request);
-    shared_->core->Submit(frame);
+    shared_->core->Submit(frame, &stabilization_);
   }
   void OnClosing() override {}
   void OnCancelled() override { shared_->core->CancelStream(stream_id_); }
@@ -78,6 +78,7 @@ class EmbeddedSession final : public OrderedSession {
   std::shared_ptr<EmbeddedCore> shared_;
   std::shared_ptr<Owner> owner_;
   const uint64_t stream_id_;
+  server::StreamStabilization stabilization_;
 };
 
 class EmbeddedBackend final : public DepthBackend {

@@ -149,6 +149,19 @@ absl::StatusOr<v1::DepthRequest> BuildDepthRequest(const DepthFrame& frame,
   r.set_flip_tta(options.flip_tta);
   r.set_include_bin_centers(options.include_bin_centers);
   r.set_timeout_us(std::max<int64_t>(0, options.frame_timeout_us));
+  if (const auto& s = options.stabilize) {
+    // Every field, on every request: a stream opened again after a failover starts with them.
+    v1::StabilizationOptions* w = r.mutable_stabilization();
+    w->set_scale(s->scale);
+    w->set_pixels(s->pixels);
+    w->set_half_life_frames(s->half_life_frames);
+    w->set_blend(s->blend);
+    w->set_motion_threshold(s->motion_threshold);
+    w->set_max_domain_divergence(s->max_domain_divergence);
+    w->set_max_median_jump(s->max_median_jump);
+    w->set_max_histogram_distance(s->max_histogram_distance);
+    w->set_max_gap_us(s->max_gap_us);
+  }
   context->sent_at = Clock::now();
   return r;
 }
@@ -214,6 +227,16 @@ DepthResult ResultFromResponse(v1::DepthResponse response, const FrameContext& c
   r.range_domain_upper_bounds_m.assign(response.range_domain_upper_bounds_m().begin(),
                                        response.range_domain_upper_bounds_m().end());
   r.bin_centers_m.assign(response.bin_centers_m().begin(), response.bin_centers_m().end());
+  if (response.has_stabilization()) {
+    const v1::StabilizationReport& w = response.stabilization();
+    StabilizerReport& s = r.stabilization.emplace();
+    s.scale_applied = w.scale_applied();
+    s.pixels_applied = w.pixels_applied();
+    s.raw_median_m = w.raw_median_m();
+    s.used_median_m = w.used_median_m();
+    s.reset = w.reset();
+    s.reset_reason = w.reset_reason();
+  }
   return r;
 }
 

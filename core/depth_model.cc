@@ -341,7 +341,37 @@ absl::StatusOr<std::vector<DepthPrediction>> DepthModel::Predict(
       NormalizeToChw(aligned[i], base + i * per_image, false);
       if (mirror_slot[i] >= 0) NormalizeToChw(aligned[i], base + mirror_slot[i] * per_image, true);
     }
-    NetworkOutput out = impl_->net->forward(input.to(impl_->device, /*non_blocking=*/cuda));
+    EncodedBatch encoded = impl_->net->Encode(input.to(impl_->device, /*non_blocking=*/cuda));
+    // Only a batch with a stabilised image allocates anything more than the plain forward.
+    std::vector<StabilizerReport> reports;
+    torch::Tensor used_centers = encoded.bin_centers;
+    if (std::any_of(options.begin(), options.end(),
+                    [](const PredictOptions& o) { return o.stabilizer != nullptr; })) {
+      reports.resize(aligned.size());
+      // The stabilisers run here, between the scene transformer and the decoder, in batch
+      // order (= stream order): no second pass. Rows of other images are copied back as
+      // they were, so their bits do not change.
+      auto c = encoded.bin_centers.to(torch::kCPU, torch::kFloat32).contiguous().clone();
+      auto probs = encoded.domain_probabilities.to(torch::kCPU);
+      const int64_t n = c.size(1);
+      float* rows = c.data_ptr<float>();
+      for (size_t i = 0; i < aligned.size(); ++i) {
+        VideoStabilizer* s = opt(i).stabilizer;
+        if (s == nullptr) continue;
+        std::vector<float> raw(rows + i * n, rows + (i + 1) * n);
+        std::vector<float> used = s->StabilizeCenters(raw, ToVector(probs[i]), aligned[i],
+                                                      opt(i).timestamp_us, &reports[i]);
+        if (!reports[i].scale_applied) continue;
+        std::copy(used.begin(), used.end(), rows + i * n);
+        if (mirror_slot[i] >= 0) std::copy(used.begin(), used.end(), rows + mirror_slot[i] * n);
+      }
+      used_centers = c.to(impl_->device, encoded.bin_centers.scalar_type());
+    }
+    NetworkOutput out = impl_->net->Decode(encoded, used_centers);
+    // The features are the batch's largest tensors: free them before the copies below, as
+    // the one-call forward did (held on, they raised the heap's high-water mark).
+    encoded = EncodedBatch{};
+    used_centers = torch::Tensor();
     auto depth = out.depth.to(torch::kCPU).contiguous();
     auto centers = out.bin_centers.to(torch::kCPU);
     auto probs = out.domain_probabilities.to(torch::kCPU);
@@ -358,9 +388,16 @@ absl::StatusOr<std::vector<DepthPrediction>> DepthModel::Predict(
       }
       r.bin_centers = ToVector(centers[i]);
       r.range_domain_probabilities = ToVector(probs[i]);
+      if (VideoStabilizer* s = opt(i).stabilizer) {
+        r.depth = s->FilterDepth(r.depth, &reports[i]);
+        r.stabilization = reports[i];
+      }
     }
     return results;
   } catch (const std::exception& e) {
+    for (size_t i = 0; i < aligned.size(); ++i) {
+      if (VideoStabilizer* s = opt(i).stabilizer) s->AbandonPending();
+    }
     return absl::InternalError(absl::StrCat("network forward failed: ", e.what()));
   }
 }

@@ -33,6 +33,12 @@ void Sm4DepthNetImpl::UseLowPrecision(c10::ScalarType type) {
 }
 
 NetworkOutput Sm4DepthNetImpl::forward(const torch::Tensor& images) {
+  EncodedBatch encoded = Encode(images);
+  const torch::Tensor centers = encoded.bin_centers;
+  return Decode(encoded, centers);
+}
+
+EncodedBatch Sm4DepthNetImpl::Encode(const torch::Tensor& images) {
   auto feats = backbone_->forward(images);
   auto scene = pst_->forward(feats[3]);
   // Bin fusion (the paper's eq. 4, epsilon 0.01): per-domain edges are the cumulative sums of
@@ -46,12 +52,22 @@ NetworkOutput Sm4DepthNetImpl::forward(const torch::Tensor& images) {
   feats[3] = scene.features;
   // The decoder runs channels-last: oneDNN's convolutions take half the time in that layout.
   for (auto& f : feats) f = f.to(decoder_type_).contiguous(torch::MemoryFormat::ChannelsLast);
-  auto dec = decoder_->forward(feats, centers, {images.size(2), images.size(3)});
+  EncodedBatch out;
+  out.features = std::move(feats);
+  out.bin_centers = centers;
+  out.domain_probabilities = probs;
+  out.input_size = {images.size(2), images.size(3)};
+  out.held = {scene.features, scene.domain_logits, scene.bin_widths, edges, fused};
+  return out;
+}
+
+NetworkOutput Sm4DepthNetImpl::Decode(const EncodedBatch& encoded, const torch::Tensor& centers) {
+  auto dec = decoder_->forward(encoded.features, centers, encoded.input_size);
   NetworkOutput out;
   out.depth = dec.depth;
   out.stage = dec.stage;
   out.bin_centers = centers;
-  out.domain_probabilities = probs;
+  out.domain_probabilities = encoded.domain_probabilities;
   return out;
 }
 

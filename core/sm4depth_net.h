@@ -7,6 +7,7 @@
 
 #include <array>
 #include <cstdint>
+#include <vector>
 
 #include "absl/status/status.h"
 #include "hsc_decoder.h"
@@ -24,11 +25,31 @@ struct NetworkOutput {
   torch::Tensor domain_probabilities;  // (B, K)
 };
 
+// The batch after the backbone and the scene transformer: what the decoder needs besides the
+// bin centres (video stabilisation changes the centres in between, video_stabilizer.h).
+struct EncodedBatch {
+  std::array<torch::Tensor, 4> features;  // f1..f3, f4', in the decoder's type, channels-last
+  torch::Tensor bin_centers;              // (B, N), fp32
+  torch::Tensor domain_probabilities;     // (B, K)
+  std::array<int64_t, 2> input_size{};
+  // The encoder's temporaries, kept until the decoder has run, as the one-call forward kept
+  // them, so that the plain path frees in the same order as before the split. Open question:
+  // with the split, the soak's resident growth over 120 s (tests/soak.cc) measured 6.5-100 MiB
+  // in steps (heap high-water marks: one arena, never trimmed, RetainFreedMemory), against
+  // 3.6-35 MiB for the code before it; keeping these made no clear difference.
+  std::vector<torch::Tensor> held;
+};
+
 class Sm4DepthNetImpl : public torch::nn::Module {
  public:
   explicit Sm4DepthNetImpl(const NetworkConfig& config);
-  // images: (B, 3, H, W), ImageNet-normalised RGB.
+  // images: (B, 3, H, W), ImageNet-normalised RGB. forward = Decode(Encode(images), its
+  // own centres): the same operations, so the same bits.
   NetworkOutput forward(const torch::Tensor& images);
+  EncodedBatch Encode(const torch::Tensor& images);
+  // Runs the decoder with `centers` (B, N) in every stage's PredictHead; the output's
+  // bin_centers are `centers`.
+  NetworkOutput Decode(const EncodedBatch& encoded, const torch::Tensor& centers);
   // Precomputes what depends only on the input size (attention biases and shift masks).
   void PrepareForInput(int height, int width);
   // Reduced precision (bf16, fp16): low-type copies of the backbone's linears and the

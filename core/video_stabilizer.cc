@@ -77,9 +77,11 @@ std::vector<float> VideoStabilizer::StabilizeCenters(
     int64_t timestamp_us, StabilizerReport* report) {
   StabilizerReport r;
   r.raw_median_m = Median(raw);
-  last_grey_ = grey_;
-  grey_ = image.empty() ? cv::Mat() : ToGrey(image);
-  cv::Mat histogram = grey_.empty() ? cv::Mat() : Histogram(grey_);
+  Pending frame;
+  frame.grey = image.empty() ? cv::Mat() : ToGrey(image);
+  frame.previous_grey = last_grey_;
+  last_grey_ = frame.grey;
+  cv::Mat histogram = frame.grey.empty() ? cv::Mat() : Histogram(frame.grey);
 
   const char* reason = nullptr;
   const auto& o = options_;
@@ -98,15 +100,14 @@ std::vector<float> VideoStabilizer::StabilizeCenters(
              Hellinger(histogram, last_histogram_) > o.max_histogram_distance) {
     reason = "image";
   }
-  reset_now_ = reason != nullptr;
-  if (reset_now_) {
+  frame.reset = reason != nullptr;
+  if (frame.reset) {
     r.reset = true;
     r.reset_reason = reason;
     log_centers_.assign(raw.size(), 0);
     for (size_t i = 0; i < raw.size(); ++i) {
       log_centers_[i] = std::log(std::max<double>(raw[i], kMinCenterM));
     }
-    last_depth_.release();
   } else {
     for (size_t i = 0; i < raw.size(); ++i) {
       log_centers_[i] += alpha_ * (std::log(std::max<double>(raw[i], kMinCenterM)) - log_centers_[i]);
@@ -118,8 +119,9 @@ std::vector<float> VideoStabilizer::StabilizeCenters(
   last_histogram_ = histogram;
   last_timestamp_us_ = timestamp_us;
 
+  pending_.push_back(std::move(frame));
   std::vector<float> used = raw;
-  if (o.scale && !reset_now_) {
+  if (o.scale && !r.reset) {
     for (size_t i = 0; i < raw.size(); ++i) used[i] = static_cast<float>(std::exp(log_centers_[i]));
     r.scale_applied = true;
   }
@@ -130,15 +132,20 @@ std::vector<float> VideoStabilizer::StabilizeCenters(
 
 cv::Mat VideoStabilizer::FilterDepth(const cv::Mat& depth, StabilizerReport* report) {
   CV_Assert(depth.type() == CV_32F);
-  if (!options_.pixels || reset_now_ || last_depth_.empty() || last_depth_.size() != depth.size() ||
-      grey_.empty() || last_grey_.empty() || grey_.size() != last_grey_.size()) {
+  CV_Assert(!pending_.empty());  // FilterDepth without StabilizeCenters: a caller's bug
+  Pending frame = std::move(pending_.front());
+  pending_.pop_front();
+  if (frame.reset) last_depth_.release();
+  if (!options_.pixels || frame.reset || last_depth_.empty() ||
+      last_depth_.size() != depth.size() || frame.grey.empty() || frame.previous_grey.empty() ||
+      frame.grey.size() != frame.previous_grey.size()) {
     if (options_.pixels) last_depth_ = depth.clone();
     return depth;
   }
-  cv::Mat now = grey_, before = last_grey_;
+  cv::Mat now = frame.grey, before = frame.previous_grey;
   if (now.size() != depth.size()) {
-    cv::resize(grey_, now, depth.size(), 0, 0, cv::INTER_AREA);
-    cv::resize(last_grey_, before, depth.size(), 0, 0, cv::INTER_AREA);
+    cv::resize(frame.grey, now, depth.size(), 0, 0, cv::INTER_AREA);
+    cv::resize(frame.previous_grey, before, depth.size(), 0, 0, cv::INTER_AREA);
   }
   const float blend = static_cast<float>(options_.blend);
   const float threshold = static_cast<float>(options_.motion_threshold);
@@ -155,7 +162,7 @@ cv::Mat VideoStabilizer::FilterDepth(const cv::Mat& depth, StabilizerReport* rep
       }
     }
   }
-  last_depth_ = out;
+  last_depth_ = out.clone();  // the caller owns `out` and may write into it
   if (report != nullptr) report->pixels_applied = true;
   return out;
 }
@@ -188,6 +195,31 @@ double Flicker(const std::vector<cv::Mat>& images, const std::vector<cv::Mat>& d
     previous_grey = grey;
   }
   return frames > 0 ? sum / frames : 0;
+}
+
+double MovingPixelChange(const std::vector<cv::Mat>& images, const std::vector<cv::Mat>& raw,
+                         const std::vector<cv::Mat>& stabilised, double moving_grey) {
+  std::vector<float> rel;
+  cv::Mat previous_grey;
+  const size_t n = std::min({images.size(), raw.size(), stabilised.size()});
+  for (size_t t = 0; t < n; ++t) {
+    cv::Mat grey = ToGrey(images[t]);
+    if (t > 0) {
+      for (int y = 0; y < grey.rows; ++y) {
+        const float* g = grey.ptr<float>(y);
+        const float* g0 = previous_grey.ptr<float>(y);
+        const float* r = raw[t].ptr<float>(y);
+        const float* s = stabilised[t].ptr<float>(y);
+        for (int x = 0; x < grey.cols; ++x) {
+          if (std::abs(g[x] - g0[x]) > moving_grey && r[x] > 0 && s[x] > 0) {
+            rel.push_back(std::abs(s[x] - r[x]) / r[x]);
+          }
+        }
+      }
+    }
+    previous_grey = grey;
+  }
+  return rel.empty() ? 0.0 : Median(std::move(rel));
 }
 
 }  // namespace sm4depth

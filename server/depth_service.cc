@@ -100,7 +100,16 @@ void ServiceCore::StopServing(const std::string& why) {
   scheduler_.StopAdmitting();
 }
 
-Admission ServiceCore::Submit(const std::shared_ptr<FrameState>& frame) {
+Admission ServiceCore::Submit(const std::shared_ptr<FrameState>& frame,
+                              StreamStabilization* stabilization) {
+  if (stabilization != nullptr) {
+    auto stabilizer = stabilization->ForRequest(frame->request);
+    if (!stabilizer.ok()) {
+      Complete(frame, stabilizer.status());
+      return Admission::kRejected;
+    }
+    frame->stabilizer = std::move(*stabilizer);
+  }
   if (!serving_.load()) {
     std::string why;
     {
@@ -160,6 +169,8 @@ void ServiceCore::Execute(Batch batch) {
     images.push_back(frame->prepared.aligned);
     PredictOptions o;
     o.flip_tta = frame->request.flip_tta();
+    o.stabilizer = frame->stabilizer.get();
+    o.timestamp_us = frame->timestamp_us;
     options.push_back(o);
   }
   for (const auto& frame : frames) SM4DEPTH_FAULT_POINT(kRun, frame->stream_id());
@@ -294,6 +305,7 @@ class StreamState : public FrameOwner, public std::enable_shared_from_this<Strea
   bool finish_called_ = false;  // guarded by ops_mu_
   const uint64_t id_;
   const std::optional<SteadyTime> call_deadline_;
+  StreamStabilization stabilization_;
   std::mutex mu_;
   v1::DepthRequest read_buffer_;
   v1::DepthResponse write_buffer_;
@@ -372,7 +384,7 @@ void StreamState::OnReadDone(bool ok) {
     pending_.push_back(frame);
   }
   // Under the block policy a held frame stops reading until OnFrameAdmitted.
-  if (core_->Submit(frame) != Admission::kHeld) StartNextRead();
+  if (core_->Submit(frame, &stabilization_) != Admission::kHeld) StartNextRead();
 }
 
 void StreamState::OnFrameDone(const std::shared_ptr<FrameState>& frame) {
@@ -505,6 +517,7 @@ class UnaryCall : public FrameOwner {
 
   grpc::ServerUnaryReactor* reactor = nullptr;
   uint64_t stream_id_ = 0;
+  StreamStabilization stabilization;  // one frame: always a first frame
 
  private:
   ServiceCore* core_;
@@ -569,7 +582,7 @@ grpc::ServerUnaryReactor* DepthServiceImpl::EstimateDepth(grpc::CallbackServerCo
       call, call->stream_id_, now, FrameDeadline(CallDeadline(context), now, request->timeout_us()),
       &core_->metrics());
   frame->SetRequest(*request);
-  core_->Submit(frame);
+  core_->Submit(frame, &call->stabilization);
   return reactor;
 }
 

@@ -66,6 +66,8 @@ class FrameState : public ScheduledFrame {
   int64_t inference_us = 0;
   int64_t postprocess_us = 0;
   uint32_t batch_size = 0;
+  // The stream's stabiliser (null: not stabilised); used on the device thread only.
+  std::shared_ptr<VideoStabilizer> stabilizer;
   bool done = false;  // guarded by the owner's lock
   std::atomic<bool> completed{false};
   std::atomic<bool> released{false};
@@ -92,7 +94,10 @@ class ServiceCore : public FrameSink, public BatchExecutor {
   bool TryOpenStream();
   void CloseStream() { open_streams_.fetch_sub(1); }
   // A new frame from its owner. kHeld: the owner waits for OnFrameAdmitted before reading on.
-  Admission Submit(const std::shared_ptr<FrameState>& frame);
+  // `stabilization` is the owner's stream's (frame_processing.h); a frame whose options it
+  // refuses is answered at once with the reason (kRejected).
+  Admission Submit(const std::shared_ptr<FrameState>& frame,
+                   StreamStabilization* stabilization = nullptr);
   // The owner has delivered (or dropped) the frame's answer.
   void Release(const std::shared_ptr<FrameState>& frame);
   void CancelStream(uint64_t stream_id) { scheduler_.CancelStream(stream_id); }

@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "absl/strings/str_cat.h"
@@ -219,6 +220,75 @@ void FillDepthResponse(const DepthPrediction& prediction, const PreparedFrame& f
   SetRect(a.source, al->mutable_source_rect());
   al->set_scale_x(a.scale_x());
   al->set_scale_y(a.scale_y());
+  if (const auto& s = prediction.stabilization) {
+    v1::StabilizationReport* r = response->mutable_stabilization();
+    r->set_scale_applied(s->scale_applied);
+    r->set_pixels_applied(s->pixels_applied);
+    r->set_raw_median_m(static_cast<float>(s->raw_median_m));
+    r->set_used_median_m(static_cast<float>(s->used_median_m));
+    r->set_reset(s->reset);
+    r->set_reset_reason(s->reset_reason);
+  }
+}
+
+absl::StatusOr<StabilizerOptions> StabilizerOptionsFromWire(const v1::StabilizationOptions& w) {
+  StabilizerOptions o;
+  o.scale = w.scale();
+  o.pixels = w.pixels();
+  if (!o.scale && !o.pixels) {
+    return absl::InvalidArgumentError(
+        "stabilization: neither scale nor pixels is on (set one, or leave the field out)");
+  }
+  if (w.has_half_life_frames()) o.half_life_frames = w.half_life_frames();
+  if (w.has_blend()) o.blend = w.blend();
+  if (w.has_motion_threshold()) o.motion_threshold = w.motion_threshold();
+  if (w.has_max_domain_divergence()) o.max_domain_divergence = w.max_domain_divergence();
+  if (w.has_max_median_jump()) o.max_median_jump = w.max_median_jump();
+  if (w.has_max_histogram_distance()) o.max_histogram_distance = w.max_histogram_distance();
+  if (w.has_max_gap_us()) o.max_gap_us = w.max_gap_us();
+  // NaN fails every comparison below: written so that it is refused too.
+  if (!(o.half_life_frames > 0 && o.half_life_frames <= 1e6)) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "stabilization: half_life_frames must be in (0, 1e6], got ", o.half_life_frames));
+  }
+  if (!(o.blend >= 0 && o.blend < 1)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("stabilization: blend must be in [0, 1), got ", o.blend));
+  }
+  if (!(o.motion_threshold > 0 && o.motion_threshold <= 255)) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "stabilization: motion_threshold must be in (0, 255] grey levels, got ",
+        o.motion_threshold));
+  }
+  for (const auto& [name, v] : {std::pair<const char*, double>{"max_domain_divergence",
+                                                               o.max_domain_divergence},
+                                {"max_median_jump", o.max_median_jump},
+                                {"max_histogram_distance", o.max_histogram_distance}}) {
+    if (std::isnan(v)) {
+      return absl::InvalidArgumentError(absl::StrCat("stabilization: ", name, " is NaN"));
+    }
+  }
+  return o;
+}
+
+absl::StatusOr<std::shared_ptr<VideoStabilizer>> StreamStabilization::ForRequest(
+    const v1::DepthRequest& request) {
+  std::lock_guard<std::mutex> lock(mu_);
+  if (!request.has_stabilization()) return stabilizer_;
+  std::string bytes = request.stabilization().SerializeAsString();
+  if (stabilizer_) {
+    if (bytes != options_) {
+      return absl::InvalidArgumentError(
+          "stabilization options differ from the ones this stream started with (they are the "
+          "stream's: open a new stream to change them)");
+    }
+    return stabilizer_;
+  }
+  auto options = StabilizerOptionsFromWire(request.stabilization());
+  if (!options.ok()) return options.status();
+  stabilizer_ = std::make_shared<VideoStabilizer>(*options);
+  options_ = std::move(bytes);
+  return stabilizer_;
 }
 
 }  // namespace sm4depth::server

@@ -4,6 +4,9 @@
 #ifndef SM4DEPTH_SERVER_FRAME_PROCESSING_H_
 #define SM4DEPTH_SERVER_FRAME_PROCESSING_H_
 
+#include <memory>
+#include <mutex>
+#include <string>
 #include <vector>
 
 #include <opencv2/core/mat.hpp>
@@ -11,6 +14,7 @@
 #include "absl/status/statusor.h"
 #include "sm4depth/depth_model.h"
 #include "sm4depth/fov_alignment.h"
+#include "sm4depth/video_stabilizer.h"
 #include "sm4depth/v1/depth_service.pb.h"
 
 namespace sm4depth::server {
@@ -33,12 +37,30 @@ absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
 // timings, alignment, field tags), bounded from above.
 inline constexpr int64_t kAnswerOverheadBytes = 64 * 1024;
 
-// Fills depth (in the requested frame and encoding), probabilities, bounds, bin centres and
-// alignment. Status and timings are the caller's.
+// Fills depth (in the requested frame and encoding), probabilities, bounds, bin centres,
+// alignment and the stabiliser's report. Status and timings are the caller's.
 void FillDepthResponse(const DepthPrediction& prediction, const PreparedFrame& frame,
                        const v1::DepthRequest& request,
                        const std::vector<double>& range_domain_upper_bounds_m,
                        v1::DepthResponse* response);
+
+// A stream's stabilisation options from the wire, checked: INVALID_ARGUMENT names the field.
+absl::StatusOr<StabilizerOptions> StabilizerOptionsFromWire(const v1::StabilizationOptions& wire);
+
+// The stabiliser of one stream (or unary call): made from the first request that carries
+// options; a later request may carry the same options or none, and one with other options
+// is refused. Thread-safe.
+class StreamStabilization {
+ public:
+  // The stabiliser this request's frame runs with (null: the stream is not stabilised), or why
+  // the request's options are refused (the frame then fails alone).
+  absl::StatusOr<std::shared_ptr<VideoStabilizer>> ForRequest(const v1::DepthRequest& request);
+
+ private:
+  std::mutex mu_;
+  std::string options_;  // the serialised options the stabiliser was made from
+  std::shared_ptr<VideoStabilizer> stabilizer_;
+};
 
 }  // namespace sm4depth::server
 

@@ -174,6 +174,7 @@ Admission Scheduler::Admit(const FramePtr& frame) {
     }
   }
   Notify(ended, {});
+  if (!ended.empty()) batcher_cv_.notify_one();  // an evicted frame may have blocked its stream
   return result;
 }
 
@@ -198,6 +199,7 @@ void Scheduler::Withdraw(const FramePtr& frame) {
   }
   Notify(ended, queued);
   idle_cv_.notify_all();
+  batcher_cv_.notify_one();  // a frame of its stream behind it may run now
 }
 
 void Scheduler::Release(const FramePtr& frame) {
@@ -225,6 +227,7 @@ void Scheduler::Release(const FramePtr& frame) {
   }
   Notify(ended, queued);
   idle_cv_.notify_all();
+  batcher_cv_.notify_one();  // ending a frame being prepared may unblock its stream
 }
 
 void Scheduler::CancelStream(uint64_t stream_id) {
@@ -263,33 +266,54 @@ void Scheduler::ExpireLocked(SteadyTime now, Ended* ended) {
   }
 }
 
+std::vector<FramePtr> Scheduler::EligibleLocked() const {
+  // A stream's frames are dispatched in arrival order: a ready frame waits while an earlier
+  // frame of its stream is still being prepared (decode finishes out of order on the pool).
+  // Its answer would wait for that frame anyway (answers leave in order), and per-stream state
+  // that the network updates, video stabilisation, needs the frames in order.
+  std::vector<FramePtr> eligible;
+  std::vector<uint64_t> preparing;  // streams with an earlier frame still being prepared
+  for (const FramePtr& f : queue_) {
+    const bool behind =
+        std::find(preparing.begin(), preparing.end(), f->stream_id()) != preparing.end();
+    if (f->state_ == ScheduledFrame::State::kPreparing) {
+      if (!behind) preparing.push_back(f->stream_id());
+    } else if (f->state_ == ScheduledFrame::State::kReady && !behind) {
+      eligible.push_back(f);
+    }
+  }
+  return eligible;
+}
+
 std::optional<Batch> Scheduler::FormBatchLocked(SteadyTime now) {
   if (executor_busy_ || ready_count_ == 0) return std::nullopt;
+  std::vector<FramePtr> eligible = EligibleLocked();
+  if (eligible.empty()) return std::nullopt;
   SteadyTime oldest = SteadyTime::max();
-  for (const FramePtr& f : queue_) {
-    if (f->state_ == ScheduledFrame::State::kReady) oldest = std::min(oldest, f->ready_at_);
-  }
+  for (const FramePtr& f : eligible) oldest = std::min(oldest, f->ready_at_);
   // While draining no frame can join a batch later: waiting for a fuller one only delays the
   // frames in flight (and the shutdown).
-  if (admitting_ && ready_count_ < options_.max_batch_size &&
+  if (admitting_ && static_cast<int>(eligible.size()) < options_.max_batch_size &&
       now - oldest < options_.max_queue_delay) {
     return std::nullopt;
   }
   Batch batch;
   batch.formed_at = now;
-  for (auto it = queue_.begin();
-       it != queue_.end() && static_cast<int>(batch.frames.size()) < options_.max_batch_size;) {
-    if ((*it)->state_ == ScheduledFrame::State::kReady) {
-      (*it)->state_ = ScheduledFrame::State::kDispatched;
-      (*it)->dispatched_at_ = now;
-      batch.frames.push_back(*it);
-      it = queue_.erase(it);
-      --queued_count_;
-      --ready_count_;
-    } else {
-      ++it;
-    }
+  if (static_cast<int>(eligible.size()) > options_.max_batch_size) {
+    eligible.resize(options_.max_batch_size);
   }
+  for (const FramePtr& f : eligible) {
+    f->state_ = ScheduledFrame::State::kDispatched;
+    f->dispatched_at_ = now;
+    batch.frames.push_back(f);
+  }
+  queue_.erase(std::remove_if(queue_.begin(), queue_.end(),
+                              [](const FramePtr& f) {
+                                return f->state_ == ScheduledFrame::State::kDispatched;
+                              }),
+               queue_.end());
+  queued_count_ -= static_cast<int>(batch.frames.size());
+  ready_count_ -= static_cast<int>(batch.frames.size());
   executor_busy_ = true;
   running_ = static_cast<int>(batch.frames.size());
   running_frames_ = batch.frames;
@@ -306,9 +330,11 @@ std::optional<SteadyTime> Scheduler::NextWakeupLocked() const {
   auto earlier = [&](SteadyTime t) { wake = wake ? std::min(*wake, t) : t; };
   for (const FramePtr& f : queue_) {
     if (f->deadline()) earlier(*f->deadline());
-    if (!executor_busy_ && f->state_ == ScheduledFrame::State::kReady) {
-      earlier(f->ready_at_ + options_.max_queue_delay);
-    }
+  }
+  if (!executor_busy_ && ready_count_ > 0) {
+    // Only frames that may run now: one waiting for its stream's earlier frame would wake the
+    // batcher in a loop until that frame is ready (MarkReady wakes it then).
+    for (const FramePtr& f : EligibleLocked()) earlier(f->ready_at_ + options_.max_queue_delay);
   }
   for (const FramePtr& f : held_) {
     if (f->deadline()) earlier(*f->deadline());

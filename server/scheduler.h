@@ -198,6 +198,8 @@ class Scheduler {
   bool EvictOldestQueuedLocked(std::optional<uint64_t> stream_id, EndReason why,
                                const absl::Status& reason, Ended* ended);
   std::optional<SteadyTime> NextWakeupLocked() const;
+  // Ready frames that may join a batch now, in arrival order (see the .cc).
+  std::vector<FramePtr> EligibleLocked() const;
   void BatchDoneLocked();
   void AdmitHeldLocked(std::vector<FramePtr>* queued);
   void ExpireLocked(SteadyTime now, Ended* ended);

@@ -92,6 +92,12 @@ sm4depth_test(scale_out_test scale_out_test.cc)
 target_link_libraries(scale_out_test PRIVATE sm4depth_client_test_support
                       sm4depth_service_test_support)
 add_dependencies(scale_out_test sm4depth sm4depth-server)
+# Stable video depth: the stabiliser in the network's pass, the service's per-stream state, the
+# video command, and the flicker and cut measurements on vtest.avi (bench_stable_video).
+sm4depth_test(stable_video_test stable_video_test.cc)
+target_link_libraries(stable_video_test PRIVATE sm4depth_client_test_support sm4depth_embedded
+                      sm4depth_service_test_support opencv_videoio nlohmann_json::nlohmann_json)
+add_dependencies(stable_video_test sm4depth sm4depth-server bench_stable_video)
 sm4depth_test(calibration_test calibration_test.cc)
 target_link_libraries(calibration_test PRIVATE sm4depth_client)
 sm4depth_test(point_cloud_test point_cloud_test.cc)

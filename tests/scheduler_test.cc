@@ -142,6 +142,40 @@ TEST_F(SchedulerTest, PreparingFramesAreNotBatchedButCountTowardTheQueue) {
   EXPECT_EQ(sink.queued, (std::vector<int>{2}));  // dispatch made room for the held frame
 }
 
+TEST_F(SchedulerTest, AStreamsFramesAreDispatchedInArrivalOrder) {
+  // Decoding finishes out of order on the pool: a ready frame waits for its stream's earlier
+  // frame still being prepared (video stabilisation sees a stream's frames in order); other
+  // streams' frames are not held up by it.
+  Make(Options(4, 5, 64, 8, DropPolicy::kBlock));
+  FramePtr a0 = Frame(1);
+  ASSERT_EQ(scheduler->Admit(a0), Admission::kQueued);
+  Ready(1);  // a1, ready first
+  Ready(2);  // b0
+  clock.Advance(milliseconds(5));
+  auto first = scheduler->Poll();
+  ASSERT_TRUE(first);
+  EXPECT_EQ(Numbers(*first), (std::vector<int>{2})) << "a1 must not overtake a0";
+  scheduler->BatchDone();
+  clock.Advance(milliseconds(50));
+  EXPECT_FALSE(scheduler->Poll());
+  EXPECT_FALSE(scheduler->NextWakeup()) << "a1 alone must not wake the batcher";
+  scheduler->MarkReady(a0);
+  auto second = scheduler->Poll();  // a1 has waited long enough: at once
+  ASSERT_TRUE(second);
+  EXPECT_EQ(Numbers(*second), (std::vector<int>{0, 1}));
+  scheduler->BatchDone();
+  // A frame withdrawn (its preprocessing failed) no longer holds its stream back.
+  FramePtr a2 = Frame(1);
+  ASSERT_EQ(scheduler->Admit(a2), Admission::kQueued);
+  Ready(1);  // a3
+  clock.Advance(milliseconds(5));
+  EXPECT_FALSE(scheduler->Poll());
+  scheduler->Withdraw(a2);
+  auto third = scheduler->Poll();
+  ASSERT_TRUE(third);
+  EXPECT_EQ(Numbers(*third), (std::vector<int>{4}));
+}
+
 TEST_F(SchedulerTest, QueueOverflowDropsExactlyTheOldestFramesUnderDropOldest) {
   Make(Options(4, 1000, 5, 4, DropPolicy::kDropOldest));
   for (int s = 0; s < 8; ++s) Ready(100 + s);  // eight streams, one frame each

@@ -108,7 +108,8 @@ absl::StatusOr<std::unique_ptr<FrameOutputs>> FrameOutputs::Open(const OutputFla
     for (float b : o->bounds_) cols.push_back(absl::StrFormat("p_le_%gm", b));
     for (const char* c : {"median_depth_m", "valid_fraction", "preprocess_ms", "queue_ms",
                           "inference_ms", "postprocess_ms", "server_ms", "round_trip_ms",
-                          "batch_size", "attempts", "error"}) {
+                          "batch_size", "attempts", "raw_scale_m", "used_scale_m", "reset",
+                          "reset_reason", "error"}) {
       cols.push_back(c);
     }
     o->csv_ << absl::StrJoin(cols, ",") << "\n";
@@ -237,6 +238,17 @@ absl::Status FrameOutputs::Write(const DepthResult& r, const std::string& name) 
     }
     f.push_back(absl::StrCat(t.batch_size));
     f.push_back(absl::StrCat(r.attempts));
+    // Video stabilisation: the medians of the network's own bin centres and of those the
+    // decoder used, and whether the stabiliser's state was (re)started at this frame.
+    if (r.ok() && r.stabilization) {
+      const StabilizerReport& s = *r.stabilization;
+      f.push_back(absl::StrFormat("%.4f", s.raw_median_m));
+      f.push_back(absl::StrFormat("%.4f", s.used_median_m));
+      f.push_back(s.reset ? "1" : "0");
+      f.push_back(CsvField(s.reset_reason));
+    } else {
+      f.insert(f.end(), 4, "");
+    }
     f.push_back(r.ok() ? "" : CsvField(std::string(r.status.message())));
     csv_ << absl::StrJoin(f, ",") << "\n";
     if (!csv_) return absl::InvalidArgumentError(absl::StrCat("cannot write ", flags_.frames_csv));

@@ -264,12 +264,47 @@ int Conclude(const RunOutcome& run, FrameOutputs& outputs, const std::string& ex
 
 // ---- video ---------------------------------------------------------------------------------
 
+// --stabilize[=both|scale|pixels], --half-life, --blend: stable video depth (docs/API.md).
+struct StabilizeFlags {
+  std::string parts;  // empty: off
+  double half_life_frames = StabilizerOptions().half_life_frames;
+  double blend = StabilizerOptions().blend;
+
+  void Add(CLI::App* cmd) {
+    // A flag with an optional "=value", so that it never takes the next argument (the input).
+    auto* s = cmd->add_flag("--stabilize{both}", parts,
+                            "stable video depth: both, or only =scale (the scene's scale, from "
+                            "the bin centres) or =pixels (static pixels filtered over time)")
+                  ->check(CLI::IsMember({"both", "scale", "pixels"}));
+    cmd->add_option("--half-life", half_life_frames,
+                    "frames over which the stabilised scale follows a change halfway")
+        ->check(CLI::Range(0.01, 1e6))
+        ->needs(s)
+        ->capture_default_str();
+    cmd->add_option("--blend", blend,
+                    "weight of the previous depth on static pixels, in [0, 1)")
+        ->check(CLI::Range(0.0, 0.999))
+        ->needs(s)
+        ->capture_default_str();
+  }
+  std::optional<StabilizerOptions> Options() const {
+    if (parts.empty()) return std::nullopt;
+    StabilizerOptions o;
+    o.scale = parts != "pixels";
+    o.pixels = parts != "scale";
+    o.half_life_frames = half_life_frames;
+    o.blend = blend;
+    return o;
+  }
+};
+
 struct VideoFlags {
   std::string input;
   IntrinsicsFlags intrinsics;
   SelectionFlags selection;
   BackendFlags backend;
   OutputFlags outputs;
+  StabilizeFlags stabilize;
 };
 
 int RunVideo(const VideoFlags& f) {
@@ -322,8 +357,9 @@ int RunVideo(const VideoFlags& f) {
   FrameOutputs& out = **outputs;
   Consumer consume = [&](const DepthResult& r) { return out.Write(r, FrameName(r.index)); };
   ProgressReporter progress("video", frames.expected());
-  RunOutcome run =
-      RunSession(*backend->first, f.backend.Session(), next, consume, progress);
+  SessionOptions session = f.backend.Session();
+  session.request.stabilize = f.stabilize.Options();
+  RunOutcome run = RunSession(*backend->first, session, next, consume, progress);
   return Conclude(run, out, "", f.outputs.out_dir, backend->second.where);
 }
 
@@ -646,6 +682,7 @@ std::function<int()> AddVideoCommand(CLI::App& app) {
   f->selection.Add(cmd);
   f->outputs.Add(cmd, /*with_preview=*/true);
   f->backend.Add(cmd);
+  f->stabilize.Add(cmd);
   return [f] { return RunVideo(*f); };
 }
 

@@ -30,6 +30,7 @@
 #include "sm4depth/fov_alignment.h"
 #include "sm4depth/limits.h"
 #include "sm4depth/point_cloud.h"
+#include "sm4depth/video_stabilizer.h"
 
 namespace grpc {
 class ChannelCredentials;
@@ -60,6 +61,10 @@ struct FrameRequestOptions {
   // A frame that has not started running this long after the server received it is answered
   // DEADLINE_EXCEEDED instead of computed (stale frames of a live camera). 0: no limit.
   int64_t frame_timeout_us = 0;
+  // Stable video depth (video_stabilizer.h, docs/API.md): the session's stream is stabilised
+  // with these options (scale, pixels or both). The stream's, not the frame's: keep them the
+  // same for every frame of a session. Unset: the plain network's depth, bit for bit.
+  std::optional<StabilizerOptions> stabilize;
 };
 
 struct DepthFrame {
@@ -96,7 +101,8 @@ struct DepthResult {
   FovAlignment alignment;        // the frame's FOV alignment (source rectangle, scale)
   std::vector<float> range_domain_probabilities;   // K, sum to 1
   std::vector<float> range_domain_upper_bounds_m;  // 8, 24, 48, 80 for K = 4
-  std::vector<float> bin_centers_m;                // when asked for
+  std::vector<float> bin_centers_m;                // when asked for (the centres used)
+  std::optional<StabilizerReport> stabilization;   // on a stabilised session
   DepthTimings timings;
   int attempts = 0;  // times the frame was sent (more than 1 after a failover)
   cv::Mat image;     // the frame's pixels as sent (when given as DepthFrame::image)

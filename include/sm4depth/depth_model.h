@@ -7,6 +7,7 @@
 #include <array>
 #include <cstdint>
 #include <memory>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -16,6 +17,7 @@
 #include "absl/strings/string_view.h"
 #include "sm4depth/fov_alignment.h"
 #include "sm4depth/network_config.h"
+#include "sm4depth/video_stabilizer.h"
 
 namespace sm4depth {
 
@@ -71,13 +73,21 @@ struct ModelInfo {
 struct PredictOptions {
   bool flip_tta = false;      // MODEL.md's flip test-time augmentation
   bool stage_depths = false;  // also return r4..r1
+  // Video stabilisation (video_stabilizer.h): the image's stream's stabiliser, or null. Between
+  // the scene transformer and the decoder, Predict gives it the raw centres and decodes with
+  // the centres it returns (the flip-TTA pass too); after the decoder it filters the depth.
+  // Images of one stream must come in stream order, within a batch and across calls; the
+  // stabiliser is used on the calling thread only.
+  VideoStabilizer* stabilizer = nullptr;
+  int64_t timestamp_us = 0;  // for the stabiliser's gap test (<= 0: unknown)
 };
 
 struct DepthPrediction {
   cv::Mat depth;                      // CV_32F, input size, metres (flip-fused when asked)
   std::array<cv::Mat, 4> stage_depths;  // r4, r3, r2, r1 of the unflipped pass, when asked
-  std::vector<float> bin_centers;       // N, metres
+  std::vector<float> bin_centers;       // N, metres: the centres the decoder used
   std::vector<float> range_domain_probabilities;  // K, sums to 1
+  std::optional<StabilizerReport> stabilization;  // with a stabiliser: what it did
 };
 
 // Thread-compatible: Predict may be called from one thread at a time (the service's device

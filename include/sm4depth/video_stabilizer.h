@@ -1,22 +1,28 @@
-// Per-stream stabilisation of video depth (issue 15, first part: the mechanism, not yet wired
-// into the network's forward pass or the service).
+// Per-stream stabilisation of video depth. DepthModel::Predict runs it inside the network's
+// pass (PredictOptions::stabilizer); the service keeps one per stream (a stream's options come
+// with its requests: StabilizationOptions in the proto, FrameRequestOptions::stabilize in the
+// client library); docs/API.md, "Stable video depth".
 //
 // Two parts, each optional:
 //  - scale: SM4Depth's depth is per-pixel bin probabilities times one set of N bin centres per
 //    image, so the scene's scale lives in the centres. StabilizeCenters keeps an exponential
-//    average of log(centre) per bin with a half-life in frames; the decoder is meant to run
-//    with the averaged centres (every stage's PredictHead).
+//    average of log(centre) per bin with a half-life in frames; the decoder runs with the
+//    averaged centres (every stage's PredictHead, whose depth also feeds the next stage).
 //  - pixels: FilterDepth blends the previous stabilised depth into the new one only where the
 //    image did not change (|grey_t - grey_{t-1}| under the motion threshold), so moving objects
 //    and a moving camera pass through unfiltered.
 // A scene cut or gap resets both (the frame is then passed through as it came): a jump of the
 // range-domain distribution (Jensen-Shannon divergence), of the raw centres' median (|log
 // ratio|), of the image's grey histogram (Hellinger distance), or of the timestamp.
-// Frames must be given in stream order; one object per stream; not thread-safe.
+// Frames must be given in stream order; one object per stream; not thread-safe. Every
+// StabilizeCenters is followed by one FilterDepth (or AbandonPending), and several frames may be
+// in between the two steps (a batch holding more than one frame of the stream: all their
+// StabilizeCenters, then all their FilterDepth, both in stream order).
 #ifndef SM4DEPTH_VIDEO_STABILIZER_H_
 #define SM4DEPTH_VIDEO_STABILIZER_H_
 
 #include <cstdint>
+#include <deque>
 #include <string>
 #include <vector>
 
@@ -58,22 +64,30 @@ class VideoStabilizer {
                                       const cv::Mat& image, int64_t timestamp_us,
                                       StabilizerReport* report);
 
-  // Step 2 of the same frame: the depth map (CV_32F, metres; 0 = invalid) after the decoder.
-  // With pixels off, or at a reset, returns `depth` itself (not a copy).
+  // Step 2 of the oldest frame that has had step 1 only: the depth map (CV_32F, metres;
+  // 0 = invalid) after the decoder. With pixels off, or at a reset, returns `depth` itself
+  // (not a copy).
   cv::Mat FilterDepth(const cv::Mat& depth, StabilizerReport* report);
+  // The frames between the two steps will not get step 2 (their network pass failed).
+  void AbandonPending() { pending_.clear(); }
 
  private:
   StabilizerOptions options_;
   double alpha_;  // per-frame weight of the new log-centres
+  // What step 2 needs of a frame: its grey image, the previous frame's, and whether it reset.
+  struct Pending {
+    cv::Mat grey, previous_grey;
+    bool reset = false;
+  };
   bool have_state_ = false;
-  bool reset_now_ = false;
+  std::deque<Pending> pending_;
   std::vector<double> log_centers_;
   std::vector<float> last_domains_;
   double last_raw_median_ = 0;
   cv::Mat last_histogram_;  // 32 bins, sums to 1
   int64_t last_timestamp_us_ = 0;
-  cv::Mat grey_, last_grey_;  // CV_32F, 0..255, at the image's own size
-  cv::Mat last_depth_;        // the previous stabilised depth
+  cv::Mat last_grey_;   // CV_32F, 0..255, at the image's own size
+  cv::Mat last_depth_;  // the previous stabilised depth
 };
 
 // Flicker of a depth sequence on a static camera: over consecutive frames, the median over
@@ -81,6 +95,12 @@ class VideoStabilizer {
 // |D_t - D_{t-1}| / D_{t-1}, averaged over frames. Images and depths must have one size.
 double Flicker(const std::vector<cv::Mat>& images, const std::vector<cv::Mat>& depths,
                double static_grey = 2.0);
+
+// Smear of stabilised depth on moving pixels: over the pixels whose image changed by more than
+// `moving_grey` grey levels since the previous frame (both depths valid), pooled over all
+// frames, the median of |stabilised - raw| / raw. 0 when no pixel moved.
+double MovingPixelChange(const std::vector<cv::Mat>& images, const std::vector<cv::Mat>& raw,
+                         const std::vector<cv::Mat>& stabilised, double moving_grey = 10.0);
 
 }  // namespace sm4depth
 
