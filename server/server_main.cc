@@ -178,7 +178,6 @@ int main(int argc, char** argv) {
     return 2;
   }
   ConfigureLogging(log_format);
-  spdlog::info("heap: {}", sm4depth::ProcessHeapState().description);
 
   // Signals go to a waiting thread only: block them before any thread starts.
   sigset_t signals;
@@ -192,6 +191,8 @@ int main(int argc, char** argv) {
     std::cerr << "sm4depth-server: " << server.status().message() << "\n";
     return server.status().code() == absl::StatusCode::kUnavailable ? 1 : 2;
   }
+  // After Start: a refused flag or checkpoint is one line on stderr and nothing else.
+  spdlog::info("heap: {}", sm4depth::ProcessHeapState().description);
   // Wait for a signal, or for model loading to fail.
   std::atomic<bool> load_failed{false};
   std::thread watcher([&] {
