@@ -114,6 +114,18 @@ request("zero_focal.pb", f'encoded: "{esc(jpg)}" intrinsics {{ fx: 0 fy: 30 }}')
 request("huge_focal.pb", f'encoded: "{esc(jpg)}" intrinsics {{ fx: 1e300 fy: 1e300 }}')
 request("window_outside.pb", f'encoded: "{esc(jpg)}" intrinsics {{ fx: 30 fy: 30 cx: -1e5 cy: 9 }}')
 request("no_image.pb", f"{k}")
+# Stable-video stream options: defaults, every field, and refused ones.
+request("stabilize_both_defaults.pb",
+        f'frame_id: 1 timestamp_us: 40000 encoded: "{esc(jpg)}" {k} '
+        'stabilization { scale: true pixels: true }')
+request("stabilize_scale_every_field.pb",
+        f'encoded: "{esc(jpg)}" {k} stabilization {{ scale: true half_life_frames: 4 blend: 0.5 '
+        'motion_threshold: 3 max_domain_divergence: 0.2 max_median_jump: 0.4 '
+        'max_histogram_distance: 0.25 max_gap_us: 500000 }')
+request("stabilize_neither_part.pb", f'encoded: "{esc(jpg)}" {k} stabilization {{ blend: 0.5 }}')
+request("stabilize_bad_values.pb",
+        f'encoded: "{esc(jpg)}" {k} stabilization {{ pixels: true half_life_frames: nan '
+        'blend: 1 }')
 request("empty.pb", "")
 
 # ---- zip -----------------------------------------------------------------------------------

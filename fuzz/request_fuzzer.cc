@@ -3,6 +3,8 @@
 // accepts, FillDepthResponse with a constant depth map standing in for the network.
 //
 // Contracts checked beyond "no crash, no sanitizer report":
+// - stable-video stream options are refused with INVALID_ARGUMENT and a message, or give a
+//   stabiliser (the same one for the same options again);
 // - a refused frame is INVALID_ARGUMENT or RESOURCE_EXHAUSTED with a message (the service
 //   answers it alone with that status);
 // - an accepted frame is aligned to exactly the network's input size, CV_32FC3;
@@ -36,6 +38,23 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   if (size > static_cast<size_t>(kMaxMessageBytes)) return -1;  // gRPC refuses it first
   v1::DepthRequest request;
   if (!request.ParseFromArray(data, static_cast<int>(size))) return 0;  // so does gRPC
+
+  // A stream's stable-video options (the first request that carries them starts the stream's
+  // stabiliser): refused with INVALID_ARGUMENT and a message, or a stabiliser that the same
+  // options give back again.
+  if (request.has_stabilization()) {
+    server::StreamStabilization stabilization;
+    auto stabilizer = stabilization.ForRequest(request);
+    if (!stabilizer.ok()) {
+      FuzzLog("stabilization", stabilizer.status());
+      FUZZ_CHECK(stabilizer.status().code() == absl::StatusCode::kInvalidArgument);
+      FUZZ_CHECK(!stabilizer.status().message().empty());
+      return 0;
+    }
+    FUZZ_CHECK(*stabilizer != nullptr);
+    auto again = stabilization.ForRequest(request);
+    FUZZ_CHECK(again.ok() && *again == *stabilizer);
+  }
 
   auto frame = server::PrepareFrame(request, kMaxFramePixels, kFuzzAlignedWidth, kFuzzAlignedHeight,
                                     kMaxMessageBytes);

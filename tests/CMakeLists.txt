@@ -84,6 +84,9 @@ target_link_libraries(variant_inference_test PRIVATE ${TORCH_LIBRARIES})
 add_library(sm4depth_client_test_support STATIC fake_depth_server.cc server_process.cc)
 target_link_libraries(sm4depth_client_test_support PUBLIC sm4depth_client sm4depth_test_support)
 sm4depth_test(client_session_test client_session_test.cc)
+# The sessions' ordering, window and ending without gRPC (also under TSan: scripts/sanitizers.sh).
+sm4depth_test(ordered_session_test ordered_session_test.cc)
+target_link_libraries(ordered_session_test PRIVATE sm4depth_client)
 target_link_libraries(client_session_test PRIVATE sm4depth_client_test_support)
 sm4depth_test(client_failover_test client_failover_test.cc)
 target_link_libraries(client_failover_test PRIVATE sm4depth_client_test_support sm4depth_embedded
