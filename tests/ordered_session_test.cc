@@ -249,38 +249,23 @@ int RaceTheEnding(Ending ending, bool callback, unsigned seed) {
   }));
 }
 
-TEST(OrderedSession, CancelRacingSendsAnswersAndTakers) {
+// 40 seeds, pull and callback mode alternating.
+void RaceFortyTimes(Ending ending) {
   int overtaken = 0;
   for (unsigned seed = 1; seed <= 40; ++seed) {
-    overtaken += RaceTheEnding(Ending::kCancel, seed % 2 == 0, seed);
-    if (HasFatalFailure()) return;
+    overtaken += RaceTheEnding(ending, seed % 2 == 0, seed);
+    if (::testing::Test::HasFatalFailure()) return;
   }
   // Otherwise every ending came after the last answer, and nothing was raced.
   EXPECT_GT(overtaken, 0);
   std::printf("%d frames overtaken by the ending over 40 runs\n", overtaken);
 }
 
-TEST(OrderedSession, FailureRacingSendsAnswersAndTakers) {
-  int overtaken = 0;
-  for (unsigned seed = 1; seed <= 40; ++seed) {
-    overtaken += RaceTheEnding(Ending::kFail, seed % 2 == 0, seed);
-    if (HasFatalFailure()) return;
-  }
-  // Otherwise every ending came after the last answer, and nothing was raced.
-  EXPECT_GT(overtaken, 0);
-  std::printf("%d frames overtaken by the ending over 40 runs\n", overtaken);
-}
+TEST(OrderedSession, CancelRacingSendsAnswersAndTakers) { RaceFortyTimes(Ending::kCancel); }
 
-TEST(OrderedSession, DestructionRacingSendsAnswersAndTakers) {
-  int overtaken = 0;
-  for (unsigned seed = 1; seed <= 40; ++seed) {
-    overtaken += RaceTheEnding(Ending::kDestroy, seed % 2 == 0, seed);
-    if (HasFatalFailure()) return;
-  }
-  // Otherwise every ending came after the last answer, and nothing was raced.
-  EXPECT_GT(overtaken, 0);
-  std::printf("%d frames overtaken by the ending over 40 runs\n", overtaken);
-}
+TEST(OrderedSession, FailureRacingSendsAnswersAndTakers) { RaceFortyTimes(Ending::kFail); }
+
+TEST(OrderedSession, DestructionRacingSendsAnswersAndTakers) { RaceFortyTimes(Ending::kDestroy); }
 
 TEST(OrderedSession, NoWaitSendsFromTwoThreadsNeverOverfillTheWindow) {
   SessionOptions options;
