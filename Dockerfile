@@ -67,7 +67,7 @@ RUN set -eu; \
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $torch \
       libopencv-core406 libopencv-imgproc406 libopencv-imgcodecs406 libopencv-videoio406 \
       libopencv-calib3d406 libgrpc++1.51 libgrpc29 libprotobuf32 libabsl20220623 \
-      libspdlog1.10 libfmt9 libmicrohttpd12 libopenexr-3-1-30 libjemalloc2 >/dev/null; \
+      libspdlog1.10 libfmt9 libmicrohttpd12 libopenexr-3-1-30 libjemalloc2 libsleef3 >/dev/null; \
     rm -rf /var/lib/apt/lists/* /var/cache/apt/archives/*.deb /var/log/apt /var/log/dpkg.log; \
     groupadd --system --gid 10001 sm4depth; \
     useradd --system --uid 10001 --gid 10001 --no-create-home --home-dir /nonexistent \

@@ -1,6 +1,7 @@
 // One steady-state base07 forward under LibTorch's (legacy) profiler: operators by inclusive
 // time, the top-level ones (called by our code, not by another operator) marked with '*'.
 //   build/bin/profile_forward [fp32|bf16] [batch]
+//   SM4DEPTH_PROFILE_SHAPES=1 ...   one row per operator and input shapes
 // TRAP: this profiler distorts allocation-heavy operators; confirm with bench_forward.
 #include <torch/csrc/autograd/profiler_legacy.h>
 
@@ -35,7 +36,8 @@ int main(int argc, char** argv) {
   cv::randu(image, 0.0f, 1.0f);
   std::vector<cv::Mat> images(batch, image);
   for (int i = 0; i < 2; ++i) (void)(*model)->Predict(images);
-  prof::enableProfilerLegacy(prof::ProfilerConfig(prof::ProfilerState::CPU));
+  const bool by_shape = std::getenv("SM4DEPTH_PROFILE_SHAPES") != nullptr;
+  prof::enableProfilerLegacy(prof::ProfilerConfig(prof::ProfilerState::CPU, by_shape));
   (void)(*model)->Predict(images);
   auto lists = prof::disableProfilerLegacy();
   struct Row {
@@ -53,7 +55,17 @@ int main(int argc, char** argv) {
       } else if (e.kind() == prof::EventKind::PopRange && !stack.empty()) {
         const prof::LegacyEvent* start = stack.back();
         stack.pop_back();
-        Row& r = rows[start->name()];
+        std::string key = start->name();
+        if (by_shape) {
+          for (const auto& shape : start->shapes()) {
+            key += " [";
+            for (size_t d = 0; d < shape.size(); ++d) {
+              key += (d ? "," : "") + std::to_string(shape[d]);
+            }
+            key += "]";
+          }
+        }
+        Row& r = rows[key];
         const double ms = start->cpuElapsedUs(e) / 1000.0;
         r.ms += ms;
         ++r.calls;
@@ -70,7 +82,7 @@ int main(int argc, char** argv) {
   std::printf("%s, batch %d: %.1f ms in top-level operators\n", argv[1] ? argv[1] : "fp32", batch,
               total);
   for (size_t i = 0; i < sorted.size() && i < 40; ++i) {
-    std::printf("%c %-45s %9.1f ms %6d calls\n", sorted[i].second.top ? '*' : ' ',
+    std::printf("%c %-60s %9.1f ms %6d calls\n", sorted[i].second.top ? '*' : ' ',
                 sorted[i].first.c_str(), sorted[i].second.ms, sorted[i].second.calls);
   }
   return 0;

@@ -1,5 +1,7 @@
 #include "window_attention_kernel.h"
 
+#include "attention_softmax.h"
+
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <ATen/record_function.h>
@@ -20,6 +22,29 @@ extern "C" void sgemm_(const char* transa, const char* transb, const int* m, con
 
 namespace sm4depth {
 
+namespace internal {
+
+bool CpuRunsAvx512Softmax() {
+#ifdef SM4DEPTH_HAVE_AVX512_SOFTMAX
+  // libgcc's checks include the OS's saving of the AVX-512 state (XCR0).
+  static const bool runs = __builtin_cpu_supports("avx512f") &&
+                           __builtin_cpu_supports("avx512bw") &&
+                           __builtin_cpu_supports("avx512vl");
+  return runs;
+#else
+  return false;
+#endif
+}
+
+#ifndef SM4DEPTH_HAVE_AVX512_SOFTMAX
+bool BiasSoftmaxRowsAvx512Fits(int) { return false; }
+void BiasSoftmaxRowsBf16Avx512(const uint16_t*, const float*, uint16_t*, int64_t, int64_t, int,
+                               int64_t) {}
+void BiasSoftmaxRowsFloatAvx512(float*, const float*, int64_t, int64_t, int, int64_t) {}
+#endif
+
+}  // namespace internal
+
 bool FusedWindowAttentionUsesBlas() {
 #ifdef SM4DEPTH_HAVE_SGEMM
   return true;
@@ -33,24 +58,75 @@ namespace {
 // ATen ops, any device and type. For bf16/fp16 windows (reduced precision) both products run
 // in the low type through ATen's batched matmul (oneDNN on the CPU: 0.8 ms for stage 1's 1144
 // (49 x 32) x (32 x 49) products, against 42 ms for ATen's fp32 bmm loop), and the bias and
-// softmax in fp32: low type + fp32 bias is fp32, in one pass. TRAP: ATen's bf16 softmax over
-// these 49-wide rows converts element by element, 5x slower than fp32. In reduced precision
-// the scale is folded into the q rows of the qkv weights already (scale 1 here).
+// softmax in fp32 (WindowBiasSoftmax). In reduced precision the scale is folded into the q
+// rows of the qkv weights already (scale 1 here).
 at::Tensor AtenWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, int heads,
                                double scale) {
   const int64_t bw = qkv.size(0), n = qkv.size(1), c = qkv.size(2) / 3;
   auto parts = qkv.view({bw, n, 3, heads, c / heads}).permute({2, 0, 3, 1, 4});
   auto q = scale != 1.0 ? parts[0] * scale : parts[0];
-  auto attn = at::matmul(q, parts[1].transpose(-2, -1));
-  const int64_t groups = bias.size(0);
-  attn = (attn.view({bw / groups, groups, heads, n, n}) + bias.unsqueeze(0))
-             .view({bw, heads, n, n})
-             .softmax(-1)
-             .to(qkv.scalar_type());
+  auto attn = WindowBiasSoftmax(at::matmul(q, parts[1].transpose(-2, -1)), bias);
   return at::matmul(attn, parts[2]).transpose(1, 2).reshape({bw, n, c});
 }
 
 }  // namespace
+
+bool WindowBiasSoftmaxIsFused(const at::Tensor& scores) {
+  return scores.device().is_cpu() &&
+         (scores.scalar_type() == at::kFloat || scores.scalar_type() == at::kBFloat16) &&
+         internal::BiasSoftmaxRowsAvx512Fits(static_cast<int>(scores.size(-1))) &&
+         internal::CpuRunsAvx512Softmax();
+}
+
+namespace {
+
+// in_place: scores is a float32 temporary of the caller's, and may hold the result.
+at::Tensor BiasSoftmax(const at::Tensor& scores, const at::Tensor& bias, bool fused,
+                       bool in_place) {
+  TORCH_CHECK(scores.dim() == 4 && bias.dim() == 4 && scores.size(0) % bias.size(0) == 0 &&
+                  bias.size(1) == scores.size(1) && bias.size(2) == scores.size(2) &&
+                  bias.size(3) == scores.size(3) && scores.size(2) == scores.size(3),
+              "scores must be (Bw, heads, N, N) and bias (G, heads, N, N) with Bw % G == 0");
+  const int64_t bw = scores.size(0), heads = scores.size(1), n = scores.size(2);
+  const int64_t groups = bias.size(0);
+  in_place = in_place && scores.scalar_type() == at::kFloat && scores.is_contiguous();
+  if (!fused || !WindowBiasSoftmaxIsFused(scores) || bias.scalar_type() != at::kFloat) {
+    auto grouped = scores.view({bw / groups, groups, heads, n, n});
+    if (in_place) return at::softmax(grouped.add_(bias.unsqueeze(0)), -1).view({bw, heads, n, n});
+    // TRAP: ATen's bf16 softmax over these 49-wide rows converts element by element, 5x
+    // slower than fp32: low type + fp32 bias is fp32, softmax, then back.
+    return (grouped + bias.unsqueeze(0)).softmax(-1).to(scores.scalar_type())
+        .view({bw, heads, n, n});
+  }
+  const at::Tensor b = bias.contiguous();
+  const float* b_base = b.data_ptr<float>();
+  const int64_t rows = bw * heads * n, bias_rows = groups * heads * n;
+  const int in_n = static_cast<int>(n);
+  // About 0.1 us per 49-wide row: chunks of 1024 rows.
+  constexpr int64_t kGrain = 1024;
+  if (scores.scalar_type() == at::kFloat) {
+    at::Tensor out = in_place ? scores : scores.contiguous().clone();
+    float* o = out.data_ptr<float>();
+    at::parallel_for(0, rows, kGrain, [&](int64_t begin, int64_t end) {
+      internal::BiasSoftmaxRowsFloatAvx512(o, b_base, begin, end - begin, in_n, bias_rows);
+    });
+    return out;
+  }
+  const at::Tensor in = scores.contiguous();
+  at::Tensor out = at::empty_like(in);
+  const auto* s = reinterpret_cast<const uint16_t*>(in.data_ptr<at::BFloat16>());
+  auto* o = reinterpret_cast<uint16_t*>(out.data_ptr<at::BFloat16>());
+  at::parallel_for(0, rows, kGrain, [&](int64_t begin, int64_t end) {
+    internal::BiasSoftmaxRowsBf16Avx512(s, b_base, o, begin, end - begin, in_n, bias_rows);
+  });
+  return out;
+}
+
+}  // namespace
+
+at::Tensor WindowBiasSoftmax(const at::Tensor& scores, const at::Tensor& bias, bool fused) {
+  return BiasSoftmax(scores, bias, fused, /*in_place=*/false);
+}
 
 at::Tensor FusedWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, int heads,
                                 double scale) {
@@ -84,10 +160,9 @@ at::Tensor FusedWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, i
              attn_base + job * n * n, &in);
     }
   });
-  // 2. Bias (and shift mask), softmax: ATen's vectorised kernels (a scalar exp here cost
-  //    more than all the products together).
-  attn = at::softmax(attn.view({bw / groups, groups, heads, n, n}).add_(b.unsqueeze(0)), -1)
-             .view({bw, heads, n, n});
+  // 2. Bias (and shift mask), softmax, in place: vectorised (a scalar exp here cost more than
+  //    all the products together), one pass on AVX-512 (WindowBiasSoftmax).
+  attn = BiasSoftmax(attn, b, /*fused=*/true, /*in_place=*/true);
   const float* p_base = attn.data_ptr<float>();
   // 3. Output: O = P V per (window, head), written at its head's columns.
   at::Tensor out = at::empty({bw, n, c}, qkv.options());

@@ -1,8 +1,8 @@
 // Window attention for the Swin blocks: softmax(scale * q k^T + bias) v for every window and
-// head, with one small BLAS GEMM per (window, head) run in parallel and ATen's vectorised
-// softmax between them. at::bmm on CPU loops over the batch calling BLAS once per matrix
-// through select() on the whole batch; on the base07 network that loop alone took about a
-// second per frame.
+// head, with one small BLAS GEMM per (window, head) run in parallel and the bias and softmax
+// in one vectorised pass between them (WindowBiasSoftmax). at::bmm on CPU loops over the
+// batch calling BLAS once per matrix through select() on the whole batch; on the base07
+// network that loop alone took about a second per frame.
 #ifndef SM4DEPTH_CORE_WINDOW_ATTENTION_KERNEL_H_
 #define SM4DEPTH_CORE_WINDOW_ATTENTION_KERNEL_H_
 
@@ -16,6 +16,14 @@ namespace sm4depth {
 // precision) runs both products in that type and the softmax in fp32, and returns that type.
 at::Tensor FusedWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, int heads,
                                 double scale);
+
+// softmax(scores + bias[w % G]) over the last dimension, for scores (Bw, heads, N, N) in fp32 or
+// any low type and bias (G, heads, N, N) fp32; the softmax in fp32, the result in scores' type.
+// fused: one pass per row on AVX-512 where WindowBiasSoftmaxIsFused (else, or with fused =
+// false, ATen's add, softmax and conversion). The two agree to an ulp or so of exp (fp32) and
+// to one unit of the last bf16 place (bf16): tests/attention_softmax_test.cc.
+at::Tensor WindowBiasSoftmax(const at::Tensor& scores, const at::Tensor& bias, bool fused = true);
+bool WindowBiasSoftmaxIsFused(const at::Tensor& scores);
 
 // Whether FusedWindowAttention runs on the CPU BLAS (else it falls back to ATen ops).
 bool FusedWindowAttentionUsesBlas();
