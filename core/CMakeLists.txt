@@ -56,23 +56,23 @@ else()
   message(WARNING "No BLAS library found: window attention uses the slower ATen path")
 endif()
 
-# The window attention's one-pass bias + softmax (core/attention_softmax.h): AVX-512 with
-# SLEEF's vector exp (Debian's libsleef-dev; LibTorch already loads libsleef.so.3). Only this
+# Row kernels (core/avx512_kernels.h: the attention's bias + softmax, LayerNorm to bf16), AVX-512
+# with SLEEF's vector exp (Debian's libsleef-dev; LibTorch already loads libsleef.so.3). Only this
 # file is built for AVX-512; it runs where the CPU has it (checked at run time).
 find_path(SM4DEPTH_SLEEF_INCLUDE_DIR sleef.h)
 find_library(SM4DEPTH_SLEEF_LIBRARY NAMES sleef)
 if(SM4DEPTH_SLEEF_INCLUDE_DIR AND SM4DEPTH_SLEEF_LIBRARY AND
    CMAKE_SYSTEM_PROCESSOR MATCHES "x86_64|AMD64")
-  target_sources(sm4depth_core PRIVATE attention_softmax_avx512.cc)
+  target_sources(sm4depth_core PRIVATE avx512_kernels.cc)
   # -Wno-maybe-uninitialized: GCC 12's own _mm512_reduce_* intrinsics trip it (their
   # _mm512_undefined_* temporaries), not this code.
-  set_source_files_properties(attention_softmax_avx512.cc PROPERTIES
+  set_source_files_properties(avx512_kernels.cc PROPERTIES
     COMPILE_OPTIONS "-mavx512f;-mavx512bw;-mavx512vl;-Wno-maybe-uninitialized")
-  target_compile_definitions(sm4depth_core PRIVATE SM4DEPTH_HAVE_AVX512_SOFTMAX)
+  target_compile_definitions(sm4depth_core PRIVATE SM4DEPTH_HAVE_AVX512_KERNELS)
   target_include_directories(sm4depth_core SYSTEM PRIVATE ${SM4DEPTH_SLEEF_INCLUDE_DIR})
   target_link_libraries(sm4depth_core PRIVATE ${SM4DEPTH_SLEEF_LIBRARY})
 else()
-  message(WARNING "No libsleef (libsleef-dev) or not x86-64: the attention softmax uses ATen's ops")
+  message(WARNING "No libsleef (libsleef-dev) or not x86-64: the attention softmax and LayerNorms use ATen's ops")
 endif()
 
 # The service programs' heap allocator (include/sm4depth/process_allocator.h): an INTERFACE

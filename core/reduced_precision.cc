@@ -1,9 +1,37 @@
 #include "reduced_precision.h"
 
 #include <ATen/ATen.h>
+#include <ATen/Parallel.h>
 #include <c10/core/GradMode.h>
 
+#include "avx512_kernels.h"
+
 namespace sm4depth {
+
+namespace internal {
+
+bool CpuRunsAvx512Kernels() {
+#ifdef SM4DEPTH_HAVE_AVX512_KERNELS
+  // libgcc's checks include the OS's saving of the AVX-512 state (XCR0).
+  static const bool runs = __builtin_cpu_supports("avx512f") &&
+                           __builtin_cpu_supports("avx512bw") &&
+                           __builtin_cpu_supports("avx512vl");
+  return runs;
+#else
+  return false;
+#endif
+}
+
+#ifndef SM4DEPTH_HAVE_AVX512_KERNELS
+bool BiasSoftmaxRowsAvx512Fits(int) { return false; }
+void BiasSoftmaxRowsBf16Avx512(const uint16_t*, const float*, uint16_t*, int64_t, int64_t, int,
+                               int64_t) {}
+void BiasSoftmaxRowsFloatAvx512(float*, const float*, int64_t, int64_t, int, int64_t) {}
+void LayerNormRowsBf16Avx512(const float*, const float*, const float*, uint16_t*, int64_t,
+                             int64_t, int, float) {}
+#endif
+
+}  // namespace internal
 
 LowLinear MakeLowLinear(const torch::Tensor& weight, const torch::Tensor& bias,
                         c10::ScalarType type) {
@@ -53,6 +81,34 @@ torch::Tensor RunConv(const torch::nn::Conv2d& conv, const torch::nn::BatchNorm2
   return at::conv2d(x.to(low.weight.scalar_type()), low.weight, low.bias, *o.stride(),
                     *c10::get<torch::ExpandingArray<2>>(o.padding()),
                     *o.dilation(), o.groups());
+}
+
+bool LayerNormToLowIsFused(const torch::Tensor& x, c10::ScalarType type) {
+  return type == torch::kBFloat16 && x.device().is_cpu() && x.scalar_type() == torch::kFloat32 &&
+         internal::CpuRunsAvx512Kernels();
+}
+
+torch::Tensor LayerNormToLow(const torch::nn::LayerNorm& norm, const torch::Tensor& x,
+                             c10::ScalarType type, bool fused) {
+  const auto& o = norm->options;
+  if (!fused || !LayerNormToLowIsFused(x, type) || o.normalized_shape().size() != 1 ||
+      !o.elementwise_affine() || x.size(-1) != o.normalized_shape()[0]) {
+    return norm.ptr()->forward(x).to(type);
+  }
+  const torch::Tensor in = x.contiguous();
+  const torch::Tensor gamma = norm->weight.contiguous(), beta = norm->bias.contiguous();
+  const int c = static_cast<int>(in.size(-1));
+  const int64_t rows = in.numel() / c;
+  torch::Tensor out = torch::empty(in.sizes(), in.options().dtype(torch::kBFloat16));
+  const float *px = in.data_ptr<float>(), *pg = gamma.data_ptr<float>(),
+              *pb = beta.data_ptr<float>();
+  auto* po = reinterpret_cast<uint16_t*>(out.data_ptr<at::BFloat16>());
+  const float eps = static_cast<float>(o.eps());
+  // About 0.2 us per 512-wide row: chunks of at least 64 rows.
+  at::parallel_for(0, rows, 64, [&](int64_t begin, int64_t end) {
+    internal::LayerNormRowsBf16Avx512(px, pg, pb, po, begin, end - begin, c, eps);
+  });
+  return out;
 }
 
 }  // namespace sm4depth

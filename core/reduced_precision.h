@@ -16,6 +16,7 @@
 #include <torch/nn/modules/batchnorm.h>
 #include <torch/nn/modules/conv.h>
 #include <torch/nn/modules/linear.h>
+#include <torch/nn/modules/normalization.h>
 
 namespace sm4depth {
 
@@ -43,6 +44,14 @@ torch::Tensor RunLinear(const torch::nn::Linear& linear, const LowLinear& low,
 // conv then bn (bn may be null); with a low copy, the folded conv alone.
 torch::Tensor RunConv(const torch::nn::Conv2d& conv, const torch::nn::BatchNorm2d* bn,
                       const LowConv& low, const torch::Tensor& x);
+
+// norm(x).to(type): for fp32 x on the CPU and bf16, one pass per row on AVX-512 where the CPU
+// has it (LayerNormToLowIsFused), else (or with fused = false) ATen's LayerNorm and then the
+// conversion (a no-op for fp32). The two agree to one unit of the last bf16 place
+// (tests/avx512_kernels_test.cc).
+torch::Tensor LayerNormToLow(const torch::nn::LayerNorm& norm, const torch::Tensor& x,
+                             c10::ScalarType type, bool fused = true);
+bool LayerNormToLowIsFused(const torch::Tensor& x, c10::ScalarType type);
 
 }  // namespace sm4depth
 

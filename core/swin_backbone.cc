@@ -138,7 +138,9 @@ torch::Tensor SwinBlockImpl::forward(const torch::Tensor& x, int height, int wid
   // TRAP: zero padding comes after norm1, and the padded zero tokens take part in attention
   // unmasked; masking them changes the output. Here: pad, roll and partition as one gather.
   // In reduced precision the windows are gathered already converted (half the bytes moved).
-  auto windows = norm1_(x).to(low_type_).reshape({b * tokens, c}).index_select(0, Batched(layout.gather, b, tokens));
+  auto windows = LayerNormToLow(norm1_, x, low_type_)
+                     .reshape({b * tokens, c})
+                     .index_select(0, Batched(layout.gather, b, tokens));
   if (layout.padding.numel() > 0) {
     windows.index_fill_(0, Batched(layout.padding, b, layout.slots), 0.0);
   }
@@ -148,7 +150,8 @@ torch::Tensor SwinBlockImpl::forward(const torch::Tensor& x, int height, int wid
   // fp32 + low type is fp32: the residual stream stays fp32 in reduced precision.
   auto y = x + h.view({b, tokens, c});
   // Exact (erf) GELU: the tanh approximation moves the output (TRAP).
-  return y + RunLinear(fc2_, fc2_low_, torch::gelu(RunLinear(fc1_, fc1_low_, norm2_(y))));
+  auto hidden = RunLinear(fc1_, fc1_low_, LayerNormToLow(norm2_, y, low_type_));
+  return y + RunLinear(fc2_, fc2_low_, torch::gelu(hidden));
 }
 
 PatchMergingImpl::PatchMergingImpl(int dim) {
@@ -169,7 +172,9 @@ torch::Tensor PatchMergingImpl::forward(const torch::Tensor& x, int height, int 
   auto x2 = h.slice(1, 0, c10::nullopt, 2).slice(2, 1, c10::nullopt, 2);
   auto x3 = h.slice(1, 1, c10::nullopt, 2).slice(2, 1, c10::nullopt, 2);
   h = torch::cat({x0, x1, x2, x3}, -1).view({b, -1, 4 * c});
-  return RunLinear(reduction_, reduction_low_, norm_(h)).to(torch::kFloat32);
+  const auto type =
+      reduction_low_.weight.defined() ? reduction_low_.weight.scalar_type() : torch::kFloat32;
+  return RunLinear(reduction_, reduction_low_, LayerNormToLow(norm_, h, type)).to(torch::kFloat32);
 }
 
 void PatchMergingImpl::UseLowPrecision(c10::ScalarType type) {

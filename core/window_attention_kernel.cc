@@ -1,6 +1,6 @@
 #include "window_attention_kernel.h"
 
-#include "attention_softmax.h"
+#include "avx512_kernels.h"
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -22,28 +22,6 @@ extern "C" void sgemm_(const char* transa, const char* transb, const int* m, con
 
 namespace sm4depth {
 
-namespace internal {
-
-bool CpuRunsAvx512Softmax() {
-#ifdef SM4DEPTH_HAVE_AVX512_SOFTMAX
-  // libgcc's checks include the OS's saving of the AVX-512 state (XCR0).
-  static const bool runs = __builtin_cpu_supports("avx512f") &&
-                           __builtin_cpu_supports("avx512bw") &&
-                           __builtin_cpu_supports("avx512vl");
-  return runs;
-#else
-  return false;
-#endif
-}
-
-#ifndef SM4DEPTH_HAVE_AVX512_SOFTMAX
-bool BiasSoftmaxRowsAvx512Fits(int) { return false; }
-void BiasSoftmaxRowsBf16Avx512(const uint16_t*, const float*, uint16_t*, int64_t, int64_t, int,
-                               int64_t) {}
-void BiasSoftmaxRowsFloatAvx512(float*, const float*, int64_t, int64_t, int, int64_t) {}
-#endif
-
-}  // namespace internal
 
 bool FusedWindowAttentionUsesBlas() {
 #ifdef SM4DEPTH_HAVE_SGEMM
@@ -75,7 +53,7 @@ bool WindowBiasSoftmaxIsFused(const at::Tensor& scores) {
   return scores.device().is_cpu() &&
          (scores.scalar_type() == at::kFloat || scores.scalar_type() == at::kBFloat16) &&
          internal::BiasSoftmaxRowsAvx512Fits(static_cast<int>(scores.size(-1))) &&
-         internal::CpuRunsAvx512Softmax();
+         internal::CpuRunsAvx512Kernels();
 }
 
 namespace {

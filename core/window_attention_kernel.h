@@ -21,7 +21,7 @@ at::Tensor FusedWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, i
 // any low type and bias (G, heads, N, N) fp32; the softmax in fp32, the result in scores' type.
 // fused: one pass per row on AVX-512 where WindowBiasSoftmaxIsFused (else, or with fused =
 // false, ATen's add, softmax and conversion). The two agree to an ulp or so of exp (fp32) and
-// to one unit of the last bf16 place (bf16): tests/attention_softmax_test.cc.
+// to one unit of the last bf16 place (bf16): tests/avx512_kernels_test.cc.
 at::Tensor WindowBiasSoftmax(const at::Tensor& scores, const at::Tensor& bias, bool fused = true);
 bool WindowBiasSoftmaxIsFused(const at::Tensor& scores);
 

@@ -1,6 +1,5 @@
-// The window attention's bias + softmax rows in one pass, AVX-512 (this file alone is compiled
-// with -mavx512f -mavx512bw -mavx512vl; callers check the CPU first, see
-// attention_softmax.h). TRAP: keep this file free of the standard library and of any
+// The AVX-512 row kernels of avx512_kernels.h (this file alone is compiled with -mavx512f
+// -mavx512bw -mavx512vl; callers check the CPU first: CpuRunsAvx512Kernels). TRAP: keep this file free of the standard library and of any
 // inline function that other files also instantiate: the linker would keep one copy of it,
 // possibly this file's AVX-512 one, and run it on CPUs without AVX-512.
 #include <immintrin.h>
@@ -8,7 +7,7 @@
 
 #include <cstdint>
 
-#include "attention_softmax.h"
+#include "avx512_kernels.h"
 
 namespace sm4depth {
 namespace internal {
@@ -85,6 +84,38 @@ void BiasSoftmaxRowsFloatAvx512(float* scores, const float* bias, int64_t first_
         n, bias + (r % bias_rows) * n,
         [row](int k, __mmask16 m) { return _mm512_maskz_loadu_ps(m, row + 16 * k); },
         [row](int k, __mmask16 m, __m512 v) { _mm512_mask_storeu_ps(row + 16 * k, m, v); });
+  }
+}
+
+void LayerNormRowsBf16Avx512(const float* x, const float* gamma, const float* beta, uint16_t* out,
+                             int64_t first_row, int64_t rows, int c, float eps) {
+  const float inv_c = 1.0f / static_cast<float>(c);
+  for (int64_t r = first_row; r < first_row + rows; ++r) {
+    const float* in = x + r * c;
+    uint16_t* o = out + r * c;
+    // Two passes over the row (it stays in L1): the mean, then the variance around it.
+    __m512 vsum = _mm512_setzero_ps();
+    for (int k = 0; k < c; k += 16) {
+      vsum = _mm512_add_ps(vsum, _mm512_maskz_loadu_ps(TailMask(c - k), in + k));
+    }
+    const float mean = _mm512_reduce_add_ps(vsum) * inv_c;
+    const __m512 vmean = _mm512_set1_ps(mean);
+    __m512 vsq = _mm512_setzero_ps();
+    for (int k = 0; k < c; k += 16) {
+      const __mmask16 m = TailMask(c - k);
+      const __m512 d = _mm512_maskz_sub_ps(m, _mm512_maskz_loadu_ps(m, in + k), vmean);
+      vsq = _mm512_fmadd_ps(d, d, vsq);
+    }
+    const float rstd = 1.0f / __builtin_sqrtf(_mm512_reduce_add_ps(vsq) * inv_c + eps);
+    // ATen's form: (x * rstd + (-rstd * mean)) * gamma + beta.
+    const __m512 scale = _mm512_set1_ps(rstd), shift = _mm512_set1_ps(-rstd * mean);
+    for (int k = 0; k < c; k += 16) {
+      const __mmask16 m = TailMask(c - k);
+      const __m512 y = _mm512_fmadd_ps(
+          _mm512_fmadd_ps(_mm512_maskz_loadu_ps(m, in + k), scale, shift),
+          _mm512_maskz_loadu_ps(m, gamma + k), _mm512_maskz_loadu_ps(m, beta + k));
+      StoreBf16(o + k, y, m);
+    }
   }
 }
 

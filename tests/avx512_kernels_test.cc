@@ -1,14 +1,19 @@
-// The window attention's one-pass bias + softmax (core/attention_softmax.h) against ATen's
-// add, softmax and conversion: fp32 within a few ulp of exp, bf16 within one unit of the last
-// place, for the shapes the networks use (windows of 7 and 12, shifted and plain biases, the
-// -100 shift mask) and for rows with a tail that is not a multiple of 16.
+// The AVX-512 row kernels (core/avx512_kernels.h) against ATen's ops:
+// - the window attention's one-pass bias + softmax against ATen's add, softmax and conversion:
+//   fp32 within 1e-6, bf16 within one unit of the last place, for the shapes the networks use
+//   (windows of 7 and 12, shifted and plain biases, the -100 shift mask) and rows with a tail
+//   that is not a multiple of 16;
+// - LayerNorm written as bf16 against ATen's fp32 LayerNorm and conversion, for every width
+//   the Swin blocks and patch mergings use and odd ones.
 #include <gtest/gtest.h>
 
 #include <ATen/ATen.h>
+#include <torch/torch.h>
 
 #include <cstdint>
 #include <cstring>
 
+#include "reduced_precision.h"
 #include "window_attention_kernel.h"
 
 namespace sm4depth {
@@ -107,6 +112,41 @@ TEST(AttentionSoftmaxEdges, RefusesMismatchedBias) {
   EXPECT_THROW(WindowBiasSoftmax(scores, at::zeros({4, 2, 49, 49})), c10::Error);
   EXPECT_THROW(WindowBiasSoftmax(scores, at::zeros({1, 3, 49, 49})), c10::Error);
 }
+
+class LayerNormBf16 : public testing::TestWithParam<int64_t> {};
+
+TEST_P(LayerNormBf16, MatchesAtenWithinOneUnitOfTheLastPlace) {
+  const int64_t c = GetParam();
+  torch::manual_seed(21);
+  torch::nn::LayerNorm norm(torch::nn::LayerNormOptions({c}).eps(1e-5));
+  {
+    torch::NoGradGuard no_grad;
+    norm->weight.uniform_(0.5, 1.5);
+    norm->bias.uniform_(-0.5, 0.5);
+  }
+  // A residual stream's range: an offset per row and a few large channels.
+  auto x = torch::randn({2, 333, c}) * 2.0 + torch::randn({2, 333, 1}) * 5.0;
+  x.select(2, 0).mul_(40.0);
+  if (!LayerNormToLowIsFused(x, torch::kBFloat16)) GTEST_SKIP() << "this CPU has no AVX-512";
+  torch::NoGradGuard no_grad;
+  auto fused = LayerNormToLow(norm, x, torch::kBFloat16);
+  auto aten = LayerNormToLow(norm, x, torch::kBFloat16, /*fused=*/false);
+  ASSERT_EQ(fused.scalar_type(), at::kBFloat16);
+  ASSERT_EQ(fused.sizes(), x.sizes());
+  // One unit of the last bf16 place apart, where the two fp32 results round differently; near
+  // zero (gamma * x_hat cancelling beta) the two fp32 LayerNorms' own rounding shows instead
+  // (the moments are summed in another order): 1e-5 absolute there.
+  auto a = fused.to(torch::kFloat32), b = aten.to(torch::kFloat32);
+  auto spacing = torch::pow(2.0, torch::floor(torch::log2(b.abs().clamp_min(1e-30))) - 7);
+  EXPECT_LE(((a - b).abs() - spacing).max().item<double>(), 1e-5);
+  const double same = fused.eq(aten).to(at::kDouble).mean().item<double>();
+  EXPECT_GT(same, 0.98) << same;
+  // fp32 (no low type) is ATen's LayerNorm itself.
+  EXPECT_TRUE(LayerNormToLow(norm, x, torch::kFloat32).equal(norm(x)));
+}
+
+INSTANTIATE_TEST_SUITE_P(Widths, LayerNormBf16,
+                         testing::Values(128, 256, 512, 1024, 2048, 4096, 96, 77));
 
 }  // namespace
 }  // namespace sm4depth
