@@ -64,10 +64,10 @@ find_library(SM4DEPTH_SLEEF_LIBRARY NAMES sleef)
 if(SM4DEPTH_SLEEF_INCLUDE_DIR AND SM4DEPTH_SLEEF_LIBRARY AND
    CMAKE_SYSTEM_PROCESSOR MATCHES "x86_64|AMD64")
   target_sources(sm4depth_core PRIVATE avx512_kernels.cc)
-  # -Wno-maybe-uninitialized: GCC 12's own _mm512_reduce_* intrinsics trip it (their
+  # -Wno-(maybe-)uninitialized: GCC 12's own _mm512_reduce_* intrinsics trip them (their
   # _mm512_undefined_* temporaries), not this code.
   set_source_files_properties(avx512_kernels.cc PROPERTIES
-    COMPILE_OPTIONS "-mavx512f;-mavx512bw;-mavx512vl;-Wno-maybe-uninitialized")
+    COMPILE_OPTIONS "-mavx512f;-mavx512bw;-mavx512vl;-Wno-maybe-uninitialized;-Wno-uninitialized")
   target_compile_definitions(sm4depth_core PRIVATE SM4DEPTH_HAVE_AVX512_KERNELS)
   target_include_directories(sm4depth_core SYSTEM PRIVATE ${SM4DEPTH_SLEEF_INCLUDE_DIR})
   target_link_libraries(sm4depth_core PRIVATE ${SM4DEPTH_SLEEF_LIBRARY})

@@ -87,6 +87,50 @@ void BiasSoftmaxRowsFloatAvx512(float* scores, const float* bias, int64_t first_
   }
 }
 
+namespace {
+
+// sum_i softmax(x)_i * c_i over one row of n (at most kMaxChunks * 16).
+template <typename Load>
+inline float SoftmaxDotRow(int n, const float* centers, Load load) {
+  __m512 x[kMaxChunks];
+  const int chunks = (n + 15) / 16;
+  __m512 vmax = _mm512_set1_ps(-__builtin_inff());
+  for (int k = 0; k < chunks; ++k) {
+    x[k] = load(k, TailMask(n - 16 * k));
+    vmax = _mm512_mask_max_ps(vmax, TailMask(n - 16 * k), vmax, x[k]);
+  }
+  const __m512 max = _mm512_set1_ps(_mm512_reduce_max_ps(vmax));
+  __m512 vsum = _mm512_setzero_ps(), vdot = _mm512_setzero_ps();
+  for (int k = 0; k < chunks; ++k) {
+    const __mmask16 m = TailMask(n - 16 * k);
+    const __m512 e = _mm512_maskz_mov_ps(m, Sleef_expf16_u10avx512f(_mm512_sub_ps(x[k], max)));
+    vsum = _mm512_add_ps(vsum, e);
+    vdot = _mm512_fmadd_ps(e, _mm512_maskz_loadu_ps(m, centers + 16 * k), vdot);
+  }
+  return _mm512_reduce_add_ps(vdot) / _mm512_reduce_add_ps(vsum);
+}
+
+}  // namespace
+
+void SoftmaxDotRowsBf16Avx512(const uint16_t* logits, const float* centers, float* out,
+                              int64_t first_row, int64_t rows, int n, int64_t rows_per_item) {
+  for (int64_t r = first_row; r < first_row + rows; ++r) {
+    const uint16_t* in = logits + r * n;
+    out[r] = SoftmaxDotRow(n, centers + (r / rows_per_item) * n,
+                           [in](int k, __mmask16 m) { return LoadBf16(in + 16 * k, m); });
+  }
+}
+
+void SoftmaxDotRowsFloatAvx512(const float* logits, const float* centers, float* out,
+                               int64_t first_row, int64_t rows, int n, int64_t rows_per_item) {
+  for (int64_t r = first_row; r < first_row + rows; ++r) {
+    const float* in = logits + r * n;
+    out[r] = SoftmaxDotRow(n, centers + (r / rows_per_item) * n, [in](int k, __mmask16 m) {
+      return _mm512_maskz_loadu_ps(m, in + 16 * k);
+    });
+  }
+}
+
 void LayerNormRowsBf16Avx512(const float* x, const float* gamma, const float* beta, uint16_t* out,
                              int64_t first_row, int64_t rows, int c, float eps) {
   const float inv_c = 1.0f / static_cast<float>(c);

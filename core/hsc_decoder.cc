@@ -1,7 +1,10 @@
 #include "hsc_decoder.h"
 
 #include <ATen/ATen.h>
+#include <ATen/Parallel.h>
 #include <torch/nn/functional/upsampling.h>
+
+#include "avx512_kernels.h"
 
 namespace sm4depth {
 namespace F = torch::nn::functional;
@@ -30,12 +33,38 @@ torch::Tensor Resize(const torch::Tensor& x, int64_t h, int64_t w) {
 
 }  // namespace
 
-torch::Tensor PredictHead(const torch::Tensor& logits, const torch::Tensor& centers) {
+torch::Tensor PredictHead(const torch::Tensor& logits, const torch::Tensor& centers,
+                          bool fused) {
   const int64_t b = logits.size(0), n = logits.size(1), h = logits.size(2), w = logits.size(3);
   // Softmax over the bins as the last dimension: for channels-last logits the permute is free,
   // and ATen's last-dimension softmax is ten times faster than its dim-1 kernel here.
-  auto prob = logits.permute({0, 2, 3, 1}).softmax(-1, torch::kFloat32).reshape({b, h * w, n});
-  return torch::bmm(prob, centers.view({b, n, 1})).view({b, 1, h, w});
+  auto rows = logits.permute({0, 2, 3, 1});
+  const bool low = logits.scalar_type() == torch::kBFloat16;
+  if (!fused || !logits.device().is_cpu() || !rows.is_contiguous() ||
+      !(low || logits.scalar_type() == torch::kFloat32) ||
+      !internal::BiasSoftmaxRowsAvx512Fits(static_cast<int>(n)) ||
+      !internal::CpuRunsAvx512Kernels()) {
+    auto prob = rows.softmax(-1, torch::kFloat32).reshape({b, h * w, n});
+    return torch::bmm(prob, centers.view({b, n, 1})).view({b, 1, h, w});
+  }
+  // One pass per pixel: the expectation without writing the probabilities out.
+  const torch::Tensor c = centers.to(torch::kFloat32).contiguous();
+  torch::Tensor out = torch::empty({b, 1, h, w}, logits.options().dtype(torch::kFloat32));
+  const float* pc = c.data_ptr<float>();
+  float* po = out.data_ptr<float>();
+  const int in_n = static_cast<int>(n);
+  const int64_t per_item = h * w;
+  at::parallel_for(0, b * per_item, 256, [&](int64_t begin, int64_t end) {
+    if (low) {
+      internal::SoftmaxDotRowsBf16Avx512(
+          reinterpret_cast<const uint16_t*>(rows.data_ptr<at::BFloat16>()), pc, po, begin,
+          end - begin, in_n, per_item);
+    } else {
+      internal::SoftmaxDotRowsFloatAvx512(rows.data_ptr<float>(), pc, po, begin, end - begin,
+                                          in_n, per_item);
+    }
+  });
+  return out;
 }
 
 ResidualConvUnitImpl::ResidualConvUnitImpl(int channels) {

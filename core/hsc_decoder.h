@@ -93,8 +93,11 @@ class HscDecoderImpl : public torch::nn::Module {
 TORCH_MODULE(HscDecoder);
 
 // sum_n softmax_n(logits) * c_n over the N channels: (B, N, h, w) x (B, N) -> (B, 1, h, w).
-// The softmax runs in fp32 whatever the logits' type; the depth is fp32.
-torch::Tensor PredictHead(const torch::Tensor& logits, const torch::Tensor& centers);
+// The softmax runs in fp32 whatever the logits' type; the depth is fp32. fused: for fp32 or bf16
+// channels-last logits on an AVX-512 CPU, one pass per pixel (avx512_kernels.h), else (or with
+// fused = false) ATen's softmax and batched product; tests/avx512_kernels_test.cc compares them.
+torch::Tensor PredictHead(const torch::Tensor& logits, const torch::Tensor& centers,
+                          bool fused = true);
 
 }  // namespace sm4depth
 

@@ -29,6 +29,10 @@ void BiasSoftmaxRowsBf16Avx512(const uint16_t*, const float*, uint16_t*, int64_t
 void BiasSoftmaxRowsFloatAvx512(float*, const float*, int64_t, int64_t, int, int64_t) {}
 void LayerNormRowsBf16Avx512(const float*, const float*, const float*, uint16_t*, int64_t,
                              int64_t, int, float) {}
+void SoftmaxDotRowsBf16Avx512(const uint16_t*, const float*, float*, int64_t, int64_t, int,
+                              int64_t) {}
+void SoftmaxDotRowsFloatAvx512(const float*, const float*, float*, int64_t, int64_t, int,
+                               int64_t) {}
 #endif
 
 }  // namespace internal

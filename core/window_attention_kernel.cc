@@ -41,7 +41,9 @@ namespace {
 at::Tensor AtenWindowAttention(const at::Tensor& qkv, const at::Tensor& bias, int heads,
                                double scale) {
   const int64_t bw = qkv.size(0), n = qkv.size(1), c = qkv.size(2) / 3;
-  auto parts = qkv.view({bw, n, 3, heads, c / heads}).permute({2, 0, 3, 1, 4});
+  // q, k and v head by head in one copy: matmul would otherwise copy each of them (k
+  // transposed) in ATen's slow strided loop (21 ms a bf16 frame with the products; 17 ms so).
+  auto parts = qkv.view({bw, n, 3, heads, c / heads}).permute({2, 0, 3, 1, 4}).contiguous();
   auto q = scale != 1.0 ? parts[0] * scale : parts[0];
   auto attn = WindowBiasSoftmax(at::matmul(q, parts[1].transpose(-2, -1)), bias);
   return at::matmul(attn, parts[2]).transpose(1, 2).reshape({bw, n, c});

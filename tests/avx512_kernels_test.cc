@@ -3,6 +3,8 @@
 //   fp32 within 1e-6, bf16 within one unit of the last place, for the shapes the networks use
 //   (windows of 7 and 12, shifted and plain biases, the -100 shift mask) and rows with a tail
 //   that is not a multiple of 16;
+// - the depth head's softmax and expectation over the bins per pixel against ATen's softmax
+//   and batched product, fp32 and bf16 logits, two batch items with their own centres;
 // - LayerNorm written as bf16 against ATen's fp32 LayerNorm and conversion, for every width
 //   the Swin blocks and patch mergings use and odd ones.
 #include <gtest/gtest.h>
@@ -13,6 +15,7 @@
 #include <cstdint>
 #include <cstring>
 
+#include "hsc_decoder.h"
 #include "reduced_precision.h"
 #include "window_attention_kernel.h"
 
@@ -111,6 +114,24 @@ TEST(AttentionSoftmaxEdges, RefusesMismatchedBias) {
   auto scores = at::zeros({6, 2, 49, 49});
   EXPECT_THROW(WindowBiasSoftmax(scores, at::zeros({4, 2, 49, 49})), c10::Error);
   EXPECT_THROW(WindowBiasSoftmax(scores, at::zeros({1, 3, 49, 49})), c10::Error);
+}
+
+TEST(DepthHead, OnePassEqualsSoftmaxThenExpectation) {
+  torch::manual_seed(5);
+  // Bins 256 (base07) and 64, two batch items, channels-last as the decoder makes them.
+  for (int64_t bins : {256, 64, 77}) {
+    auto logits = (torch::randn({2, bins, 37, 53}) * 3.0).contiguous(at::MemoryFormat::ChannelsLast);
+    auto centers = torch::rand({2, bins}) * 80.0;
+    for (auto type : {torch::kFloat32, torch::kBFloat16}) {
+      auto l = logits.to(type);
+      auto fused = PredictHead(l, centers);
+      auto aten = PredictHead(l, centers, /*fused=*/false);
+      ASSERT_EQ(fused.sizes(), aten.sizes());
+      ASSERT_EQ(fused.scalar_type(), torch::kFloat32);
+      const double rel = ((fused - aten).abs() / aten.abs()).max().item<double>();
+      EXPECT_LT(rel, 2e-6) << bins << " bins, " << c10::toString(type);
+    }
+  }
 }
 
 class LayerNormBf16 : public testing::TestWithParam<int64_t> {};
