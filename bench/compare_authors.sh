@@ -5,7 +5,7 @@
 # (as the environment sets it), then as many with OpenBLAS's own kernel choice.
 #   AUTHORS=/path/to/time_authors.py bash bench/compare_authors.sh [ROUNDS (2)]
 # time_authors.py times their SM4Depth/networks/ (github.com/1hao-Liu/SM4Depth, not part of this
-# repository) with Debian's python3-torch; it prints "median M min A max B" in seconds per frame.
+# repository) with Debian's python3-torch; it prints one "run I SECONDS" line per timed pass.
 # Prints one line per program and round, then medians over the rounds' runs and the ratios.
 set -euo pipefail
 cd "$(dirname "$0")/.."
