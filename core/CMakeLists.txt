@@ -41,23 +41,25 @@ target_link_libraries(sm4depth_core
   PRIVATE ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json)
 target_include_directories(sm4depth_core SYSTEM PRIVATE ${TORCH_INCLUDE_DIRS})
 
+# TRAP: at::parallel_for is an inline template over `#pragma omp parallel` (LibTorch here is
+# built with OpenMP): a file compiled without -fopenmp runs every "parallel" loop on the calling
+# thread alone, silently. Debian's TorchConfig adds no such flag. The attention's products, the
+# AVX-512 row kernels' callers and the depth head all use it.
+find_package(OpenMP REQUIRED)
+target_link_libraries(sm4depth_core PRIVATE OpenMP::OpenMP_CXX)
+
 # The fused window attention calls the Fortran BLAS sgemm_ that LibTorch links (Debian's
 # libblas.so.3, provided by libopenblas0-openmp). Without it the kernel falls back to ATen ops.
 find_library(SM4DEPTH_BLAS_LIBRARY NAMES libblas.so.3 blas openblas)
 if(SM4DEPTH_BLAS_LIBRARY)
   target_compile_definitions(sm4depth_core PRIVATE SM4DEPTH_HAVE_SGEMM)
-  # TRAP: at::parallel_for is an inline template over `#pragma omp parallel` (LibTorch here is
-  # built with OpenMP): a file compiled without -fopenmp runs every "parallel" loop on the
-  # calling thread alone, silently. Debian's TorchConfig adds no such flag.
-  find_package(OpenMP REQUIRED)
-  target_link_libraries(sm4depth_core PRIVATE OpenMP::OpenMP_CXX)
   target_link_libraries(sm4depth_core PRIVATE ${SM4DEPTH_BLAS_LIBRARY})
 else()
   message(WARNING "No BLAS library found: window attention uses the slower ATen path")
 endif()
 
-# Row kernels (core/avx512_kernels.h: the attention's bias + softmax, LayerNorm to bf16), AVX-512
-# with SLEEF's vector exp (Debian's libsleef-dev; LibTorch already loads libsleef.so.3). Only this
+# Row kernels (core/avx512_kernels.h: the attention's bias + softmax, the depth head, LayerNorm
+# to bf16), AVX-512 with SLEEF's vector exp (Debian's libsleef-dev; LibTorch already loads libsleef.so.3). Only this
 # file is built for AVX-512; it runs where the CPU has it (checked at run time).
 find_path(SM4DEPTH_SLEEF_INCLUDE_DIR sleef.h)
 find_library(SM4DEPTH_SLEEF_LIBRARY NAMES sleef)
@@ -72,7 +74,7 @@ if(SM4DEPTH_SLEEF_INCLUDE_DIR AND SM4DEPTH_SLEEF_LIBRARY AND
   target_include_directories(sm4depth_core SYSTEM PRIVATE ${SM4DEPTH_SLEEF_INCLUDE_DIR})
   target_link_libraries(sm4depth_core PRIVATE ${SM4DEPTH_SLEEF_LIBRARY})
 else()
-  message(WARNING "No libsleef (libsleef-dev) or not x86-64: the attention softmax and LayerNorms use ATen's ops")
+  message(WARNING "No libsleef (libsleef-dev) or not x86-64: the row kernels fall back to ATen's ops")
 endif()
 
 # The service programs' heap allocator (include/sm4depth/process_allocator.h): an INTERFACE

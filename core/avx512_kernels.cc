@@ -1,7 +1,8 @@
 // The AVX-512 row kernels of avx512_kernels.h (this file alone is compiled with -mavx512f
-// -mavx512bw -mavx512vl; callers check the CPU first: CpuRunsAvx512Kernels). TRAP: keep this file free of the standard library and of any
-// inline function that other files also instantiate: the linker would keep one copy of it,
-// possibly this file's AVX-512 one, and run it on CPUs without AVX-512.
+// -mavx512bw -mavx512vl; callers check the CPU first: CpuRunsAvx512Kernels). TRAP: keep this
+// file free of the standard library and of any inline function that other files also
+// instantiate: the linker would keep one copy of it, possibly this file's AVX-512 one, and run
+// it on CPUs without AVX-512.
 #include <immintrin.h>
 #include <sleef.h>
 

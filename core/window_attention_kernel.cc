@@ -22,7 +22,6 @@ extern "C" void sgemm_(const char* transa, const char* transb, const int* m, con
 
 namespace sm4depth {
 
-
 bool FusedWindowAttentionUsesBlas() {
 #ifdef SM4DEPTH_HAVE_SGEMM
   return true;
@@ -85,7 +84,7 @@ at::Tensor BiasSoftmax(const at::Tensor& scores, const at::Tensor& bias, bool fu
   // About 0.1 us per 49-wide row: chunks of 1024 rows.
   constexpr int64_t kGrain = 1024;
   if (scores.scalar_type() == at::kFloat) {
-    at::Tensor out = in_place ? scores : scores.contiguous().clone();
+    at::Tensor out = in_place ? scores : scores.clone(at::MemoryFormat::Contiguous);
     float* o = out.data_ptr<float>();
     at::parallel_for(0, rows, kGrain, [&](int64_t begin, int64_t end) {
       internal::BiasSoftmaxRowsFloatAvx512(o, b_base, begin, end - begin, in_n, bias_rows);
