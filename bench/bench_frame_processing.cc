@@ -38,6 +38,11 @@ cv::Mat Image(const Case& c) {
   return m;
 }
 
+sm4depth::InputPool& Inputs() {
+  static sm4depth::InputPool pool(sm4depth::kAlignedWidth, sm4depth::kAlignedHeight);
+  return pool;
+}
+
 sm4depth::v1::DepthRequest Request(const Case& c) {
   cv::Mat img = Image(c);
   sm4depth::v1::DepthRequest r;
@@ -56,8 +61,7 @@ void BM_Prepare(benchmark::State& state) {
   const Case& c = kCases[state.range(0)];
   const sm4depth::v1::DepthRequest request = Request(c);
   for (auto _ : state) {
-    auto p = PrepareFrame(request, sm4depth::kDefaultMaxFramePixels, sm4depth::kAlignedWidth,
-                          sm4depth::kAlignedHeight);
+    auto p = PrepareFrame(request, sm4depth::kDefaultMaxFramePixels, Inputs());
     benchmark::DoNotOptimize(p);
   }
   state.SetLabel(c.name);
@@ -73,8 +77,7 @@ void BM_PrepareEncoded(benchmark::State& state) {
   cv::imencode(".jpg", img, jpeg);
   request.set_encoded(std::string(jpeg.begin(), jpeg.end()));
   for (auto _ : state) {
-    auto p = PrepareFrame(request, sm4depth::kDefaultMaxFramePixels, sm4depth::kAlignedWidth,
-                          sm4depth::kAlignedHeight);
+    auto p = PrepareFrame(request, sm4depth::kDefaultMaxFramePixels, Inputs());
     benchmark::DoNotOptimize(p);
   }
   state.SetLabel(c.name);
@@ -83,8 +86,7 @@ void BM_PrepareEncoded(benchmark::State& state) {
 void BM_Answer(benchmark::State& state) {
   const Case& c = kCases[state.range(0)];
   const sm4depth::v1::DepthRequest request = Request(c);
-  auto prepared = PrepareFrame(request, sm4depth::kDefaultMaxFramePixels,
-                               sm4depth::kAlignedWidth, sm4depth::kAlignedHeight);
+  auto prepared = PrepareFrame(request, sm4depth::kDefaultMaxFramePixels, Inputs());
   sm4depth::DepthPrediction p;
   p.depth = cv::Mat(sm4depth::kAlignedHeight, sm4depth::kAlignedWidth, CV_32F);
   cv::randu(p.depth, 0.5f, 80.0f);

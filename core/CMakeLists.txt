@@ -6,6 +6,7 @@ add_library(sm4depth_imaging STATIC
   depth_encoding.cc
   fov_alignment.cc
   image_decode.cc
+  model_input.cc
   point_cloud.cc
   video_stabilizer.cc
 )

@@ -60,29 +60,57 @@ cv::Mat Continuous32F(const cv::Mat& m) {
 
 }  // namespace
 
-std::string EncodeDepth(const cv::Mat& depth_m, DepthEncoding encoding) {
-  cv::Mat d = Continuous32F(depth_m);
-  const size_t n = d.total();
-  std::string out(n * DepthEncodingBytesPerPixel(encoding), '\0');
+namespace {
+
+// n floats of depth as `encoding`'s little-endian bytes at dst.
+void EncodeValues(const float* src, size_t n, DepthEncoding encoding, char* dst) {
   // x86 and ARM Linux are little-endian: the in-memory layout is the wire layout.
   static_assert(__BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__, "little-endian host assumed");
+  if (n == 0) return;
   switch (encoding) {
     case DepthEncoding::kFloat32:
-      std::memcpy(out.data(), d.data, out.size());
+      std::memcpy(dst, src, n * sizeof(float));
       break;
     case DepthEncoding::kFloat16: {
-      cv::Mat half(d.rows, d.cols, CV_16F, out.data());
-      d.convertTo(half, CV_16F);
+      // OpenCV's conversion (round to nearest even), as for a whole map.
+      const cv::Mat from(1, static_cast<int>(n), CV_32F, const_cast<float*>(src));
+      cv::Mat half(1, static_cast<int>(n), CV_16F, dst);
+      from.convertTo(half, CV_16F);
       break;
     }
     case DepthEncoding::kUint16Mm: {
-      const float* src = d.ptr<float>();
-      auto* dst = reinterpret_cast<uint16_t*>(out.data());
-      for (size_t i = 0; i < n; ++i) dst[i] = ToMillimetres(src[i]);
+      auto* out = reinterpret_cast<uint16_t*>(dst);
+      for (size_t i = 0; i < n; ++i) out[i] = ToMillimetres(src[i]);
       break;
     }
   }
+}
+
+}  // namespace
+
+void EncodeDepthInto(const cv::Mat& depth_m, DepthEncoding encoding, std::string* out) {
+  cv::Mat d = Continuous32F(depth_m);
+  out->resize(d.total() * DepthEncodingBytesPerPixel(encoding));
+  EncodeValues(d.ptr<float>(), d.total(), encoding, out->data());
+}
+
+std::string EncodeDepth(const cv::Mat& depth_m, DepthEncoding encoding) {
+  std::string out;
+  EncodeDepthInto(depth_m, encoding, &out);
   return out;
+}
+
+void EncodeDepthOnOriginal(const cv::Mat& aligned_depth, const FovAlignment& a,
+                           DepthEncoding encoding, std::string* out) {
+  const size_t bpp = static_cast<size_t>(DepthEncodingBytesPerPixel(encoding));
+  const size_t row_bytes = static_cast<size_t>(a.image_width) * bpp;
+  // Zero bytes are 0 m in every encoding: the pixels the rectangle does not reach.
+  out->assign(row_bytes * static_cast<size_t>(a.image_height), '\0');
+  const PixelRect in = a.valid_region();
+  MapToOriginalRows(aligned_depth, a, [&](int64_t y, const float* values) {
+    EncodeValues(values, static_cast<size_t>(in.width), encoding,
+                 out->data() + static_cast<size_t>(y) * row_bytes + static_cast<size_t>(in.x) * bpp);
+  });
 }
 
 absl::StatusOr<cv::Mat> DecodeDepth(absl::string_view bytes, int width, int height,

@@ -70,24 +70,18 @@ std::vector<double> RangeDomainUpperBounds(int k, double z_min, double z_max) {
   return bounds;
 }
 
-void NormalizeToChw(const cv::Mat& aligned, float* out, bool mirror) {
-  static constexpr float kMean[3] = {0.485f, 0.456f, 0.406f};
-  static constexpr float kStd[3] = {0.229f, 0.224f, 0.225f};
-  const int h = aligned.rows, w = aligned.cols;
-  const size_t plane = static_cast<size_t>(h) * w;
-  for (int y = 0; y < h; ++y) {
-    const float* row = aligned.ptr<float>(y);
-    float* r = out + static_cast<size_t>(y) * w;
-    float* g = r + plane;
-    float* b = g + plane;
-    for (int x = 0; x < w; ++x) {
-      const float* px = row + 3 * (mirror ? w - 1 - x : x);
-      r[x] = (px[0] - kMean[0]) / kStd[0];
-      g[x] = (px[1] - kMean[1]) / kStd[1];
-      b[x] = (px[2] - kMean[2]) / kStd[2];
-    }
+namespace {
+
+// The network's input of a mirrored image from the input of the image: each row of each plane
+// reversed (the same values NormalizeToChw(aligned, mirror = true) computes).
+void MirrorChw(const float* in, int h, int w, float* out) {
+  for (int row = 0; row < 3 * h; ++row) {
+    const float* src = in + static_cast<size_t>(row) * w;
+    std::reverse_copy(src, src + w, out + static_cast<size_t>(row) * w);
   }
 }
+
+}  // namespace
 
 cv::Mat FuseFlipTta(const cv::Mat& d, const cv::Mat& back) {
   const int w = d.cols;
@@ -114,11 +108,30 @@ struct DepthModel::Impl {
   ModelInfo info;
   torch::Device device{torch::kCPU};
   Sm4DepthNet net{nullptr};
+  std::unique_ptr<InputPool> inputs;
+  // The batch tensor of the largest batch so far that needed gathering (more than one image,
+  // or mirrors): smaller batches use its first rows. Predict runs on one thread at a time.
+  torch::Tensor gathered;
 };
 
-DepthModel::DepthModel(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+DepthModel::DepthModel(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {
+  InputPool::Allocator allocator;
+  if (impl_->device.is_cuda()) {
+    // Page-locked host memory from LibTorch's caching host allocator: the copy to the device
+    // is then one asynchronous DMA (and the allocator records the stream that reads it).
+    allocator = [](size_t bytes) {
+      auto t = torch::empty({static_cast<int64_t>((bytes + 3) / 4)},
+                            torch::TensorOptions().dtype(torch::kFloat32).pinned_memory(true));
+      auto owner = std::make_shared<torch::Tensor>(t);
+      return InputPool::Memory{owner->data_ptr<float>(), owner};
+    };
+  }
+  impl_->inputs = std::make_unique<InputPool>(impl_->info.input_width, impl_->info.input_height,
+                                              std::move(allocator));
+}
 DepthModel::~DepthModel() = default;
 const ModelInfo& DepthModel::info() const { return impl_->info; }
+InputPool& DepthModel::inputs() { return *impl_->inputs; }
 
 namespace {
 
@@ -311,13 +324,11 @@ std::vector<float> ToVector(const torch::Tensor& v) {
 absl::StatusOr<std::vector<DepthPrediction>> DepthModel::Predict(
     const std::vector<cv::Mat>& aligned, const std::vector<PredictOptions>& options) {
   const ModelInfo& info = impl_->info;
-  if (aligned.empty()) return std::vector<DepthPrediction>{};
   if (!options.empty() && options.size() != aligned.size()) {
     return absl::InvalidArgumentError("Predict: one PredictOptions per image, or none");
   }
-  auto opt = [&](size_t i) { return options.empty() ? PredictOptions{} : options[i]; };
-  std::vector<int> mirror_slot(aligned.size(), -1);
-  int batch = static_cast<int>(aligned.size());
+  std::vector<InputBuffer> inputs;
+  std::vector<PredictOptions> with_images(aligned.size());
   for (size_t i = 0; i < aligned.size(); ++i) {
     const cv::Mat& a = aligned[i];
     if (a.type() != CV_32FC3 || a.rows != info.input_height || a.cols != info.input_width) {
@@ -325,21 +336,58 @@ absl::StatusOr<std::vector<DepthPrediction>> DepthModel::Predict(
           "Predict: image ", i, " must be CV_32FC3 ", info.input_width, "x", info.input_height,
           ", got type ", a.type(), " ", a.cols, "x", a.rows));
     }
+    inputs.push_back(impl_->inputs->Acquire());
+    NormalizeToChw(a, inputs.back().data(), false);
+    if (!options.empty()) with_images[i] = options[i];
+    if (with_images[i].stabilizer_image.empty()) with_images[i].stabilizer_image = a;
+  }
+  return PredictInputs(inputs, with_images);
+}
+
+absl::StatusOr<std::vector<DepthPrediction>> DepthModel::PredictInputs(
+    const std::vector<InputBuffer>& inputs, const std::vector<PredictOptions>& options) {
+  const ModelInfo& info = impl_->info;
+  if (inputs.empty()) return std::vector<DepthPrediction>{};
+  if (!options.empty() && options.size() != inputs.size()) {
+    return absl::InvalidArgumentError("Predict: one PredictOptions per input, or none");
+  }
+  auto opt = [&](size_t i) { return options.empty() ? PredictOptions{} : options[i]; };
+  std::vector<int> mirror_slot(inputs.size(), -1);
+  int batch = static_cast<int>(inputs.size());
+  for (size_t i = 0; i < inputs.size(); ++i) {
+    const InputBuffer& in = inputs[i];
+    if (in.empty() || in.width() != info.input_width || in.height() != info.input_height) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "Predict: input ", i, " is ", in.width(), "x", in.height(), "; the model's is ",
+          info.input_width, "x", info.input_height));
+    }
     if (opt(i).flip_tta) mirror_slot[i] = batch++;
   }
   try {
     c10::InferenceMode guard;
     const int64_t h = info.input_height, w = info.input_width;
-    // On CUDA the batch is built in pinned (page-locked) host memory, from LibTorch's caching
-    // host allocator, so the copy to the device is one asynchronous DMA.
     const bool cuda = impl_->device.is_cuda();
-    auto input = torch::empty({batch, 3, h, w},
-                              torch::TensorOptions().dtype(torch::kFloat32).pinned_memory(cuda));
-    float* base = input.data_ptr<float>();
-    const size_t per_image = static_cast<size_t>(3 * h * w);
-    for (size_t i = 0; i < aligned.size(); ++i) {
-      NormalizeToChw(aligned[i], base + i * per_image, false);
-      if (mirror_slot[i] >= 0) NormalizeToChw(aligned[i], base + mirror_slot[i] * per_image, true);
+    torch::Tensor input;
+    if (batch == 1) {
+      // The buffer the image was aligned into is the network's input: no copy (on CUDA it is
+      // page-locked, and the copy to the device is the DMA below).
+      input = torch::from_blob(inputs[0].data(), {1, 3, h, w}, torch::kFloat32);
+    } else {
+      // The batch's one gathering copy, into a tensor kept from call to call (pinned on CUDA).
+      if (!impl_->gathered.defined() || impl_->gathered.size(0) < batch) {
+        impl_->gathered = torch::empty(
+            {batch, 3, h, w}, torch::TensorOptions().dtype(torch::kFloat32).pinned_memory(cuda));
+      }
+      input = impl_->gathered.narrow(0, 0, batch);
+      float* base = input.data_ptr<float>();
+      const size_t per_image = static_cast<size_t>(3 * h * w);
+      for (size_t i = 0; i < inputs.size(); ++i) {
+        std::memcpy(base + i * per_image, inputs[i].data(), per_image * sizeof(float));
+        if (mirror_slot[i] >= 0) {
+          MirrorChw(inputs[i].data(), static_cast<int>(h), static_cast<int>(w),
+                    base + mirror_slot[i] * per_image);
+        }
+      }
     }
     EncodedBatch encoded = impl_->net->Encode(input.to(impl_->device, /*non_blocking=*/cuda));
     // Only a batch with a stabilised image allocates anything more than the plain forward.
@@ -347,7 +395,7 @@ absl::StatusOr<std::vector<DepthPrediction>> DepthModel::Predict(
     torch::Tensor used_centers = encoded.bin_centers;
     if (std::any_of(options.begin(), options.end(),
                     [](const PredictOptions& o) { return o.stabilizer != nullptr; })) {
-      reports.resize(aligned.size());
+      reports.resize(inputs.size());
       // The stabilisers run here, between the scene transformer and the decoder, in batch
       // order (= stream order): no second pass. Rows of other images are copied back as
       // they were, so their bits do not change.
@@ -355,12 +403,12 @@ absl::StatusOr<std::vector<DepthPrediction>> DepthModel::Predict(
       auto probs = encoded.domain_probabilities.to(torch::kCPU);
       const int64_t n = c.size(1);
       float* rows = c.data_ptr<float>();
-      for (size_t i = 0; i < aligned.size(); ++i) {
+      for (size_t i = 0; i < inputs.size(); ++i) {
         VideoStabilizer* s = opt(i).stabilizer;
         if (s == nullptr) continue;
         std::vector<float> raw(rows + i * n, rows + (i + 1) * n);
-        std::vector<float> used = s->StabilizeCenters(raw, ToVector(probs[i]), aligned[i],
-                                                      opt(i).timestamp_us, &reports[i]);
+        std::vector<float> used = s->StabilizeCenters(
+            raw, ToVector(probs[i]), options[i].stabilizer_image, opt(i).timestamp_us, &reports[i]);
         if (!reports[i].scale_applied) continue;
         std::copy(used.begin(), used.end(), rows + i * n);
         if (mirror_slot[i] >= 0) std::copy(used.begin(), used.end(), rows + mirror_slot[i] * n);
@@ -375,8 +423,8 @@ absl::StatusOr<std::vector<DepthPrediction>> DepthModel::Predict(
     auto depth = out.depth.to(torch::kCPU).contiguous();
     auto centers = out.bin_centers.to(torch::kCPU);
     auto probs = out.domain_probabilities.to(torch::kCPU);
-    std::vector<DepthPrediction> results(aligned.size());
-    for (size_t i = 0; i < aligned.size(); ++i) {
+    std::vector<DepthPrediction> results(inputs.size());
+    for (size_t i = 0; i < inputs.size(); ++i) {
       DepthPrediction& r = results[i];
       r.depth = ToMat(depth[i][0]);
       if (mirror_slot[i] >= 0) {
@@ -395,7 +443,7 @@ absl::StatusOr<std::vector<DepthPrediction>> DepthModel::Predict(
     }
     return results;
   } catch (const std::exception& e) {
-    for (size_t i = 0; i < aligned.size(); ++i) {
+    for (size_t i = 0; i < inputs.size(); ++i) {
       if (VideoStabilizer* s = opt(i).stabilizer) s->AbandonPending();
     }
     return absl::InternalError(absl::StrCat("network forward failed: ", e.what()));

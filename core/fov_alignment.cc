@@ -2,6 +2,8 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
+#include <functional>
 #include <vector>
 
 #include <opencv2/imgproc.hpp>
@@ -134,10 +136,12 @@ std::vector<LinearTap> LinearTaps(int64_t src_len, int dst_len) {
 // INTER_LINEAR's vertical pass over the output rows `taps` (from `first`, `count` of them):
 // horizontal(source_row, buffer) fills one horizontally resampled source row (each computed
 // once: the two in use are kept, as OpenCV keeps them); out(j) is output row j's destination
-// for row_width floats, blended as OpenCV blends them (row0 * w0 + row1 * w1).
-template <typename Horizontal, typename Out>
+// for row_width floats, blended as OpenCV blends them (row0 * w0 + row1 * w1); done(j, row)
+// is called once row j is written there.
+template <typename Horizontal, typename Out, typename Done>
 void VerticalPass(const std::vector<LinearTap>& taps, int64_t first, int64_t count,
-                  size_t row_width, const Horizontal& horizontal, const Out& out) {
+                  size_t row_width, const Horizontal& horizontal, const Out& out,
+                  const Done& done) {
   std::vector<float> row0(row_width), row1(row_width);
   int have0 = -1, have1 = -1;
   for (int64_t j = 0; j < count; ++j) {
@@ -157,8 +161,11 @@ void VerticalPass(const std::vector<LinearTap>& taps, int64_t first, int64_t cou
     }
     float* o = out(j);
     for (size_t i = 0; i < row_width; ++i) o[i] = row0[i] * t.w0 + row1[i] * t.w1;
+    done(j, static_cast<const float*>(o));
   }
 }
+
+constexpr auto kNothingMore = [](int64_t, const float*) {};
 
 }  // namespace
 
@@ -168,8 +175,12 @@ void VerticalPass(const std::vector<LinearTap>& taps, int64_t first, int64_t cou
 // output pixel, so sampling them straight from the 8-bit image (white outside it) gives the
 // same numbers for 564 x 424 x 4 reads: horizontal pass, then vertical, in float, as OpenCV
 // does (HResizeLinear, VResizeLinear).
-absl::StatusOr<cv::Mat> AlignImage(const cv::Mat& image, PixelOrder order,
-                                   const FovAlignment& a) {
+namespace {
+
+// AlignImage's sampling, its rows given to out(y) and done(y, row) (VerticalPass).
+template <typename Out, typename Done>
+absl::Status AlignRows(const cv::Mat& image, PixelOrder order, const FovAlignment& a,
+                       const Out& out_row, const Done& done) {
   if (image.empty() || image.type() != CV_8UC3) {
     return absl::InvalidArgumentError("alignment needs a non-empty 8-bit 3-channel image");
   }
@@ -213,19 +224,78 @@ absl::StatusOr<cv::Mat> AlignImage(const cv::Mat& image, PixelOrder order,
       }
     }
   };
-  cv::Mat out(a.aligned_height, a.aligned_width, CV_32FC3);
-  VerticalPass(ty, 0, a.aligned_height, tx.size() * 3, horizontal,
-               [&](int64_t y) { return out.ptr<float>(static_cast<int>(y)); });
+  VerticalPass(ty, 0, a.aligned_height, tx.size() * 3, horizontal, out_row, done);
+  return absl::OkStatus();
+}
+
+}  // namespace
+
+absl::StatusOr<cv::Mat> AlignImage(const cv::Mat& image, PixelOrder order,
+                                   const FovAlignment& a) {
+  cv::Mat out;
+  if (!image.empty() && image.type() == CV_8UC3) out.create(a.aligned_height, a.aligned_width, CV_32FC3);
+  absl::Status st = AlignRows(
+      image, order, a, [&](int64_t y) { return out.ptr<float>(static_cast<int>(y)); },
+      kNothingMore);
+  if (!st.ok()) return st;
   return out;
+}
+
+void NormalizeRowToChw(const float* rgb, int width, size_t plane, float* out) {
+  float* r = out;
+  float* g = r + plane;
+  float* b = g + plane;
+  for (int x = 0; x < width; ++x) {
+    const float* px = rgb + 3 * x;
+    r[x] = (px[0] - kInputMean[0]) / kInputStd[0];
+    g[x] = (px[1] - kInputMean[1]) / kInputStd[1];
+    b[x] = (px[2] - kInputMean[2]) / kInputStd[2];
+  }
+}
+
+void NormalizeToChw(const cv::Mat& aligned, float* out, bool mirror) {
+  const int h = aligned.rows, w = aligned.cols;
+  const size_t plane = static_cast<size_t>(h) * w;
+  for (int y = 0; y < h; ++y) {
+    const float* row = aligned.ptr<float>(y);
+    float* r = out + static_cast<size_t>(y) * w;
+    if (!mirror) {
+      NormalizeRowToChw(row, w, plane, r);  // AlignImageToInput's normalisation, the same code
+      continue;
+    }
+    float* g = r + plane;
+    float* b = g + plane;
+    for (int x = 0; x < w; ++x) {
+      const float* px = row + 3 * (w - 1 - x);
+      r[x] = (px[0] - kInputMean[0]) / kInputStd[0];
+      g[x] = (px[1] - kInputMean[1]) / kInputStd[1];
+      b[x] = (px[2] - kInputMean[2]) / kInputStd[2];
+    }
+  }
+}
+
+absl::Status AlignImageToInput(const cv::Mat& image, PixelOrder order, const FovAlignment& a,
+                               float* chw) {
+  // One aligned row at a time, normalised into the planes as soon as it is blended: the
+  // values are AlignImage's, stored as floats before the normalisation reads them, so the
+  // input is bit for bit NormalizeToChw(AlignImage(...)).
+  std::vector<float> row(static_cast<size_t>(a.aligned_width) * 3);
+  const size_t plane = static_cast<size_t>(a.aligned_width) * a.aligned_height;
+  return AlignRows(
+      image, order, a, [&](int64_t) { return row.data(); },
+      [&](int64_t y, const float* rgb) {
+        NormalizeRowToChw(rgb, a.aligned_width, plane,
+                          chw + static_cast<size_t>(y) * a.aligned_width);
+      });
 }
 
 // The same direct sampling the other way: only the image's valid region of the resized map is
 // computed, never the whole window.
-cv::Mat MapToOriginal(const cv::Mat& aligned_depth, const FovAlignment& a) {
-  cv::Mat out = cv::Mat::zeros(a.image_height, a.image_width, CV_32F);
+void MapToOriginalRows(const cv::Mat& aligned_depth, const FovAlignment& a,
+                       const std::function<void(int64_t y, const float* values)>& sink) {
   const PixelRect& src = a.source;
   const PixelRect in = a.valid_region();
-  if (in.empty()) return out;
+  if (in.empty()) return;
   CV_Assert(aligned_depth.type() == CV_32F);
   const std::vector<LinearTap> tx = LinearTaps(aligned_depth.cols, static_cast<int>(src.width));
   const std::vector<LinearTap> ty = LinearTaps(aligned_depth.rows, static_cast<int>(src.height));
@@ -238,8 +308,17 @@ cv::Mat MapToOriginal(const cv::Mat& aligned_depth, const FovAlignment& a) {
       b[i] = p[t.i0] * t.w0 + p[t.i1] * t.w1;
     }
   };
-  VerticalPass(ty, v0, in.height, static_cast<size_t>(w), horizontal, [&](int64_t j) {
-    return out.ptr<float>(static_cast<int>(in.y + j)) + in.x;
+  std::vector<float> row(static_cast<size_t>(w));
+  VerticalPass(
+      ty, v0, in.height, static_cast<size_t>(w), horizontal, [&](int64_t) { return row.data(); },
+      [&](int64_t j, const float* values) { sink(in.y + j, values); });
+}
+
+cv::Mat MapToOriginal(const cv::Mat& aligned_depth, const FovAlignment& a) {
+  cv::Mat out = cv::Mat::zeros(a.image_height, a.image_width, CV_32F);
+  const int64_t x0 = a.valid_region().x, w = a.valid_region().width;
+  MapToOriginalRows(aligned_depth, a, [&](int64_t y, const float* values) {
+    std::memcpy(out.ptr<float>(static_cast<int>(y)) + x0, values, sizeof(float) * w);
   });
   return out;
 }

@@ -129,7 +129,27 @@ absl::StatusOr<ImageHeader> ReadImageHeader(absl::string_view bytes) {
       absl::BytesToHexString(bytes.substr(0, 8)), ")"));
 }
 
-absl::StatusOr<cv::Mat> DecodeImage(absl::string_view bytes, int64_t max_pixels) {
+namespace {
+
+// Writes (check = false) or compares (check = true: whether the row still holds it) the same
+// pseudo-random bytes over a row.
+bool MarkRow(uint8_t* row, int bytes, bool check) {
+  uint32_t x = 0x9e3779b9u;
+  for (int i = 0; i < bytes; ++i) {
+    x = x * 1664525u + 1013904223u;
+    const uint8_t v = static_cast<uint8_t>(x >> 24);
+    if (!check) {
+      row[i] = v;
+    } else if (row[i] != v) {
+      return false;
+    }
+  }
+  return true;
+}
+
+}  // namespace
+
+absl::StatusOr<cv::Mat> DecodeImage(absl::string_view bytes, int64_t max_pixels, cv::Mat* reuse) {
   auto header = ReadImageHeader(bytes);
   if (!header.ok()) return header.status();
   const int64_t pixels = static_cast<int64_t>(header->width) * header->height;
@@ -144,17 +164,38 @@ absl::StatusOr<cv::Mat> DecodeImage(absl::string_view bytes, int64_t max_pixels)
   if (header->codec == ImageCodec::kPng && !PngHasEndChunk(bytes)) {
     return absl::InvalidArgumentError("truncated PNG: no IEND chunk");
   }
+  // TRAP: imdecode(buf, flags, dst) returns *dst untouched when the decoder cannot read the
+  // header (OpenCV's imdecode_ gives up before Mat::create). With a reused buffer that is the
+  // previous frame's image, which would be answered as this frame's: a corrupt PNG did exactly
+  // that (ServiceTest.EveryBadInputFailsAloneAndTheNextFrameSucceeds). So a buffer of another
+  // size is dropped first (a failure then leaves it empty), and a buffer of this size gets a
+  // pseudo-random last row that a decode overwrites and no image repeats by chance: still
+  // there afterwards means nothing was decoded.
+  bool marked = false;
+  if (reuse != nullptr && !reuse->empty()) {
+    if (reuse->cols != header->width || reuse->rows != header->height ||
+        reuse->type() != CV_8UC3) {
+      reuse->release();
+    } else {
+      MarkRow(reuse->ptr<uint8_t>(reuse->rows - 1), reuse->cols * 3, /*check=*/false);
+      marked = true;
+    }
+  }
   cv::Mat image;
   try {
-    // imdecode takes a non-const Mat header; it only reads from it.
+    // imdecode takes a non-const Mat header; it only reads from it. With dst it decodes into
+    // dst (Mat::create: the memory stays when size and type match).
     cv::Mat buf(1, static_cast<int>(bytes.size()), CV_8U,
                 const_cast<char*>(bytes.data()));
-    image = cv::imdecode(buf, cv::IMREAD_COLOR | cv::IMREAD_IGNORE_ORIENTATION);
+    image = cv::imdecode(buf, cv::IMREAD_COLOR | cv::IMREAD_IGNORE_ORIENTATION, reuse);
   } catch (const cv::Exception& e) {
     return absl::InvalidArgumentError(absl::StrCat("corrupt ", ImageCodecName(header->codec),
                                                    ": ", e.what()));
   }
-  if (image.empty()) {
+  if (image.empty() ||
+      (marked && image.type() == CV_8UC3 && image.rows == header->height &&
+       image.cols == header->width &&
+       MarkRow(image.ptr<uint8_t>(image.rows - 1), image.cols * 3, /*check=*/true))) {
     return absl::InvalidArgumentError(
         absl::StrCat("corrupt or truncated ", ImageCodecName(header->codec), ": decoding failed"));
   }

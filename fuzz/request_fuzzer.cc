@@ -56,8 +56,8 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     FUZZ_CHECK(again.ok() && *again == *stabilizer);
   }
 
-  auto frame = server::PrepareFrame(request, kMaxFramePixels, kFuzzAlignedWidth, kFuzzAlignedHeight,
-                                    kMaxMessageBytes);
+  static InputPool inputs(kFuzzAlignedWidth, kFuzzAlignedHeight);
+  auto frame = server::PrepareFrame(request, kMaxFramePixels, inputs, kMaxMessageBytes);
   if (!frame.ok()) {
     FuzzLog("request", frame.status());
     FUZZ_CHECK(frame.status().code() == absl::StatusCode::kInvalidArgument ||
@@ -65,8 +65,9 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     FUZZ_CHECK(!frame.status().message().empty());
     return 0;
   }
-  FUZZ_CHECK(frame->aligned.cols == kFuzzAlignedWidth && frame->aligned.rows == kFuzzAlignedHeight);
-  FUZZ_CHECK(frame->aligned.type() == CV_32FC3);
+  FUZZ_CHECK(frame->input.width() == kFuzzAlignedWidth &&
+             frame->input.height() == kFuzzAlignedHeight);
+  FUZZ_CHECK(frame->aligned.empty());  // kept only for a stabilised stream
   FUZZ_CHECK(frame->intrinsics.cx.has_value() && frame->intrinsics.cy.has_value());
 
   // The network's part, faked: a constant depth on the aligned grid, 4 range domains, 64 bins

@@ -130,10 +130,12 @@ void ServiceCore::Preprocess(const std::shared_ptr<FrameState>& frame) {
     SM4DEPTH_FAULT_POINT(kDecode, frame->stream_id());
     const SteadyTime t0 = clock_.Now();
     const std::shared_ptr<DepthModel> m = model();
-    const int w = m ? m->info().input_width : kAlignedWidth;
-    const int h = m ? m->info().input_height : kAlignedHeight;
-    auto prepared =
-        PrepareFrame(frame->request, limits_.max_frame_pixels, w, h, limits_.max_message_bytes);
+    // Aligned into a buffer of the model's pool (its input size, pinned on CUDA); the frame
+    // would fail at the network without a model, so it fails here.
+    auto prepared = m ? PrepareFrame(frame->request, limits_.max_frame_pixels, m->inputs(),
+                                     limits_.max_message_bytes,
+                                     /*keep_aligned=*/frame->stabilizer != nullptr)
+                      : absl::StatusOr<PreparedFrame>(absl::UnavailableError("no model installed"));
     frame->preprocess_us = Micros(clock_.Now() - t0);
     metrics_->preprocess_seconds.Observe(frame->preprocess_us * 1e-6);
     if (!prepared.ok()) {
@@ -142,7 +144,7 @@ void ServiceCore::Preprocess(const std::shared_ptr<FrameState>& frame) {
       return;
     }
     frame->prepared = std::move(*prepared);
-    // The aligned copy is all the network needs: drop the image bytes now.
+    // The aligned input is all the network needs: drop the image bytes now.
     frame->request.clear_encoded();
     frame->request.clear_raw();
     scheduler_.MarkReady(frame);
@@ -161,23 +163,24 @@ void ServiceCore::OnFrameEnded(const FramePtr& f, const absl::Status& reason) {
 
 void ServiceCore::Execute(Batch batch) {
   std::vector<std::shared_ptr<FrameState>> frames;
-  std::vector<cv::Mat> images;
+  std::vector<InputBuffer> images;
   std::vector<PredictOptions> options;
   for (const FramePtr& f : batch.frames) {
     auto frame = std::static_pointer_cast<FrameState>(f);
     frames.push_back(frame);
-    images.push_back(frame->prepared.aligned);
+    images.push_back(frame->prepared.input);
     PredictOptions o;
     o.flip_tta = frame->request.flip_tta();
     o.stabilizer = frame->stabilizer.get();
     o.timestamp_us = frame->timestamp_us;
+    o.stabilizer_image = frame->prepared.aligned;
     options.push_back(o);
   }
   for (const auto& frame : frames) SM4DEPTH_FAULT_POINT(kRun, frame->stream_id());
   const std::shared_ptr<DepthModel> m = model();
   const SteadyTime t0 = clock_.Now();
   absl::StatusOr<std::vector<DepthPrediction>> predictions =
-      m ? m->Predict(images, options) : absl::UnavailableError("no model installed");
+      m ? m->PredictInputs(images, options) : absl::UnavailableError("no model installed");
   const int64_t inference_us = Micros(clock_.Now() - t0);
   images.clear();
   metrics_->batches.Add();
@@ -187,6 +190,7 @@ void ServiceCore::Execute(Batch batch) {
     const std::shared_ptr<FrameState>& frame = frames[i];
     frame->inference_us = inference_us;
     frame->batch_size = static_cast<uint32_t>(frames.size());
+    frame->prepared.input = InputBuffer();  // back to the pool for the next frame
     frame->prepared.aligned.release();
     metrics_->queue_seconds.Observe(Micros(frame->dispatched_at() - frame->queued_at()) * 1e-6);
     if (!predictions.ok()) {

@@ -112,8 +112,9 @@ absl::Status CheckAnswerFits(const v1::DepthRequest& request, int64_t max_frame_
 }  // namespace
 
 absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
-                                           int64_t max_frame_pixels, int aligned_width,
-                                           int aligned_height, int64_t max_message_bytes) {
+                                           int64_t max_frame_pixels, InputPool& inputs,
+                                           int64_t max_message_bytes, bool keep_aligned) {
+  const int aligned_width = inputs.width(), aligned_height = inputs.height();
   if (!v1::DepthEncoding_IsValid(request.depth_encoding())) {
     return absl::InvalidArgumentError(
         absl::StrCat("unknown depth_encoding value ", request.depth_encoding()));
@@ -143,7 +144,12 @@ absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
   PixelOrder order = PixelOrder::kBgr;
   switch (request.image_case()) {
     case v1::DepthRequest::kEncoded: {
-      auto decoded = DecodeImage(request.encoded(), max_frame_pixels);
+      // Decoded into this thread's buffer, reused while frames keep their size: a stream of
+      // JPEGs allocates no image-sized memory per frame. Only the aligned input outlives this
+      // call. Above 4K UHD the buffer is let go rather than held for good.
+      thread_local cv::Mat decode_buffer;
+      auto decoded = DecodeImage(request.encoded(), max_frame_pixels, &decode_buffer);
+      if (decode_buffer.total() > int64_t{3840} * 2160) decode_buffer.release();
       if (!decoded.ok()) return decoded.status();
       image = std::move(*decoded);
       break;
@@ -165,9 +171,16 @@ absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
     out.intrinsics.cx = image.cols / 2.0;
     out.intrinsics.cy = image.rows / 2.0;
   }
-  auto aligned = AlignImage(image, order, out.alignment);
-  if (!aligned.ok()) return aligned.status();
-  out.aligned = std::move(*aligned);
+  out.input = inputs.Acquire();
+  if (keep_aligned) {
+    auto aligned = AlignImage(image, order, out.alignment);
+    if (!aligned.ok()) return aligned.status();
+    out.aligned = std::move(*aligned);
+    NormalizeToChw(out.aligned, out.input.data());
+  } else if (absl::Status st = AlignImageToInput(image, order, out.alignment, out.input.data());
+             !st.ok()) {
+    return st;
+  }
   return out;
 }
 
@@ -178,13 +191,20 @@ void FillDepthResponse(const DepthPrediction& prediction, const PreparedFrame& f
   const FovAlignment& a = frame.alignment;
   v1::DepthMap* depth = response->mutable_depth();
   const bool aligned = request.output_frame() == v1::ALIGNED;
-  cv::Mat map = aligned ? prediction.depth : MapToOriginal(prediction.depth, a);
   const DepthEncoding encoding = ToEncoding(request.depth_encoding());
-  depth->set_width(static_cast<uint32_t>(map.cols));
-  depth->set_height(static_cast<uint32_t>(map.rows));
   depth->set_encoding(request.depth_encoding());
   depth->set_frame(request.output_frame());
-  depth->set_data(EncodeDepth(map, encoding));
+  // Encoded straight into the response's bytes: on the ORIGINAL grid row by row, without an
+  // image-sized float map in between.
+  if (aligned) {
+    depth->set_width(static_cast<uint32_t>(prediction.depth.cols));
+    depth->set_height(static_cast<uint32_t>(prediction.depth.rows));
+    EncodeDepthInto(prediction.depth, encoding, depth->mutable_data());
+  } else {
+    depth->set_width(static_cast<uint32_t>(a.image_width));
+    depth->set_height(static_cast<uint32_t>(a.image_height));
+    EncodeDepthOnOriginal(prediction.depth, a, encoding, depth->mutable_data());
+  }
   v1::Intrinsics* k = depth->mutable_intrinsics();
   PinholeIntrinsics grid;
   if (aligned) {

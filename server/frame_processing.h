@@ -14,24 +14,33 @@
 #include "absl/status/statusor.h"
 #include "sm4depth/depth_model.h"
 #include "sm4depth/fov_alignment.h"
+#include "sm4depth/model_input.h"
 #include "sm4depth/video_stabilizer.h"
 #include "sm4depth/v1/depth_service.pb.h"
 
 namespace sm4depth::server {
 
 struct PreparedFrame {
-  cv::Mat aligned;  // CV_32FC3 RGB in [0, 1] at the network's input size
+  // The network's input, sampled straight from the request's pixels (AlignImageToInput) into
+  // a buffer of the pool: the one pass between the received bytes and the network.
+  InputBuffer input;
+  cv::Mat aligned;  // CV_32FC3 RGB in [0, 1] at the input size: only with keep_aligned
   FovAlignment alignment;
   Intrinsics intrinsics;  // with the principal point resolved
 };
 
-// Every check a frame must pass, then decode and align. INVALID_ARGUMENT names the problem;
-// RESOURCE_EXHAUSTED for images over the pixel limit, and for a frame whose answer would not
-// fit in `max_message_bytes` (0: no message limit, in process); both from the image header,
-// before decoding allocates or the network runs.
+// Every check a frame must pass, then decode and align into a buffer of `inputs` (whose size
+// is the network's input size). INVALID_ARGUMENT names the problem; RESOURCE_EXHAUSTED for
+// images over the pixel limit, and for a frame whose answer would not fit in
+// `max_message_bytes` (0: no message limit, in process); both from the image header, before
+// decoding allocates or the network runs. keep_aligned: also the aligned RGB image, which a
+// stabiliser looks at (PredictOptions::stabilizer_image).
+// A raw image is read where it lies in the request; an encoded one is decoded into a buffer
+// the calling thread keeps for its next frame of the same size (frames up to 3840 x 2160).
 absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
-                                           int64_t max_frame_pixels, int aligned_width,
-                                           int aligned_height, int64_t max_message_bytes = 0);
+                                           int64_t max_frame_pixels, InputPool& inputs,
+                                           int64_t max_message_bytes = 0,
+                                           bool keep_aligned = false);
 
 // The bytes of the answer beside its depth map (range-domain probabilities, bin centres,
 // timings, alignment, field tags), bounded from above.

@@ -78,6 +78,10 @@ add_dependencies(cli_test sm4depth)
   # TLS, mTLS, rotation, tokens and the connection limits (certificates from openssl).
   sm4depth_test(security_test security_test.cc)
   target_link_libraries(security_test PRIVATE sm4depth_service_test_support sm4depth_client)
+  # The pixels' way in and out (one pass, no frame-sized allocation in the steady state),
+  # counted by the test's own malloc: the binary must not link jemalloc.
+  sm4depth_test(input_path_test input_path_test.cc)
+  target_link_libraries(input_path_test PRIVATE sm4depth_service_test_support)
 # White-box: builds the published layouts with LibTorch and runs the shape inference on them.
 sm4depth_test(variant_inference_test variant_inference_test.cc)
 target_include_directories(variant_inference_test PRIVATE ${PROJECT_SOURCE_DIR}/core)

@@ -1,5 +1,9 @@
 #include "sm4depth/fov_alignment.h"
 
+#include <cstring>
+#include <string>
+#include <vector>
+
 #include <gtest/gtest.h>
 
 #include <opencv2/imgproc.hpp>
@@ -8,6 +12,8 @@
 #include <limits>
 
 #include <opencv2/core.hpp>
+
+#include "sm4depth/depth_encoding.h"
 
 namespace sm4depth {
 namespace {
@@ -243,12 +249,41 @@ TEST(FovAlignment, DirectSamplingEqualsResizingTheWholeWindow) {
       // At most an ulp apart (OpenCV's vector paths round some sums differently).
       EXPECT_LE(MaxAbs(*fast, CanvasAlign(img, order, *a)), 2e-7)
           << c.w << "x" << c.h << " fx " << c.k.fx;
+      // The service's path, straight into the network's input: the same bits as aligning,
+      // then normalising.
+      const size_t n = size_t{3} * kAlignedWidth * kAlignedHeight;
+      std::vector<float> two_passes(n), one_pass(n, -1.0f);
+      NormalizeToChw(*fast, two_passes.data());
+      ASSERT_TRUE(AlignImageToInput(img, order, *a, one_pass.data()).ok());
+      EXPECT_EQ(std::memcmp(two_passes.data(), one_pass.data(), n * sizeof(float)), 0)
+          << c.w << "x" << c.h << " fx " << c.k.fx;
     }
     cv::Mat depth(kAlignedHeight, kAlignedWidth, CV_32F);
     rng.fill(depth, cv::RNG::UNIFORM, 0.5f, 80.0f);
-    EXPECT_LE(MaxAbs(MapToOriginal(depth, *a), CanvasToOriginal(depth, *a)), 1e-5)
+    depth.at<float>(7, 9) = 0;  // an invalid pixel, and one past every encoding's range
+    depth.at<float>(100, 200) = 1e6f;
+    const cv::Mat original = MapToOriginal(depth, *a);
+    EXPECT_LE(MaxAbs(original, CanvasToOriginal(depth, *a)), 1e-5)
         << c.w << "x" << c.h << " fx " << c.k.fx << " (metres)";
+    // The answer's bytes encoded row by row from the aligned map: the same as encoding the
+    // map put back on the image grid.
+    for (DepthEncoding e : {DepthEncoding::kFloat32, DepthEncoding::kFloat16,
+                            DepthEncoding::kUint16Mm}) {
+      std::string direct = "stale bytes from an earlier answer";
+      EncodeDepthOnOriginal(depth, *a, e, &direct);
+      EXPECT_TRUE(direct == EncodeDepth(original, e))
+          << c.w << "x" << c.h << " fx " << c.k.fx << " " << DepthEncodingName(e);
+    }
   }
+}
+
+TEST(FovAlignment, AlignImageToInputRefusesWhatAlignImageRefuses) {
+  auto a = ComputeFovAlignment(640, 480, Intrinsics(500, 500));
+  ASSERT_TRUE(a.ok());
+  std::vector<float> input(size_t{3} * kAlignedWidth * kAlignedHeight);
+  EXPECT_FALSE(AlignImageToInput(cv::Mat(479, 640, CV_8UC3), PixelOrder::kBgr, *a, input.data()).ok());
+  EXPECT_FALSE(AlignImageToInput(cv::Mat(480, 640, CV_8UC1), PixelOrder::kBgr, *a, input.data()).ok());
+  EXPECT_FALSE(AlignImageToInput(cv::Mat(), PixelOrder::kBgr, *a, input.data()).ok());
 }
 
 }  // namespace

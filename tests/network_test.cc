@@ -3,8 +3,10 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstring>
 
 #include <opencv2/core.hpp>
+#include <opencv2/imgproc.hpp>
 
 #include "sm4depth/depth_model.h"
 #include "sm4depth/network_config.h"
@@ -150,6 +152,58 @@ TEST(ModelOptionsErrors, UnknownDeviceMissingCudaAndHalfPrecision) {
             absl::StatusCode::kInvalidArgument);
   EXPECT_FALSE(DepthModel::CreateRandom("tiny:notanumber", ModelOptions{}).ok());
   EXPECT_FALSE(DepthModel::CreateRandom("huge07", ModelOptions{}).ok());
+}
+
+// The service's way in: inputs aligned straight into the model's buffers. A batch of one runs
+// on the buffer itself, larger batches and flip-TTA mirrors are gathered: the same results.
+TEST(PredictInputs, BufferedInputsGiveWhatAlignedImagesGive) {
+  auto m = Tiny();
+  const std::vector<cv::Mat> imgs = {RandomImage(3), RandomImage(4)};
+  auto input = [&](const cv::Mat& img, bool mirror = false) {
+    InputBuffer b = m->inputs().Acquire();
+    NormalizeToChw(img, b.data(), mirror);
+    return b;
+  };
+  auto same = [](const cv::Mat& a, const cv::Mat& b) {
+    return a.size() == b.size() && std::memcmp(a.data, b.data, a.total() * sizeof(float)) == 0;
+  };
+  // Batch of one, no copy: bit for bit the single run over the aligned image.
+  auto single = m->PredictInputs({input(imgs[0])});
+  auto reference = m->Predict({imgs[0]});
+  ASSERT_TRUE(single.ok() && reference.ok());
+  EXPECT_TRUE(same((*single)[0].depth, (*reference)[0].depth));
+  EXPECT_EQ((*single)[0].range_domain_probabilities, (*reference)[0].range_domain_probabilities);
+  // Flip-TTA: the mirror is made from the input buffer; it must be the mirrored image's input.
+  PredictOptions flip;
+  flip.flip_tta = true;
+  auto fused = m->PredictInputs({input(imgs[1])}, {flip});
+  auto plain = m->PredictInputs({input(imgs[1]), input(imgs[1], /*mirror=*/true)});
+  ASSERT_TRUE(fused.ok() && plain.ok());
+  cv::Mat back;
+  cv::flip((*plain)[1].depth, back, 1);
+  EXPECT_TRUE(same((*fused)[0].depth, FuseFlipTta((*plain)[0].depth, back)));
+  // A batch of two, gathered, twice (the gathered tensor is reused): as the batch of images.
+  for (int round = 0; round < 2; ++round) {
+    auto two = m->PredictInputs({input(imgs[0]), input(imgs[1])});
+    auto two_images = m->Predict(imgs);
+    ASSERT_TRUE(two.ok() && two_images.ok());
+    for (int i = 0; i < 2; ++i) EXPECT_TRUE(same((*two)[i].depth, (*two_images)[i].depth)) << i;
+  }
+  // The inputs are the caller's: running does not change them.
+  InputBuffer kept = input(imgs[0]);
+  std::vector<float> copy(kept.data(), kept.data() + kept.size());
+  ASSERT_TRUE(m->PredictInputs({kept}, {flip}).ok());
+  EXPECT_EQ(std::memcmp(copy.data(), kept.data(), copy.size() * sizeof(float)), 0);
+}
+
+TEST(PredictInputs, RefusesBuffersOfAnotherSize) {
+  auto m = Tiny();
+  InputPool other(kAlignedWidth, kAlignedHeight - 32);
+  auto r = m->PredictInputs({other.Acquire()});
+  EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(r.status().message().find("564x392"), std::string::npos) << r.status();
+  EXPECT_FALSE(m->PredictInputs({InputBuffer()}).ok());
+  EXPECT_FALSE(m->PredictInputs({m->inputs().Acquire()}, {PredictOptions{}, PredictOptions{}}).ok());
 }
 
 TEST(Predict, RejectsWrongImageTypeOrSize) {

@@ -2,6 +2,7 @@
 // authors' torch.save layout and as safetensors, must reproduce the float64 reference outputs.
 #include <gtest/gtest.h>
 
+#include <cstring>
 #include <iostream>
 #include <map>
 #include <memory>
@@ -72,6 +73,13 @@ TEST(FixtureAlignment, AloeMatchesReferenceRectangleAndPixels) {
   double in_diff = MaxAbsDiff(input.data(), ref_input.data(), input.size());
   std::cout << "  normalised input max abs diff " << in_diff << "\n";
   EXPECT_LE(in_diff, kMaxAbsImage);
+
+  // The service's one pass from the image to the input (no aligned image between): the same
+  // bits as the two passes above.
+  std::vector<float> direct(input.size(), -1.0f);
+  ASSERT_TRUE(AlignImageToInput(*image, PixelOrder::kBgr, *a, direct.data()).ok());
+  EXPECT_EQ(std::memcmp(direct.data(), input.data(), input.size() * sizeof(float)), 0);
+  EXPECT_LE(MaxAbsDiff(direct.data(), ref_input.data(), direct.size()), kMaxAbsImage);
 }
 
 TEST(FixtureAlignment, BaboonPadsWhiteOnEverySide) {

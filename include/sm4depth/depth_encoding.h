@@ -11,6 +11,7 @@
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"
+#include "sm4depth/fov_alignment.h"
 
 namespace sm4depth {
 
@@ -24,6 +25,13 @@ int DepthEncodingBytesPerPixel(DepthEncoding e);
 
 // Row-major little-endian bytes of the map.
 std::string EncodeDepth(const cv::Mat& depth_m, DepthEncoding encoding);
+// The same bytes written into *out (its capacity reused): EncodeDepth(depth_m, encoding).
+void EncodeDepthInto(const cv::Mat& depth_m, DepthEncoding encoding, std::string* out);
+// EncodeDepth(MapToOriginal(aligned_depth, alignment), encoding), bit for bit, without the
+// image-sized float map: each row of the image grid is sampled and encoded straight into
+// *out (a response's bytes).
+void EncodeDepthOnOriginal(const cv::Mat& aligned_depth, const FovAlignment& alignment,
+                           DepthEncoding encoding, std::string* out);
 // The inverse: a CV_32F map in metres. Errors when the byte count disagrees with the size.
 absl::StatusOr<cv::Mat> DecodeDepth(absl::string_view bytes, int width, int height,
                                     DepthEncoding encoding);

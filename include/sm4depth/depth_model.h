@@ -16,6 +16,7 @@
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"
 #include "sm4depth/fov_alignment.h"
+#include "sm4depth/model_input.h"
 #include "sm4depth/network_config.h"
 #include "sm4depth/video_stabilizer.h"
 
@@ -80,6 +81,10 @@ struct PredictOptions {
   // stabiliser is used on the calling thread only.
   VideoStabilizer* stabilizer = nullptr;
   int64_t timestamp_us = 0;  // for the stabiliser's gap test (<= 0: unknown)
+  // The aligned RGB image (CV_32FC3) the stabiliser's motion and histogram tests look at.
+  // Predict over aligned images fills it in; over InputBuffers, a stabilised frame brings it
+  // (without it the stabiliser sees no image: no motion test, no histogram test).
+  cv::Mat stabilizer_image;
 };
 
 struct DepthPrediction {
@@ -112,6 +117,14 @@ class DepthModel {
   // options: one per image, or empty for defaults.
   absl::StatusOr<std::vector<DepthPrediction>> Predict(
       const std::vector<cv::Mat>& aligned, const std::vector<PredictOptions>& options = {});
+  // The same over inputs already in the network's layout (AlignImageToInput into buffers from
+  // inputs()): a batch of one without flip-TTA runs on the buffer as it is; larger batches
+  // and mirrors are gathered into one batch tensor the model keeps and reuses.
+  absl::StatusOr<std::vector<DepthPrediction>> PredictInputs(
+      const std::vector<InputBuffer>& inputs, const std::vector<PredictOptions>& options = {});
+  // Buffers of the input size for Predict (page-locked host memory when the model is on CUDA).
+  // Thread-safe: the service's preparation pool fills them while the device thread runs.
+  InputPool& inputs();
   // Runs every batch size from 1 to max_batch_size once, so first requests are not slow.
   absl::Status Warmup(int max_batch_size);
 
@@ -122,9 +135,6 @@ class DepthModel {
   std::unique_ptr<Impl> impl_;
 };
 
-// The network's input for one aligned image: 3 planes of H x W, ImageNet mean/std normalised.
-// With mirror, columns are reversed (the flip-TTA pass).
-void NormalizeToChw(const cv::Mat& aligned_rgb, float* out, bool mirror = false);
 
 // Flip-TTA fusion (MODEL.md): d is the plain pass, d_flipped_back the mirrored pass flipped back.
 cv::Mat FuseFlipTta(const cv::Mat& d, const cv::Mat& d_flipped_back);

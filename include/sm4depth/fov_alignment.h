@@ -4,7 +4,9 @@
 #ifndef SM4DEPTH_FOV_ALIGNMENT_H_
 #define SM4DEPTH_FOV_ALIGNMENT_H_
 
+#include <cstddef>
 #include <cstdint>
+#include <functional>
 #include <optional>
 
 #include <opencv2/core/mat.hpp>
@@ -93,9 +95,32 @@ enum class PixelOrder { kRgb, kBgr };
 absl::StatusOr<cv::Mat> AlignImage(const cv::Mat& image, PixelOrder order,
                                    const FovAlignment& alignment);
 
+// The network's input normalisation: ImageNet's mean and standard deviation, R, G, B.
+inline constexpr float kInputMean[3] = {0.485f, 0.456f, 0.406f};
+inline constexpr float kInputStd[3] = {0.229f, 0.224f, 0.225f};
+
+// One aligned RGB row (width x 3 floats) normalised into the network's planes: out[x] (R),
+// out[plane + x] (G), out[2 plane + x] (B), each (value - mean) / std.
+void NormalizeRowToChw(const float* rgb, int width, size_t plane, float* out);
+
+// The network's input for one aligned image: 3 planes of H x W, ImageNet mean/std normalised.
+// With mirror, columns are reversed (the flip-TTA pass).
+void NormalizeToChw(const cv::Mat& aligned_rgb, float* out, bool mirror = false);
+
+// AlignImage and the normalisation in one pass, straight into the network's input: 3 planes
+// of aligned_height x aligned_width floats at chw (an InputBuffer, model_input.h). Bit for bit
+// NormalizeToChw(AlignImage(...)), without the aligned image in between. Errors as AlignImage.
+absl::Status AlignImageToInput(const cv::Mat& image, PixelOrder order,
+                               const FovAlignment& alignment, float* chw);
+
 // Puts an aligned map (CV_32F, aligned size) back on the image grid: resized to the
 // rectangle (INTER_LINEAR), placed at its origin, 0 where the rectangle does not reach.
 cv::Mat MapToOriginal(const cv::Mat& aligned_depth, const FovAlignment& alignment);
+// MapToOriginal's rows one at a time, without the image-sized map: sink(y, values) for each
+// image row y of valid_region(), values being its width floats from its left edge (the
+// buffer is reused for the next row). Rows and columns outside the region are not visited.
+void MapToOriginalRows(const cv::Mat& aligned_depth, const FovAlignment& alignment,
+                       const std::function<void(int64_t y, const float* values)>& sink);
 // 255 inside valid_region(), 0 elsewhere (CV_8U, image size).
 cv::Mat ValidityMask(const FovAlignment& alignment);
 // The same in the aligned frame (CV_8U, aligned size): 255 where the aligned pixel is at least

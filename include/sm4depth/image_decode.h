@@ -33,8 +33,10 @@ absl::StatusOr<ImageHeader> ReadImageHeader(absl::string_view bytes);
 // Decodes to 8-bit BGR (CV_8UC3; grey and alpha images are converted, 16-bit PNGs scaled to
 // 8 bits). EXIF orientation is ignored: pixels stay on the grid the intrinsics refer to.
 // Errors: InvalidArgument (not JPEG/PNG, corrupt, truncated) or ResourceExhausted (over the
-// pixel limit), each naming the problem.
-absl::StatusOr<cv::Mat> DecodeImage(absl::string_view bytes, int64_t max_pixels);
+// pixel limit), each naming the problem. With `reuse`, the image is decoded into *reuse (its
+// memory kept when the size matches: no allocation per frame) and the result shares it.
+absl::StatusOr<cv::Mat> DecodeImage(absl::string_view bytes, int64_t max_pixels,
+                                    cv::Mat* reuse = nullptr);
 
 // Reads a file and decodes it as above; NotFound when it does not exist.
 absl::StatusOr<cv::Mat> ReadImageFile(const std::string& path, int64_t max_pixels);

@@ -1,0 +1,270 @@
+// The pixels' way into and out of the network, as the service takes it (issue 12): one pass
+// between the request's bytes and the network's input, and in the steady state no allocation
+// of a frame-sized buffer on the way in, and only the answer's own bytes on the way out.
+//
+// Allocations are counted by this binary's own malloc family, which hands every call on to
+// glibc's and counts, per thread, those of at least kLarge bytes: the input at 564 x 424 is
+// 2.9 MB, a 1920 x 1080 BGR image 6.2 MB, its FLOAT16 depth 4.1 MB; the buffers that stay
+// (taps, one aligned row) are under 16 KB.
+#include <gtest/gtest.h>
+
+#include <malloc.h>
+
+#include <cerrno>
+#include <cstddef>
+#include <cstdint>
+#include <cstring>
+#include <string>
+#include <vector>
+
+#include <opencv2/core.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "frame_processing.h"
+#include "sm4depth/fov_alignment.h"
+#include "sm4depth/image_decode.h"
+#include "sm4depth/model_input.h"
+
+extern "C" {
+void* __libc_malloc(size_t);
+void* __libc_calloc(size_t, size_t);
+void* __libc_realloc(void*, size_t);
+void* __libc_memalign(size_t, size_t);
+}
+
+namespace {
+constexpr size_t kLarge = 256 * 1024;
+thread_local int64_t large_allocations = 0;
+inline void Count(size_t bytes) {
+  if (bytes >= kLarge) ++large_allocations;
+}
+}  // namespace
+
+// Sanitizer builds bring their own allocator: there the counting is off and the test says so.
+#if !defined(__SANITIZE_ADDRESS__) && !defined(__SANITIZE_THREAD__)
+#define SM4DEPTH_COUNTING_MALLOC 1
+extern "C" {
+void* malloc(size_t n) {
+  Count(n);
+  return __libc_malloc(n);
+}
+void* calloc(size_t n, size_t size) {
+  Count(n * size);
+  return __libc_calloc(n, size);
+}
+void* realloc(void* p, size_t n) {
+  Count(n);
+  return __libc_realloc(p, n);
+}
+void* memalign(size_t alignment, size_t n) {
+  Count(n);
+  return __libc_memalign(alignment, n);
+}
+void* aligned_alloc(size_t alignment, size_t n) {
+  Count(n);
+  return __libc_memalign(alignment, n);
+}
+int posix_memalign(void** out, size_t alignment, size_t n) {
+  Count(n);
+  void* p = __libc_memalign(alignment, n);
+  if (p == nullptr) return ENOMEM;
+  *out = p;
+  return 0;
+}
+}
+#endif
+
+namespace sm4depth::server {
+namespace {
+
+struct Camera {
+  const char* name;
+  int width, height;
+  double f;
+};
+// aloe at fx = 3740 pads far past the image; 1920 x 1080 crops inside it; vtest's size.
+constexpr Camera kCameras[] = {
+    {"aloe_fx3740", 1282, 1110, 3740}, {"fhd_fx1000", 1920, 1080, 1000}, {"vtest_fx700", 768, 576, 700}};
+
+cv::Mat Picture(const Camera& c, uint64_t seed) {
+  cv::Mat m(c.height, c.width, CV_8UC3);
+  cv::RNG rng(seed);
+  rng.fill(m, cv::RNG::UNIFORM, 0, 256);
+  cv::GaussianBlur(m, m, cv::Size(9, 9), 3);  // something a JPEG encoder can compress
+  return m;
+}
+
+v1::DepthRequest RawRequest(const cv::Mat& img, double f) {
+  v1::DepthRequest r;
+  v1::RawImage* raw = r.mutable_raw();
+  raw->set_width(img.cols);
+  raw->set_height(img.rows);
+  raw->set_format(v1::BGR8);
+  raw->set_data(std::string(reinterpret_cast<const char*>(img.data), img.total() * 3));
+  r.mutable_intrinsics()->set_fx(f);
+  r.mutable_intrinsics()->set_fy(f);
+  r.set_depth_encoding(v1::FLOAT16);
+  r.set_output_frame(v1::ORIGINAL);
+  return r;
+}
+
+v1::DepthRequest JpegRequest(const cv::Mat& img, double f) {
+  v1::DepthRequest r = RawRequest(img, f);
+  std::vector<uchar> jpeg;
+  EXPECT_TRUE(cv::imencode(".jpg", img, jpeg));
+  r.set_encoded(std::string(jpeg.begin(), jpeg.end()));  // replaces raw (one of)
+  return r;
+}
+
+TEST(InputPool, ReusesWhatIsGivenBackAndHoldsAtMostKeep) {
+  InputPool pool(64, 32, nullptr, /*keep=*/2);
+  const float* first = nullptr;
+  for (int i = 0; i < 10; ++i) {
+    InputBuffer b = pool.Acquire();
+    ASSERT_FALSE(b.empty());
+    EXPECT_EQ(b.width(), 64);
+    EXPECT_EQ(b.height(), 32);
+    EXPECT_EQ(b.size(), size_t{3} * 64 * 32);
+    EXPECT_EQ(reinterpret_cast<uintptr_t>(b.data()) % 64, 0u);
+    if (i == 0) first = b.data();
+    EXPECT_EQ(b.data(), first) << "frame " << i << " got fresh memory";
+  }
+  EXPECT_EQ(pool.allocations(), 1);
+  {
+    std::vector<InputBuffer> held;
+    for (int i = 0; i < 4; ++i) held.push_back(pool.Acquire());
+    EXPECT_EQ(pool.allocations(), 4);  // 1 reused, 3 new
+    InputBuffer copy = held[0];        // copies share the buffer
+    EXPECT_EQ(copy.data(), held[0].data());
+  }
+  // Four given back, two kept: two acquires reuse, the third allocates.
+  std::vector<InputBuffer> again;
+  for (int i = 0; i < 3; ++i) again.push_back(pool.Acquire());
+  EXPECT_EQ(pool.allocations(), 5);
+}
+
+TEST(InputPool, BuffersMayOutliveThePool) {
+  InputBuffer kept;
+  {
+    InputPool pool(8, 8);
+    kept = pool.Acquire();
+    kept.data()[0] = 1.5f;
+  }
+  EXPECT_EQ(kept.data()[0], 1.5f);
+  kept = InputBuffer();  // given back to a pool that is gone: freed, no crash
+  EXPECT_TRUE(kept.empty());
+}
+
+TEST(InputPath, PreparedInputIsAlignThenNormaliseBitForBit) {
+  InputPool pool(kAlignedWidth, kAlignedHeight);
+  for (const Camera& c : kCameras) {
+    const cv::Mat img = Picture(c, 1);
+    auto prepared = PrepareFrame(RawRequest(img, c.f), kDefaultMaxFramePixels, pool);
+    ASSERT_TRUE(prepared.ok()) << prepared.status();
+    EXPECT_TRUE(prepared->aligned.empty());
+    auto aligned = AlignImage(img, PixelOrder::kBgr, prepared->alignment);
+    ASSERT_TRUE(aligned.ok());
+    std::vector<float> expected(prepared->input.size());
+    NormalizeToChw(*aligned, expected.data());
+    EXPECT_EQ(std::memcmp(expected.data(), prepared->input.data(), expected.size() * 4), 0)
+        << c.name;
+    // A stabilised stream also keeps the aligned image, and the same input.
+    auto kept = PrepareFrame(RawRequest(img, c.f), kDefaultMaxFramePixels, pool, 0, true);
+    ASSERT_TRUE(kept.ok());
+    EXPECT_EQ(cv::norm(kept->aligned, *aligned, cv::NORM_INF), 0) << c.name;
+    EXPECT_EQ(std::memcmp(expected.data(), kept->input.data(), expected.size() * 4), 0) << c.name;
+  }
+}
+
+TEST(InputPath, SteadyStateAllocatesNoFrameSizedBufferBesideTheAnswer) {
+#ifndef SM4DEPTH_COUNTING_MALLOC
+  GTEST_SKIP() << "sanitizer build: its allocator cannot be counted here";
+#else
+  // The counter sees what it is there to see: an image-sized buffer, and the aligned image a
+  // stabilised stream keeps (the path every frame took before the one-pass alignment).
+  {
+    const int64_t before = large_allocations;
+    cv::Mat frame(1080, 1920, CV_8UC3);
+    ASSERT_EQ(large_allocations - before, 1);
+    InputPool warm(kAlignedWidth, kAlignedHeight);
+    const v1::DepthRequest r = RawRequest(Picture(kCameras[2], 1), kCameras[2].f);
+    ASSERT_TRUE(PrepareFrame(r, kDefaultMaxFramePixels, warm).ok());
+    const int64_t kept = large_allocations;
+    ASSERT_TRUE(PrepareFrame(r, kDefaultMaxFramePixels, warm, 0, /*keep_aligned=*/true).ok());
+    ASSERT_EQ(large_allocations - kept, 1);
+  }
+  InputPool pool(kAlignedWidth, kAlignedHeight);
+  DepthPrediction prediction;
+  prediction.depth = cv::Mat(kAlignedHeight, kAlignedWidth, CV_32F, cv::Scalar(2.5f));
+  prediction.range_domain_probabilities = {0.25f, 0.25f, 0.25f, 0.25f};
+  const std::vector<double> bounds = {8, 24, 48, 80};
+  for (const Camera& c : kCameras) {
+    for (bool jpeg : {false, true}) {
+      std::vector<v1::DepthRequest> requests;
+      for (int i = 0; i < 6; ++i) {
+        const cv::Mat img = Picture(c, 10 + i);
+        requests.push_back(jpeg ? JpegRequest(img, c.f) : RawRequest(img, c.f));
+      }
+      const std::string what = std::string(c.name) + (jpeg ? " JPEG" : " raw");
+      for (size_t i = 0; i < requests.size(); ++i) {
+        // Two frames in flight, as a stream with a window of 2 has them.
+        std::vector<PreparedFrame> in_flight;
+        const int64_t before = large_allocations;
+        for (size_t j = i; j < i + 2 && j < requests.size(); ++j) {
+          auto p = PrepareFrame(requests[j], kDefaultMaxFramePixels, pool);
+          ASSERT_TRUE(p.ok()) << p.status();
+          in_flight.push_back(std::move(*p));
+        }
+        const int64_t preparing = large_allocations - before;
+        v1::DepthResponse response;
+        const int64_t before_answer = large_allocations;
+        FillDepthResponse(prediction, in_flight[0], requests[i], bounds, &response);
+        const int64_t answering = large_allocations - before_answer;
+        ASSERT_EQ(response.depth().data().size(), size_t{2} * c.width * c.height) << what;
+        if (i < 2) continue;  // the first frames fill the pool and the decoder's buffer
+        EXPECT_EQ(preparing, 0) << what << ", frame " << i
+                                << ": frame-sized allocations while preparing";
+        EXPECT_EQ(answering, 1) << what << ", frame " << i
+                                << ": the answer's bytes and nothing else frame-sized";
+      }
+      EXPECT_LE(pool.allocations(), 3) << what;
+    }
+  }
+#endif
+}
+
+TEST(InputPath, ReusedDecodeBufferGivesTheSamePixels) {
+  const Camera c = kCameras[2];
+  cv::Mat reuse;
+  const void* memory = nullptr;
+  for (int i = 0; i < 3; ++i) {
+    std::vector<uchar> jpeg;
+    ASSERT_TRUE(cv::imencode(".jpg", Picture(c, 20 + i), jpeg));
+    const std::string bytes(jpeg.begin(), jpeg.end());
+    auto fresh = DecodeImage(bytes, kDefaultMaxFramePixels);
+    auto reused = DecodeImage(bytes, kDefaultMaxFramePixels, &reuse);
+    ASSERT_TRUE(fresh.ok() && reused.ok());
+    EXPECT_EQ(cv::norm(*fresh, *reused, cv::NORM_INF), 0);
+    EXPECT_EQ(reused->data, reuse.data);
+    if (i == 0) memory = reuse.data;
+    EXPECT_EQ(reuse.data, memory) << "decode " << i << " allocated afresh";
+  }
+  // A frame whose header the decoder cannot read, after a good one of its size (and after one
+  // of another size): refused, never answered with the previous frame's pixels.
+  for (const Camera& before : {kCameras[2], kCameras[0]}) {
+    std::vector<uchar> good, png;
+    ASSERT_TRUE(cv::imencode(".png", Picture(before, 30), good));
+    ASSERT_TRUE(cv::imencode(".png", Picture(c, 31), png));
+    std::string corrupt(png.begin(), png.end());
+    for (size_t i = 40; i + 20 < corrupt.size(); ++i) corrupt[i] ^= 0x5a;
+    ASSERT_FALSE(DecodeImage(corrupt, kDefaultMaxFramePixels).ok());
+    ASSERT_TRUE(DecodeImage(std::string(good.begin(), good.end()), kDefaultMaxFramePixels, &reuse).ok());
+    auto r = DecodeImage(corrupt, kDefaultMaxFramePixels, &reuse);
+    EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument) << before.name;
+    EXPECT_NE(r.status().message().find("PNG"), std::string::npos) << r.status();
+  }
+}
+
+}  // namespace
+}  // namespace sm4depth::server
