@@ -14,3 +14,7 @@ target_include_directories(profile_forward SYSTEM PRIVATE ${TORCH_INCLUDE_DIRS})
 add_executable(bench_stable_video stable_video.cc)
 target_link_libraries(bench_stable_video PRIVATE sm4depth_embedded opencv_videoio CLI11::CLI11
                       nlohmann_json::nlohmann_json)
+# One in-process stream against the network alone, alternated in one process (issue 12).
+add_executable(bench_one_stream one_stream.cc)
+target_link_libraries(bench_one_stream PRIVATE sm4depth_embedded opencv_videoio CLI11::CLI11
+                      nlohmann_json::nlohmann_json absl::str_format)

@@ -1,9 +1,14 @@
 #!/usr/bin/env bash
 # One stream's throughput as a share of 1 / (the network's time per frame alone), the issue-12
-# target (>= 97 %), measured in alternation: the network alone (bench_forward, batch 1, median
-# of 5), one in-process stream with a window of 2 (sm4depth bench), the network alone again,
-# and so on; each stream is compared with the mean of the two timings around it, so that the
-# machine's drift (10-20 % within minutes here) moves both sides of a round alike.
+# target (>= 97 %), measured in alternation: the network alone (bench_forward, batch 1, the
+# mean of 10 back-to-back forwards), one in-process stream with a window of 2 (sm4depth bench),
+# the network alone again, and so on; each stream is compared with the mean of the two timings
+# around it, so that the machine's drift (10-20 % within minutes here) moves both sides of a
+# round alike.
+# TRAP (protocol): 1 / (network time per frame) is the throughput of forwards run back to back,
+# that is 1 / their MEAN time. The median is lower here (the forward's times are skewed to the
+# right: median 0.541 s, mean 0.557 s over 12 on 2026-12-15), so comparing the stream, which
+# pays every slow forward, with 1 / median understated its share by about 3 %.
 #   bash bench/one_stream_share.sh [ROUNDS (5)] [SECONDS per window (20)] [PRECISION (bf16)]
 # Prints one line per round and the median share over the rounds. Run nothing else meanwhile.
 set -euo pipefail
@@ -13,9 +18,9 @@ bin=build/bin
 for b in bench_forward sm4depth; do
   [ -x "$bin/$b" ] || { echo "one_stream_share: $bin/$b is missing: bash scripts/build.sh" >&2; exit 2; }
 done
-alone() {  # the network alone: bench_forward's batch-1 median of 5, seconds per frame
+alone() {  # the network alone: bench_forward's batch-1 mean of 10, seconds per frame
   "$bin/bench_forward" --benchmark_filter="BM_Forward/$precision/batch:1/" \
-    --benchmark_repetitions=5 2>/dev/null | awk '/_median/ {print $2; exit}'
+    --benchmark_repetitions=10 2>/dev/null | awk '/_mean/ {print $2; exit}'
 }
 shares=()
 before=$(alone)

@@ -155,3 +155,11 @@ add_dependencies(bench_command_test sm4depth sm4depth-server)
 add_test(NAME deploy_manifests
          COMMAND bash ${PROJECT_SOURCE_DIR}/deploy/test-manifests.sh $<TARGET_FILE:sm4depth-server>)
 set_tests_properties(deploy_manifests PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 300)
+
+# Keeps the one-stream benchmark (bench/one_stream.cc) running; not a measurement: one round of
+# two frames on the tiny variant.
+if(TARGET bench_one_stream)
+  add_test(NAME bench_one_stream_runs
+           COMMAND bench_one_stream --rounds 1 --frames 2 --random-weights tiny --precision fp32)
+  set_tests_properties(bench_one_stream_runs PROPERTIES TIMEOUT 300)
+endif()
