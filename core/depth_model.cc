@@ -117,8 +117,10 @@ struct DepthModel::Impl {
 DepthModel::DepthModel(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {
   InputPool::Allocator allocator;
   if (impl_->device.is_cuda()) {
-    // Page-locked host memory from LibTorch's caching host allocator: the copy to the device
-    // is then one asynchronous DMA (and the allocator records the stream that reads it).
+    // Page-locked host memory from LibTorch's host allocator, so that the copy to the device
+    // is one asynchronous DMA. The pool holds each tensor for good: a buffer is reused only
+    // after the Predict that read it has returned (it waits for its results), so no copy is
+    // still in flight. Not run here: no CUDA LibTorch on these machines (docs/PERFORMANCE.md).
     allocator = [](size_t bytes) {
       auto t = torch::empty({static_cast<int64_t>((bytes + 3) / 4)},
                             torch::TensorOptions().dtype(torch::kFloat32).pinned_memory(true));

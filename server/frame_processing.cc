@@ -1,6 +1,7 @@
 #include "frame_processing.h"
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <string>
 #include <utility>
@@ -68,6 +69,25 @@ absl::StatusOr<cv::Mat> RawImageMat(const v1::RawImage& raw, int64_t max_frame_p
 
 std::string Megabytes(int64_t bytes) { return absl::StrFormat("%.1f", bytes / 1e6); }
 
+std::atomic<int64_t> held_decode_buffers{0};
+
+// A preparation thread's decode buffer, reused while frames keep their size; counted while it
+// holds memory (HeldDecodeBuffers), until the thread ends.
+struct DecodeBuffer {
+  cv::Mat image;
+  bool counted = false;
+  void Recount() {
+    if (counted != !image.empty()) {
+      counted = !image.empty();
+      held_decode_buffers.fetch_add(counted ? 1 : -1);
+    }
+  }
+  ~DecodeBuffer() {
+    image.release();
+    Recount();
+  }
+};
+
 // Tried as a new user would: one 7680 x 4320 JPEG asking for FLOAT32 depth on its own grid made
 // a 132 MB answer; gRPC failed the whole stream ("Sent message larger than max") and the good
 // frames behind it were lost. Refused here instead, alone, from the header, saying what fits.
@@ -111,6 +131,8 @@ absl::Status CheckAnswerFits(const v1::DepthRequest& request, int64_t max_frame_
 
 }  // namespace
 
+int64_t HeldDecodeBuffers() { return held_decode_buffers.load(); }
+
 absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
                                            int64_t max_frame_pixels, InputPool& inputs,
                                            int64_t max_message_bytes, bool keep_aligned) {
@@ -147,9 +169,10 @@ absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
       // Decoded into this thread's buffer, reused while frames keep their size: a stream of
       // JPEGs allocates no image-sized memory per frame. Only the aligned input outlives this
       // call. Above 4K UHD the buffer is let go rather than held for good.
-      thread_local cv::Mat decode_buffer;
-      auto decoded = DecodeImage(request.encoded(), max_frame_pixels, &decode_buffer);
-      if (decode_buffer.total() > int64_t{3840} * 2160) decode_buffer.release();
+      thread_local DecodeBuffer buffer;
+      auto decoded = DecodeImage(request.encoded(), max_frame_pixels, &buffer.image);
+      if (buffer.image.total() > int64_t{3840} * 2160) buffer.image.release();
+      buffer.Recount();
       if (!decoded.ok()) return decoded.status();
       image = std::move(*decoded);
       break;

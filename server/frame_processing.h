@@ -42,6 +42,10 @@ absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
                                            int64_t max_message_bytes = 0,
                                            bool keep_aligned = false);
 
+// How many decode buffers PrepareFrame's threads hold for their next frames (one at most per
+// thread that has decoded a JPEG or PNG): what a count of live image buffers must allow for.
+int64_t HeldDecodeBuffers();
+
 // The bytes of the answer beside its depth map (range-domain probabilities, bin centres,
 // timings, alignment, field tags), bounded from above.
 inline constexpr int64_t kAnswerOverheadBytes = 64 * 1024;

@@ -15,6 +15,7 @@
 #include <opencv2/core.hpp>
 
 #include "fault_injection.h"
+#include "frame_processing.h"
 #include "service_test_support.h"
 
 namespace sm4depth::testing {
@@ -154,8 +155,12 @@ class CancellationRace : public ::testing::Test {
     StreamCall warm(channel_, 2, 100);
     ASSERT_TRUE(warm.Join().ok());
     ASSERT_TRUE(WaitFor([&] { return NothingLeaked(*server_); }, 10s));
-    buffers_before_ = Buffers().live();
+    buffers_before_ = LiveImageBuffers();
   }
+
+  // Live cv::Mat buffers, less the decode buffers the preparation threads keep for their next
+  // frames (PrepareFrame: one per thread that has decoded, whichever thread a frame lands on).
+  static int64_t LiveImageBuffers() { return Buffers().live() - server::HeldDecodeBuffers(); }
 
   // The victim was cancelled: CANCELLED for it, nothing left behind, and a new stream works.
   void ExpectCleanAfter(StreamCall& victim) {
@@ -165,8 +170,9 @@ class CancellationRace : public ::testing::Test {
         << server_->metrics().frame_states_released.value() << " released; streams "
         << server_->metrics().stream_states_created.value() << " created, "
         << server_->metrics().stream_states_released.value() << " released";
-    EXPECT_TRUE(WaitFor([&] { return Buffers().live() == buffers_before_; }, 10s))
-        << Buffers().live() - buffers_before_ << " image buffers not freed";
+    EXPECT_TRUE(WaitFor([&] { return LiveImageBuffers() == buffers_before_; }, 10s))
+        << LiveImageBuffers() - buffers_before_ << " image buffers not freed ("
+        << server::HeldDecodeBuffers() << " held for decoding, not counted)";
     StreamCall after(channel_, 2, 300);
     EXPECT_TRUE(after.Join().ok());
     EXPECT_EQ(after.answered(), 2);

@@ -15,6 +15,7 @@
 #include <cstdint>
 #include <cstring>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include <opencv2/core.hpp>
@@ -232,6 +233,24 @@ TEST(InputPath, SteadyStateAllocatesNoFrameSizedBufferBesideTheAnswer) {
     }
   }
 #endif
+}
+
+TEST(InputPath, EachDecodingThreadHoldsOneBufferUntilItEnds) {
+  InputPool pool(kAlignedWidth, kAlignedHeight);
+  const v1::DepthRequest jpeg = JpegRequest(Picture(kCameras[2], 40), kCameras[2].f);
+  const v1::DepthRequest raw = RawRequest(Picture(kCameras[2], 41), kCameras[2].f);
+  const int64_t before = HeldDecodeBuffers();
+  int64_t during = -1, after_raw = -1;
+  std::thread t([&] {
+    ASSERT_TRUE(PrepareFrame(raw, kDefaultMaxFramePixels, pool).ok());
+    after_raw = HeldDecodeBuffers();  // raw frames are read in place: nothing held
+    for (int i = 0; i < 3; ++i) ASSERT_TRUE(PrepareFrame(jpeg, kDefaultMaxFramePixels, pool).ok());
+    during = HeldDecodeBuffers();
+  });
+  t.join();
+  EXPECT_EQ(after_raw, before);
+  EXPECT_EQ(during, before + 1);
+  EXPECT_EQ(HeldDecodeBuffers(), before) << "the thread's buffer goes with it";
 }
 
 TEST(InputPath, ReusedDecodeBufferGivesTheSamePixels) {

@@ -149,7 +149,13 @@ TEST(ScaleOut, SixStreamsOverThreeServersOneDrainsMidRunEveryFrameOnceInOrder) {
   double survivors_ok = 0;
   for (size_t i = 1; i < servers.size(); ++i) {
     survivors_ok += Metric(servers[i]->metrics_port(), kOkFrames);
-    EXPECT_EQ(Metric(servers[i]->metrics_port(), "sm4depth_streams_active"), 0);
+    // Close() returns once every answer is in; the server ends its side of the call after
+    // that (TRAP: read at once, CI once saw 2 streams still active). Every stream must end.
+    EXPECT_TRUE(testing::WaitForCondition(
+        [&] { return Metric(servers[i]->metrics_port(), "sm4depth_streams_active") == 0; },
+        std::chrono::seconds(10)))
+        << "replica " << i << ": "
+        << Metric(servers[i]->metrics_port(), "sm4depth_streams_active") << " streams still active";
   }
   EXPECT_GE(survivors_ok, kStreams * kFrames * 2 / 3);
 }
