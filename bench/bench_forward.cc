@@ -8,6 +8,8 @@
 //   SM4DEPTH_BENCH_BATCHES     batch sizes, e.g. 1,4,8,16 (default 1,2)
 //   SM4DEPTH_BENCH_PRECISIONS  e.g. fp32,fp16,bf16 (default fp32,bf16)
 //   SM4DEPTH_BENCH_IMAGE       an image file to align (fx = fy = 700) and run instead of noise
+//   SM4DEPTH_BENCH_CUDA_GRAPHS eager,graphs: CUDA only, each case also with CUDA graphs
+//                              (ModelOptions::cuda_graphs; default eager)
 #include <benchmark/benchmark.h>
 
 #include <algorithm>
@@ -16,6 +18,7 @@
 #include <map>
 #include <memory>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include <opencv2/core.hpp>
@@ -34,14 +37,17 @@ std::string Env(const char* name, const char* fallback) {
   return v && *v ? v : fallback;
 }
 
-// One model per precision, built on first use (they share the process's heap settings).
-sm4depth::DepthModel* Model(sm4depth::Precision precision) {
-  static std::map<sm4depth::Precision, std::unique_ptr<sm4depth::DepthModel>> models;
-  auto& model = models[precision];
+// One model per precision and graph mode, built on first use (they share the process's heap
+// settings).
+sm4depth::DepthModel* Model(sm4depth::Precision precision, bool graphs) {
+  static std::map<std::pair<sm4depth::Precision, bool>, std::unique_ptr<sm4depth::DepthModel>>
+      models;
+  auto& model = models[{precision, graphs}];
   if (!model) {
     sm4depth::ModelOptions options;
     options.device = Env("SM4DEPTH_BENCH_DEVICE", "cpu");
     options.precision = precision;
+    options.cuda_graphs = graphs;
     auto m = sm4depth::DepthModel::CreateRandom(Env("SM4DEPTH_BENCH_VARIANT", "base07:0"), options);
     if (!m.ok()) {
       std::cerr << m.status() << "\n";
@@ -52,8 +58,8 @@ sm4depth::DepthModel* Model(sm4depth::Precision precision) {
   return model.get();
 }
 
-void Forward(benchmark::State& state, sm4depth::Precision precision, int batch) {
-  sm4depth::DepthModel* model = Model(precision);
+void Forward(benchmark::State& state, sm4depth::Precision precision, int batch, bool graphs) {
+  sm4depth::DepthModel* model = Model(precision, graphs);
   cv::Mat image(sm4depth::kAlignedHeight, sm4depth::kAlignedWidth, CV_32FC3);
   cv::randu(image, 0.0f, 1.0f);
   if (const std::string path = Env("SM4DEPTH_BENCH_IMAGE", ""); !path.empty()) {
@@ -84,6 +90,7 @@ void Forward(benchmark::State& state, sm4depth::Precision precision, int batch) 
       static_cast<double>(batch), benchmark::Counter::kIsIterationInvariantRate |
                                       benchmark::Counter::kInvert);
   state.counters["threads"] = model->info().threads;
+  if (graphs) state.counters["cuda_graphs"] = model->captured_cuda_graphs();
 }
 
 }  // namespace
@@ -99,6 +106,18 @@ int main(int argc, char** argv) {
     }
     batches.push_back(n);
   }
+  std::vector<bool> graph_modes;
+  for (absl::string_view m : absl::StrSplit(Env("SM4DEPTH_BENCH_CUDA_GRAPHS", "eager"), ',')) {
+    if (m != "eager" && m != "graphs") {
+      std::cerr << "SM4DEPTH_BENCH_CUDA_GRAPHS: eager or graphs, not '" << m << "'\n";
+      return 2;
+    }
+    if (m == "graphs" && cpu) {
+      std::cerr << "SM4DEPTH_BENCH_CUDA_GRAPHS: graphs need SM4DEPTH_BENCH_DEVICE=cuda\n";
+      return 2;
+    }
+    graph_modes.push_back(m == "graphs");
+  }
   for (absl::string_view name :
        absl::StrSplit(Env("SM4DEPTH_BENCH_PRECISIONS", "fp32,bf16"), ',')) {
     auto precision = sm4depth::ParsePrecision(name);
@@ -110,10 +129,10 @@ int main(int argc, char** argv) {
       std::cerr << "bench_forward: this CPU has neither AVX512-BF16 nor AMX: bf16 left out\n";
       continue;
     }
-    for (int batch : batches) {
+    for (bool graphs : graph_modes) for (int batch : batches) {
       auto* b = benchmark::RegisterBenchmark(
-          absl::StrCat("BM_Forward/", name, "/batch:", batch).c_str(),
-          [p = *precision, batch](benchmark::State& s) { Forward(s, p, batch); });
+          absl::StrCat("BM_Forward/", name, graphs ? "/graphs" : "", "/batch:", batch).c_str(),
+          [p = *precision, batch, graphs](benchmark::State& s) { Forward(s, p, batch, graphs); });
       b->Unit(benchmark::kSecond)
           ->UseRealTime()
           ->Iterations(1)

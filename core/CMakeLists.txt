@@ -23,6 +23,7 @@ add_library(sm4depth_core STATIC
   checkpoint.cc
   checkpoint_torch_zip.cc
   depth_model.cc
+  device_execution.cc
   hsc_decoder.cc
   mapped_file.cc
   network_config.cc
@@ -41,6 +42,40 @@ target_link_libraries(sm4depth_core
   PUBLIC sm4depth_imaging Threads::Threads
   PRIVATE ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json)
 target_include_directories(sm4depth_core SYSTEM PRIVATE ${TORCH_INCLUDE_DIRS})
+
+# The CUDA code paths (core/device_execution.h: the model's own stream, asynchronous copies,
+# CUDA graphs). TorchConfig sets TORCH_CUDA_LIBRARIES only in a CUDA build of LibTorch
+# (Torch_DIR): there they are built and linked.
+option(SM4DEPTH_CUDA_COMPILE_CHECK "Without a CUDA LibTorch: compile the CUDA code paths against LibTorch's CUDA headers and a CUDA toolkit, where both are found" ON)
+if(TORCH_CUDA_LIBRARIES)
+  target_compile_definitions(sm4depth_core PRIVATE SM4DEPTH_WITH_CUDA)
+  message(STATUS "LibTorch has CUDA: the CUDA code paths are built")
+elseif(SM4DEPTH_CUDA_COMPILE_CHECK)
+  # Debian's LibTorch has no CUDA libraries, but it ships LibTorch's CUDA headers. Where a CUDA
+  # toolkit is installed as well, the build compiles (cannot link) the CUDA code of
+  # device_execution.cc against them, so that it at least compiles with LibTorch 1.13: the
+  # object library cuda_paths_compile, part of the default build. It runs only where
+  # tests/gpu/run.sh builds against a CUDA LibTorch.
+  find_package(CUDAToolkit QUIET)
+  find_file(SM4DEPTH_C10_CUDA_STREAM_H c10/cuda/CUDAStream.h PATHS ${TORCH_INCLUDE_DIRS} NO_DEFAULT_PATH)
+  if(CUDAToolkit_FOUND AND SM4DEPTH_C10_CUDA_STREAM_H)
+    # TRAP: Debian's libtorch-dev leaves out c10/cuda/impl/cuda_cmake_macros.h, the one header
+    # LibTorch's configure step generates for c10_cuda; every c10/cuda header includes it.
+    # Written here as a shared CUDA build of LibTorch generates it.
+    set(shim "${CMAKE_CURRENT_BINARY_DIR}/cuda_compile_check_include")
+    file(WRITE "${shim}/c10/cuda/impl/cuda_cmake_macros.h"
+         "#pragma once\n// As LibTorch's configure step writes it for a shared build (see core/CMakeLists.txt).\n#define C10_CUDA_BUILD_SHARED_LIBS\n")
+    add_library(cuda_paths_compile OBJECT device_execution.cc)
+    target_compile_definitions(cuda_paths_compile PRIVATE SM4DEPTH_WITH_CUDA)
+    target_include_directories(cuda_paths_compile PRIVATE ${PROJECT_SOURCE_DIR}/include ${CMAKE_CURRENT_SOURCE_DIR})
+    target_include_directories(cuda_paths_compile SYSTEM BEFORE PRIVATE "${shim}")
+    target_include_directories(cuda_paths_compile SYSTEM PRIVATE ${TORCH_INCLUDE_DIRS} ${CUDAToolkit_INCLUDE_DIRS})
+    target_link_libraries(cuda_paths_compile PRIVATE ${TORCH_LIBRARIES} absl::status absl::statusor absl::strings)
+    message(STATUS "No CUDA LibTorch: the CUDA code paths are compiled, not linked, against LibTorch's CUDA headers and CUDA ${CUDAToolkit_VERSION} (cuda_paths_compile)")
+  else()
+    message(STATUS "No CUDA LibTorch and no CUDA toolkit: the CUDA code paths are not compiled in this build")
+  endif()
+endif()
 
 # TRAP: at::parallel_for is an inline template over `#pragma omp parallel` (LibTorch here is
 # built with OpenMP): a file compiled without -fopenmp runs every "parallel" loop on the calling

@@ -16,6 +16,7 @@
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
+#include "device_execution.h"
 #include "infer_config.h"
 #include "sm4depth_net.h"
 #include "state_dict.h"
@@ -108,6 +109,7 @@ struct DepthModel::Impl {
   ModelInfo info;
   torch::Device device{torch::kCPU};
   Sm4DepthNet net{nullptr};
+  std::unique_ptr<DeviceExecution> execution;  // the stream, copies back, CUDA graphs
   std::unique_ptr<InputPool> inputs;
   // The batch tensor of the largest batch so far that needed gathering (more than one image,
   // or mirrors): smaller batches use its first rows. Predict runs on one thread at a time.
@@ -133,6 +135,8 @@ DepthModel::DepthModel(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {
 }
 DepthModel::~DepthModel() = default;
 const ModelInfo& DepthModel::info() const { return impl_->info; }
+int DepthModel::captured_cuda_graphs() const { return impl_->execution->captured_graphs(); }
+std::string DepthModel::cuda_graph_error() const { return impl_->execution->graph_error(); }
 InputPool& DepthModel::inputs() { return *impl_->inputs; }
 
 namespace {
@@ -160,6 +164,14 @@ absl::StatusOr<torch::Device> ResolveDevice(const ModelOptions& options) {
   } else if (!device.is_cpu()) {
     return absl::InvalidArgumentError(
         absl::StrCat("unsupported device '", options.device, "' (use cpu, cuda or cuda:N)"));
+  }
+  if (options.cuda_graphs && !device.is_cuda()) {
+    return absl::InvalidArgumentError("CUDA graphs need a CUDA device (--device cuda)");
+  }
+  if (options.cuda_graphs && !BuiltWithCudaPaths()) {
+    return absl::FailedPreconditionError(
+        "CUDA graphs need sm4depth built against a CUDA LibTorch (Torch_DIR); this build has "
+        "no CUDA code paths");
   }
   if (device.is_cpu() && options.precision == Precision::kFloat16) {
     return absl::InvalidArgumentError(
@@ -221,6 +233,10 @@ absl::StatusOr<std::unique_ptr<DepthModel::Impl>> BuildImpl(const NetworkConfig&
   impl->info.input_height = options.input_height;
   impl->info.input_width = options.input_width;
   impl->info.threads = ApplyThreads(options.threads);
+  impl->info.cuda_graphs = options.cuda_graphs;
+  auto execution = DeviceExecution::Create(*device, options.cuda_graphs);
+  if (!execution.ok()) return execution.status();
+  impl->execution = std::move(*execution);
   if (device->is_cuda() && options.precision == Precision::kFloat32) {
     // fp32 means fp32: cuDNN's convolutions would otherwise run in TF32 (10 mantissa bits) by
     // default, and fp32 parity with the authors' network would be lost. Process-wide.
@@ -391,58 +407,77 @@ absl::StatusOr<std::vector<DepthPrediction>> DepthModel::PredictInputs(
         }
       }
     }
-    EncodedBatch encoded = impl_->net->Encode(input.to(impl_->device, /*non_blocking=*/cuda));
-    // Only a batch with a stabilised image allocates anything more than the plain forward.
-    std::vector<StabilizerReport> reports;
-    torch::Tensor used_centers = encoded.bin_centers;
-    if (std::any_of(options.begin(), options.end(),
-                    [](const PredictOptions& o) { return o.stabilizer != nullptr; })) {
-      reports.resize(inputs.size());
-      // The stabilisers run here, between the scene transformer and the decoder, in batch
-      // order (= stream order): no second pass. Rows of other images are copied back as
-      // they were, so their bits do not change.
-      auto c = encoded.bin_centers.to(torch::kCPU, torch::kFloat32).contiguous().clone();
-      auto probs = encoded.domain_probabilities.to(torch::kCPU);
-      const int64_t n = c.size(1);
-      float* rows = c.data_ptr<float>();
-      for (size_t i = 0; i < inputs.size(); ++i) {
-        VideoStabilizer* s = opt(i).stabilizer;
-        if (s == nullptr) continue;
-        std::vector<float> raw(rows + i * n, rows + (i + 1) * n);
-        std::vector<float> used = s->StabilizeCenters(
-            raw, ToVector(probs[i]), options[i].stabilizer_image, opt(i).timestamp_us, &reports[i]);
-        if (!reports[i].scale_applied) continue;
-        std::copy(used.begin(), used.end(), rows + i * n);
-        if (mirror_slot[i] >= 0) std::copy(used.begin(), used.end(), rows + mirror_slot[i] * n);
-      }
-      used_centers = c.to(impl_->device, encoded.bin_centers.scalar_type());
-    }
-    NetworkOutput out = impl_->net->Decode(encoded, used_centers);
-    // The features are the batch's largest tensors: free them before the copies below, as
-    // the one-call forward did (held on, they raised the heap's high-water mark).
-    encoded = EncodedBatch{};
-    used_centers = torch::Tensor();
-    auto depth = out.depth.to(torch::kCPU).contiguous();
-    auto centers = out.bin_centers.to(torch::kCPU);
-    auto probs = out.domain_probabilities.to(torch::kCPU);
+    const bool stabilised = std::any_of(options.begin(), options.end(), [](const PredictOptions& o) {
+      return o.stabilizer != nullptr;
+    });
+    const bool stages = std::any_of(options.begin(), options.end(),
+                                    [](const PredictOptions& o) { return o.stage_depths; });
     std::vector<DepthPrediction> results(inputs.size());
-    for (size_t i = 0; i < inputs.size(); ++i) {
-      DepthPrediction& r = results[i];
-      r.depth = ToMat(depth[i][0]);
-      if (mirror_slot[i] >= 0) {
-        cv::Mat back = ToMat(depth[mirror_slot[i]][0].flip({1}));
-        r.depth = FuseFlipTta(r.depth, back);
+    std::vector<StabilizerReport> reports(stabilised ? inputs.size() : 0);
+    DeviceExecution& execution = *impl_->execution;
+    // On CUDA everything below runs on the model's own stream (device_execution.h).
+    execution.Run([&] {
+      NetworkOutput out;
+      // A stabilised batch changes the centres on the host between the encoder and the
+      // decoder: never a graph. Otherwise the batch size's graph, where graphs are on.
+      if (const NetworkOutput* replayed =
+              stabilised ? nullptr : execution.Replay(*impl_->net, input)) {
+        out = *replayed;
+      } else {
+        EncodedBatch encoded = impl_->net->Encode(input.to(impl_->device, /*non_blocking=*/cuda));
+        // Only a batch with a stabilised image allocates anything more than the plain forward.
+        torch::Tensor used_centers = encoded.bin_centers;
+        if (stabilised) {
+          // The stabilisers run here, between the scene transformer and the decoder, in batch
+          // order (= stream order): no second pass. Rows of other images are copied back as
+          // they were, so their bits do not change.
+          auto c = encoded.bin_centers.to(torch::kCPU, torch::kFloat32).contiguous().clone();
+          auto probs = encoded.domain_probabilities.to(torch::kCPU);
+          const int64_t n = c.size(1);
+          float* rows = c.data_ptr<float>();
+          for (size_t i = 0; i < inputs.size(); ++i) {
+            VideoStabilizer* s = opt(i).stabilizer;
+            if (s == nullptr) continue;
+            std::vector<float> raw(rows + i * n, rows + (i + 1) * n);
+            std::vector<float> used =
+                s->StabilizeCenters(raw, ToVector(probs[i]), options[i].stabilizer_image,
+                                    opt(i).timestamp_us, &reports[i]);
+            if (!reports[i].scale_applied) continue;
+            std::copy(used.begin(), used.end(), rows + i * n);
+            if (mirror_slot[i] >= 0) std::copy(used.begin(), used.end(), rows + mirror_slot[i] * n);
+          }
+          used_centers = c.to(impl_->device, encoded.bin_centers.scalar_type());
+        }
+        out = impl_->net->Decode(encoded, used_centers);
+        // Leaving this block frees the features, the batch's largest tensors, before the
+        // copies below, as the one-call forward did (held on, they raised the heap's
+        // high-water mark).
       }
-      if (opt(i).stage_depths) {
-        for (int s = 0; s < 4; ++s) r.stage_depths[s] = ToMat(out.stage[s][i][0]);
+      const torch::Tensor none;
+      std::vector<torch::Tensor> host = execution.ToHost(
+          {out.depth, out.bin_centers, out.domain_probabilities, stages ? out.stage[0] : none,
+           stages ? out.stage[1] : none, stages ? out.stage[2] : none,
+           stages ? out.stage[3] : none});
+      out = NetworkOutput{};
+      const torch::Tensor depth = host[0].contiguous();
+      for (size_t i = 0; i < inputs.size(); ++i) {
+        DepthPrediction& r = results[i];
+        r.depth = ToMat(depth[i][0]);
+        if (mirror_slot[i] >= 0) {
+          cv::Mat back = ToMat(depth[mirror_slot[i]][0].flip({1}));
+          r.depth = FuseFlipTta(r.depth, back);
+        }
+        if (opt(i).stage_depths) {
+          for (int s = 0; s < 4; ++s) r.stage_depths[s] = ToMat(host[3 + s][i][0]);
+        }
+        r.bin_centers = ToVector(host[1][i]);
+        r.range_domain_probabilities = ToVector(host[2][i]);
+        if (VideoStabilizer* s = opt(i).stabilizer) {
+          r.depth = s->FilterDepth(r.depth, &reports[i]);
+          r.stabilization = reports[i];
+        }
       }
-      r.bin_centers = ToVector(centers[i]);
-      r.range_domain_probabilities = ToVector(probs[i]);
-      if (VideoStabilizer* s = opt(i).stabilizer) {
-        r.depth = s->FilterDepth(r.depth, &reports[i]);
-        r.stabilization = reports[i];
-      }
-    }
+    });
     return results;
   } catch (const std::exception& e) {
     for (size_t i = 0; i < inputs.size(); ++i) {

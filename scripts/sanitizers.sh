@@ -35,7 +35,7 @@ for kind in "${kinds[@]}"; do
     asan)
       dir=build-asan
       cmake -S . -B "$dir" -G Ninja -DCMAKE_BUILD_TYPE=Release -DSM4DEPTH_BUILD_BENCH=OFF \
-        -DSM4DEPTH_SANITIZE=address,undefined >/dev/null
+        -DSM4DEPTH_SANITIZE=address,undefined -DSM4DEPTH_CUDA_COMPILE_CHECK=OFF >/dev/null
       cmake --build "$dir" --target scheduler_test ordered_session_test client_session_test service_test \
         --parallel "$jobs"
       export ASAN_OPTIONS="detect_leaks=1:abort_on_error=0:halt_on_error=1:detect_odr_violation=0"
@@ -49,7 +49,7 @@ for kind in "${kinds[@]}"; do
     tsan)
       dir=build-tsan
       cmake -S . -B "$dir" -G Ninja -DCMAKE_BUILD_TYPE=Release -DSM4DEPTH_BUILD_BENCH=OFF \
-        -DSM4DEPTH_SANITIZE=thread >/dev/null
+        -DSM4DEPTH_SANITIZE=thread -DSM4DEPTH_CUDA_COMPILE_CHECK=OFF >/dev/null
       # The scheduler, and the client sessions' own concurrency without gRPC
       # (ordered_session_test: ordering, window, delivery, cancel/fail/destroy races). TRAP: the
       # client tests that go through gRPC run on Debian's gRPC and Abseil, which are not built

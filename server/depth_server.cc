@@ -24,6 +24,7 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
     mo.device = options.device;
     mo.precision = *precision;
     mo.threads = options.threads;
+    mo.cuda_graphs = options.cuda_graphs;
     if (absl::Status st = CheckModelOptions(mo); !st.ok()) return st;
   }
   if (options.max_batch_size < 1 || options.max_batch_size > 64) {
@@ -170,6 +171,7 @@ void DepthServer::LoadModel() {
   mo.device = options_.device;
   mo.threads = options_.threads;
   mo.precision = *ParsePrecision(options_.precision);
+  mo.cuda_graphs = options_.cuda_graphs;
   const auto t0 = std::chrono::steady_clock::now();
   absl::StatusOr<std::unique_ptr<DepthModel>> model =
       options_.checkpoint.empty() ? DepthModel::CreateRandom(options_.random_weights, mo)
@@ -190,6 +192,12 @@ void DepthServer::LoadModel() {
     if (info.random_weights) {
       spdlog::warn("serving a randomly initialised network ({}): depth values are meaningless",
                    info.source);
+    }
+    if (info.cuda_graphs) {
+      spdlog::info("CUDA graphs: {} batch sizes captured", (*model)->captured_cuda_graphs());
+      if (const std::string why = (*model)->cuda_graph_error(); !why.empty()) {
+        spdlog::warn("CUDA graph capture failed, that batch size runs eagerly: {}", why);
+      }
     }
     core_->InstallModel(std::shared_ptr<DepthModel>(std::move(*model)));
     SetHealth(true);

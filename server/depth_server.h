@@ -29,6 +29,7 @@ struct ServerOptions {
   std::string random_weights;  // VARIANT[:SEED]
   std::string device = "cpu";
   std::string precision = "fp32";
+  bool cuda_graphs = false;    // CUDA: capture each batch size's forward (ModelOptions)
   int threads = 0;             // the network's intra-op threads; 0: one per core
   int preprocess_threads = 2;  // decode, alignment and postprocessing workers
   int max_batch_size = 4;

@@ -79,6 +79,8 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   app.add_option("--device", o.device, "cpu, cuda or cuda:N")->capture_default_str();
   app.add_option("--precision", o.precision, "fp32; bf16 (CPUs with AVX512-BF16 or AMX, and CUDA); fp16 (CUDA)")->capture_default_str();
+  app.add_flag("--cuda-graphs", o.cuda_graphs,
+               "CUDA: capture each batch size's forward as a CUDA graph at warm-up and replay it");
   app.add_option("--threads", o.threads, "the network's intra-op threads (0: one per core)")
       ->capture_default_str();
   app.add_option("--preprocess-threads", o.preprocess_threads,

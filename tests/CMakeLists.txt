@@ -163,3 +163,18 @@ if(TARGET bench_one_stream)
            COMMAND bench_one_stream --rounds 1 --frames 2 --random-weights tiny --precision fp32)
   set_tests_properties(bench_one_stream_runs PROPERTIES TIMEOUT 300)
 endif()
+
+# The CUDA code paths compile (core/CMakeLists.txt): with a CUDA LibTorch they are part of
+# sm4depth_core; with Debian's LibTorch and a CUDA toolkit, the object library
+# cuda_paths_compile (re-checked here, a no-op when the build is up to date). Neither: the test
+# says so and is reported as skipped.
+if(TORCH_CUDA_LIBRARIES)
+  add_test(NAME cuda_paths_compile COMMAND ${CMAKE_COMMAND} --build ${PROJECT_BINARY_DIR} --target sm4depth_core)
+elseif(TARGET cuda_paths_compile)
+  add_test(NAME cuda_paths_compile COMMAND ${CMAKE_COMMAND} --build ${PROJECT_BINARY_DIR} --target cuda_paths_compile)
+else()
+  add_test(NAME cuda_paths_compile
+           COMMAND sh -c "echo 'no CUDA LibTorch and no CUDA toolkit found: the CUDA code paths were not compiled'; exit 77")
+  set_tests_properties(cuda_paths_compile PROPERTIES SKIP_RETURN_CODE 77)
+endif()
+set_tests_properties(cuda_paths_compile PROPERTIES TIMEOUT 600)

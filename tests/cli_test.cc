@@ -169,6 +169,7 @@ TEST(CliErrors, EveryBadArgumentOrInputIsOneLineAndExitCodeTwo) {
   ExpectBadInput("infer" + ok + " --frame sideways" + out, "--frame");
   ExpectBadInput("infer" + ok + " --device tpu" + out, "unknown device");
   ExpectBadInput("infer" + ok + " --precision fp16" + out, "fp16 runs on CUDA only");
+  ExpectBadInput("infer" + ok + " --cuda-graphs" + out, "CUDA graphs need a CUDA device");
   ExpectBadInput("infer" + ok + " --precision fp8" + out, "unknown precision 'fp8'");
   ExpectBadInput("infer --random-weights huge07" + img + " --fx 1000 --fy 1000" + out,
                  "unknown variant 'huge07'");

@@ -154,6 +154,113 @@ TEST(ModelOptionsErrors, UnknownDeviceMissingCudaAndHalfPrecision) {
   EXPECT_FALSE(DepthModel::CreateRandom("huge07", ModelOptions{}).ok());
 }
 
+TEST(ModelOptionsErrors, CudaGraphsNeedACudaDevice) {
+  ModelOptions o;
+  o.cuda_graphs = true;
+  absl::Status st = CheckModelOptions(o);
+  EXPECT_EQ(st.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(st.message().find("CUDA graphs need a CUDA device"), std::string::npos) << st;
+  EXPECT_EQ(DepthModel::CreateRandom("tiny", o).status(), st);
+  o.device = "cuda:0";
+  // Without CUDA the device is refused first; with it (tests/gpu/run.sh) the model is built.
+  auto cuda = DepthModel::CreateRandom("tiny", o);
+  if (!cuda.ok()) {
+    EXPECT_NE(cuda.status().message().find("CUDA"), std::string::npos) << cuda.status();
+  } else {
+    EXPECT_TRUE((*cuda)->info().cuda_graphs);
+  }
+  // A model without graphs reports none.
+  auto plain = Tiny();
+  ASSERT_NE(plain, nullptr);
+  EXPECT_FALSE(plain->info().cuda_graphs);
+  EXPECT_EQ(plain->captured_cuda_graphs(), 0);
+  EXPECT_EQ(plain->cuda_graph_error(), "");
+}
+
+double MaxRelativeDifference(const cv::Mat& a, const cv::Mat& b) {
+  cv::Mat diff, scale;
+  cv::absdiff(a, b, diff);
+  scale = cv::max(cv::abs(b), 1e-6);
+  cv::Mat relative = diff / scale;
+  double worst = 0;
+  cv::minMaxLoc(relative, nullptr, &worst);
+  return worst;
+}
+
+// On a CUDA device (tests/gpu/run.sh sets SM4DEPTH_TEST_DEVICE=cuda): Warmup captures one graph
+// per batch size; replays, repeated and with other inputs, give what the eager forward gives;
+// a flip-TTA frame uses the graph of its doubled batch; a stabilised batch runs eagerly.
+TEST(CudaGraphs, ReplaysGiveTheEagerForwardsResults) {
+  if (testing::TestDevice() == "cpu") {
+    GTEST_SKIP() << "CUDA graphs: needs a GPU, SM4DEPTH_TEST_DEVICE=cuda (tests/gpu/run.sh)";
+  }
+  ModelOptions eager_options;
+  eager_options.device = testing::TestDevice();
+  ModelOptions graph_options = eager_options;
+  graph_options.cuda_graphs = true;
+  auto eager = DepthModel::CreateRandom("tiny:7", eager_options);
+  auto graphs = DepthModel::CreateRandom("tiny:7", graph_options);
+  ASSERT_TRUE(eager.ok()) << eager.status();
+  ASSERT_TRUE(graphs.ok()) << graphs.status();
+  ASSERT_TRUE((*graphs)->Warmup(2).ok());
+  EXPECT_EQ((*graphs)->captured_cuda_graphs(), 2) << (*graphs)->cuda_graph_error();
+  EXPECT_EQ((*graphs)->cuda_graph_error(), "");
+
+  const cv::Mat a = RandomImage(1), b = RandomImage(2), c = RandomImage(3);
+  PredictOptions flip, staged;
+  flip.flip_tta = true;
+  staged.stage_depths = true;
+  struct Case {
+    std::vector<cv::Mat> images;
+    std::vector<PredictOptions> options;
+  };
+  const std::vector<Case> cases = {
+      {{a}, {}}, {{a, b}, {}}, {{c}, {flip}}, {{b, c}, {staged, PredictOptions{}}}, {{b}, {}}};
+  for (int round = 0; round < 2; ++round) {
+    for (size_t k = 0; k < cases.size(); ++k) {
+      auto want = (*eager)->Predict(cases[k].images, cases[k].options);
+      auto got = (*graphs)->Predict(cases[k].images, cases[k].options);
+      ASSERT_TRUE(want.ok() && got.ok()) << want.status() << got.status();
+      for (size_t i = 0; i < want->size(); ++i) {
+        const std::string where = "round " + std::to_string(round) + " case " +
+                                  std::to_string(k) + " image " + std::to_string(i);
+        EXPECT_LE(MaxRelativeDifference((*got)[i].depth, (*want)[i].depth), 1e-5) << where;
+        EXPECT_EQ((*got)[i].range_domain_probabilities.size(),
+                  (*want)[i].range_domain_probabilities.size());
+        for (size_t j = 0; j < (*want)[i].bin_centers.size(); ++j) {
+          EXPECT_NEAR((*got)[i].bin_centers[j], (*want)[i].bin_centers[j],
+                      1e-5 * std::abs((*want)[i].bin_centers[j]) + 1e-6)
+              << where;
+        }
+        for (int s = 0; s < 4; ++s) {
+          EXPECT_EQ((*got)[i].stage_depths[s].empty(), (*want)[i].stage_depths[s].empty());
+          if (!(*want)[i].stage_depths[s].empty()) {
+            EXPECT_LE(MaxRelativeDifference((*got)[i].stage_depths[s], (*want)[i].stage_depths[s]),
+                      1e-5)
+                << where << " stage " << s;
+          }
+        }
+      }
+    }
+  }
+  // Batch sizes 1 and 2 only: the flip-TTA frame ran in the graph of 2.
+  EXPECT_EQ((*graphs)->captured_cuda_graphs(), 2);
+
+  // A stabilised frame: eagerly, the same as the eager model's.
+  VideoStabilizer s1{StabilizerOptions{}}, s2{StabilizerOptions{}};
+  PredictOptions p1, p2;
+  p1.stabilizer = &s1;
+  p2.stabilizer = &s2;
+  for (const cv::Mat& image : {a, b}) {
+    auto want = (*eager)->Predict({image}, {p1});
+    auto got = (*graphs)->Predict({image}, {p2});
+    ASSERT_TRUE(want.ok() && got.ok()) << want.status() << got.status();
+    EXPECT_LE(MaxRelativeDifference((*got)[0].depth, (*want)[0].depth), 1e-5);
+    ASSERT_TRUE((*got)[0].stabilization.has_value());
+  }
+  EXPECT_EQ((*graphs)->captured_cuda_graphs(), 2);
+}
+
 // The service's way in: inputs aligned straight into the model's buffers. A batch of one runs
 // on the buffer itself, larger batches and flip-TTA mirrors are gathered: the same results.
 TEST(PredictInputs, BufferedInputsGiveWhatAlignedImagesGive) {

@@ -732,6 +732,7 @@ TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
                                  "--random-weights tiny --max-batch-size 0", "",
                                  "--random-weights tiny --precision fp16",
                                  "--random-weights tiny --precision fp8",
+                                 "--random-weights tiny --cuda-graphs",
                                  "--config /nonexistent.toml"}) {
     std::string out;
     int rc = RunCommand(BinaryDir() + "/sm4depth-server --listen 127.0.0.1:0 " + args, &out);
@@ -755,7 +756,7 @@ TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
                            "--max-batch-size", "--max-queue-delay-us", "--max-queue-frames",
                            "--max-inflight-per-stream", "--drop-policy", "--threads",
                            "--metrics-listen", "--max-frame-pixels", "--max-message-bytes",
-                           "--reflection", "--log-format", "--config"}) {
+                           "--reflection", "--log-format", "--config", "--cuda-graphs"}) {
     EXPECT_NE(help.find(flag), std::string::npos) << flag;
   }
 }

@@ -38,6 +38,9 @@ std::vector<CLI::Option*> WeightsFlags::Add(CLI::App* cmd) {
   added.push_back(cmd->add_option("--precision", precision,
                                   "fp32; bf16 (CPUs with AVX512-BF16 or AMX, and CUDA); fp16 (CUDA)")
                       ->capture_default_str());
+  added.push_back(cmd->add_flag(
+      "--cuda-graphs", cuda_graphs,
+      "CUDA: capture each batch size's forward as a CUDA graph and replay it"));
   added.push_back(cmd->add_option("--threads", threads, "intra-op threads (0: one per core)")
                       ->check(CLI::NonNegativeNumber)
                       ->capture_default_str());
@@ -48,6 +51,7 @@ absl::StatusOr<std::unique_ptr<DepthModel>> WeightsFlags::Build() const {
   ModelOptions options;
   options.device = device;
   options.threads = threads;
+  options.cuda_graphs = cuda_graphs;
   auto p = ParsePrecision(precision);
   if (!p.ok()) return p.status();
   options.precision = *p;

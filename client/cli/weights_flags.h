@@ -19,8 +19,9 @@ struct WeightsFlags {
   std::string device = "cpu";
   std::string precision = "fp32";
   int threads = 0;
+  bool cuda_graphs = false;
 
-  // Adds --checkpoint, --random-weights, --device, --precision, --threads; returns them (so a
+  // Adds --checkpoint, --random-weights, --device, --precision, --cuda-graphs, --threads; returns them (so a
   // command can make --server exclude them).
   std::vector<CLI::Option*> Add(CLI::App* cmd);
   // Loads the checkpoint (default $SM4DEPTH_CHECKPOINT or models/best_ckpt) or builds the

@@ -45,6 +45,11 @@ struct ModelOptions {
   int threads = 0;  // intra-op threads; 0: one per core
   int input_height = kAlignedHeight;
   int input_width = kAlignedWidth;
+  // CUDA only: capture the plain forward of each batch size as a CUDA graph the first time it
+  // runs (Warmup captures 1..max) and replay it after: one launch instead of hundreds of
+  // kernels. Stabilised batches run eagerly; a size whose capture fails runs eagerly for good
+  // (cuda_graph_error says why). Needs a build against a CUDA LibTorch.
+  bool cuda_graphs = false;
   // Keep freed memory in the process heap instead of returning it to the OS (glibc mallopt,
   // process-wide: RetainFreedMemory). TRAP: with glibc's defaults every large tensor is a
   // fresh mmap, and the page faults of first touch made matrix products 3x slower here (55 vs
@@ -53,7 +58,8 @@ struct ModelOptions {
 };
 
 // The checks Load and CreateRandom make before building anything: the device exists, the
-// precision runs on it (bf16 on this CPU needs AVX512-BF16 or AMX; fp16 needs CUDA), threads.
+// precision runs on it (bf16 on this CPU needs AVX512-BF16 or AMX; fp16 needs CUDA), CUDA
+// graphs only on CUDA, threads.
 absl::Status CheckModelOptions(const ModelOptions& options);
 
 struct ModelInfo {
@@ -68,6 +74,7 @@ struct ModelInfo {
   int input_height = kAlignedHeight;
   int input_width = kAlignedWidth;
   int threads = 1;
+  bool cuda_graphs = false;
   std::vector<double> range_domain_upper_bounds_m;
 };
 
@@ -125,8 +132,13 @@ class DepthModel {
   // Buffers of the input size for Predict (page-locked host memory when the model is on CUDA).
   // Thread-safe: the service's preparation pool fills them while the device thread runs.
   InputPool& inputs();
-  // Runs every batch size from 1 to max_batch_size once, so first requests are not slow.
+  // Runs every batch size from 1 to max_batch_size once, so first requests are not slow (and,
+  // with cuda_graphs, captures their graphs).
   absl::Status Warmup(int max_batch_size);
+  // With cuda_graphs: the batch sizes captured so far, and why the last failed capture failed
+  // (empty: none failed). 0 and empty otherwise.
+  int captured_cuda_graphs() const;
+  std::string cuda_graph_error() const;
 
   struct Impl;  // opaque: defined in core/depth_model.cc
 
