@@ -2,6 +2,8 @@
 // time, the top-level ones (called by our code, not by another operator) marked with '*'.
 //   build/bin/profile_forward [fp32|bf16] [batch]
 //   SM4DEPTH_PROFILE_SHAPES=1 ...   one row per operator and input shapes
+//   SM4DEPTH_PROFILE_ROWS=N ...     the N longest rows (default 40)
+//   SM4DEPTH_PROFILE_EACH=PREFIX    also every single call of the rows starting with PREFIX
 // TRAP: this profiler distorts allocation-heavy operators; confirm with bench_forward.
 #include <torch/csrc/autograd/profiler_legacy.h>
 
@@ -46,6 +48,7 @@ int main(int argc, char** argv) {
     bool top = false;
   };
   std::map<std::string, Row> rows;
+  const char* each = std::getenv("SM4DEPTH_PROFILE_EACH");
   double total = 0;
   for (auto& list : lists) {
     std::vector<const prof::LegacyEvent*> stack;
@@ -67,6 +70,9 @@ int main(int argc, char** argv) {
         }
         Row& r = rows[key];
         const double ms = start->cpuElapsedUs(e) / 1000.0;
+        if (each != nullptr && key.rfind(each, 0) == 0) {
+          std::printf("  call %-60s %9.3f ms (depth %zu)\n", key.c_str(), ms, stack.size());
+        }
         r.ms += ms;
         ++r.calls;
         if (stack.empty()) {
@@ -81,7 +87,9 @@ int main(int argc, char** argv) {
             [](const auto& a, const auto& b) { return a.second.ms > b.second.ms; });
   std::printf("%s, batch %d: %.1f ms in top-level operators\n", argv[1] ? argv[1] : "fp32", batch,
               total);
-  for (size_t i = 0; i < sorted.size() && i < 40; ++i) {
+  const char* rows_env = std::getenv("SM4DEPTH_PROFILE_ROWS");
+  const size_t max_rows = rows_env && std::atoi(rows_env) > 0 ? std::atoi(rows_env) : 40;
+  for (size_t i = 0; i < sorted.size() && i < max_rows; ++i) {
     std::printf("%c %-60s %9.1f ms %6d calls\n", sorted[i].second.top ? '*' : ' ',
                 sorted[i].first.c_str(), sorted[i].second.ms, sorted[i].second.calls);
   }

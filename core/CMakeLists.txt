@@ -27,6 +27,7 @@ add_library(sm4depth_core STATIC
   hsc_decoder.cc
   mapped_file.cc
   network_config.cc
+  onednn_linear.cc
   reduced_precision.cc
   scene_transformer.cc
   sm4depth_net.cc
@@ -42,6 +43,19 @@ target_link_libraries(sm4depth_core
   PUBLIC sm4depth_imaging Threads::Threads
   PRIVATE ${TORCH_LIBRARIES} nlohmann_json::nlohmann_json)
 target_include_directories(sm4depth_core SYSTEM PRIVATE ${TORCH_INCLUDE_DIRS})
+
+# oneDNN itself for the bf16 Swin linears (core/onednn_linear.h): Debian's libdnnl-dev, the
+# oneDNN 2.6 that Debian's LibTorch is linked with (one copy in the process). Without it those
+# linears run through ATen's bf16 linear, as before.
+find_path(SM4DEPTH_DNNL_INCLUDE_DIR dnnl.hpp)
+find_library(SM4DEPTH_DNNL_LIBRARY NAMES dnnl)
+if(SM4DEPTH_DNNL_INCLUDE_DIR AND SM4DEPTH_DNNL_LIBRARY)
+  target_compile_definitions(sm4depth_core PRIVATE SM4DEPTH_HAVE_ONEDNN)
+  target_include_directories(sm4depth_core SYSTEM PRIVATE ${SM4DEPTH_DNNL_INCLUDE_DIR})
+  target_link_libraries(sm4depth_core PRIVATE ${SM4DEPTH_DNNL_LIBRARY})
+else()
+  message(WARNING "No oneDNN (libdnnl-dev): the bf16 Swin linears use ATen's slower path")
+endif()
 
 # The CUDA code paths (core/device_execution.h: the model's own stream, asynchronous copies,
 # CUDA graphs). TorchConfig sets TORCH_CUDA_LIBRARIES only in a CUDA build of LibTorch

@@ -5,6 +5,7 @@
 #include <c10/core/GradMode.h>
 
 #include "avx512_kernels.h"
+#include "onednn_linear.h"
 
 namespace sm4depth {
 
@@ -41,6 +42,11 @@ LowLinear MakeLowLinear(const torch::Tensor& weight, const torch::Tensor& bias,
                         c10::ScalarType type) {
   torch::NoGradGuard no_grad;
   LowLinear low;
+  low.type = type;
+  if (type == torch::kBFloat16 && weight.device().is_cpu()) {
+    low.packed = PackedLinear::Create(weight.to(torch::kFloat32), bias.defined() ? bias.to(torch::kFloat32) : bias);
+    if (low.packed) return low;
+  }
   low.weight = weight.detach().to(type).contiguous();
   if (bias.defined()) low.bias = bias.detach().to(type);
   return low;
@@ -70,9 +76,19 @@ LowConv MakeLowConv(const torch::nn::Conv2d& conv, const torch::nn::BatchNorm2d*
 }
 
 torch::Tensor RunLinear(const torch::nn::Linear& linear, const LowLinear& low,
-                        const torch::Tensor& x) {
-  if (!low.weight.defined()) return linear.ptr()->forward(x);
-  return at::linear(x.to(low.weight.scalar_type()), low.weight, low.bias);
+                        const torch::Tensor& x, const LinearEpilogue& epilogue) {
+  if (low.packed) {
+    if (epilogue.gelu && epilogue.residual.defined()) {
+      return epilogue.residual + low.packed->Forward(x, /*gelu=*/true, torch::Tensor());
+    }
+    return low.packed->Forward(x, epilogue.gelu, epilogue.residual, epilogue.float_out);
+  }
+  torch::Tensor y = low.weight.defined()
+                        ? at::linear(x.to(low.weight.scalar_type()), low.weight, low.bias)
+                        : linear.ptr()->forward(x);
+  if (epilogue.gelu) y = torch::gelu(y);
+  if (epilogue.residual.defined()) return epilogue.residual + y;
+  return epilogue.float_out ? y.to(torch::kFloat32) : y;
 }
 
 torch::Tensor RunConv(const torch::nn::Conv2d& conv, const torch::nn::BatchNorm2d* bn,

@@ -18,10 +18,27 @@
 #include <torch/nn/modules/linear.h>
 #include <torch/nn/modules/normalization.h>
 
+#include <memory>
+
 namespace sm4depth {
 
+class PackedLinear;  // onednn_linear.h
+
 struct LowLinear {
-  torch::Tensor weight, bias;  // undefined: fp32
+  // The low-type copy ATen's linear runs on (undefined: fp32, or packed below).
+  torch::Tensor weight, bias;
+  // bf16 on the CPU, where oneDNN runs it (onednn_linear.h): the weights in oneDNN's layout,
+  // the bias, GELU and a residual applied by the matmul itself.
+  std::shared_ptr<const PackedLinear> packed;
+  c10::ScalarType type = c10::kFloat;  // what the layer runs in
+};
+
+// What follows the product, in this order: GELU (erf), then residual + (the result in fp32),
+// or the result converted to fp32 (float_out).
+struct LinearEpilogue {
+  bool gelu = false;
+  torch::Tensor residual;
+  bool float_out = false;
 };
 
 struct LowConv {
@@ -38,9 +55,10 @@ LowConv MakeLowConv(const torch::nn::Conv2d& conv, const torch::nn::BatchNorm2d*
                     c10::ScalarType type);
 
 // The layer in its copy's type when there is one (the input is converted; the output is in
-// the low type), else the fp32 module as is.
+// the low type), else the fp32 module as is; then the epilogue. Packed: one oneDNN call for
+// all of it.
 torch::Tensor RunLinear(const torch::nn::Linear& linear, const LowLinear& low,
-                        const torch::Tensor& x);
+                        const torch::Tensor& x, const LinearEpilogue& epilogue = {});
 // conv then bn (bn may be null); with a low copy, the folded conv alone.
 torch::Tensor RunConv(const torch::nn::Conv2d& conv, const torch::nn::BatchNorm2d* bn,
                       const LowConv& low, const torch::Tensor& x);

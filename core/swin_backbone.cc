@@ -55,7 +55,7 @@ torch::Tensor WindowAttentionImpl::forward(const torch::Tensor& windows, const t
   // With low-precision copies, windows arrive in the low type and so does the result.
   auto qkv = RunLinear(qkv_, qkv_low_, windows).contiguous();
   // The low copy of qkv has the scale folded into its q rows.
-  const double scale = qkv_low_.weight.defined() ? 1.0 : scale_;
+  const double scale = qkv_low_.type != torch::kFloat32 ? 1.0 : scale_;
   return RunLinear(proj_, proj_low_, FusedWindowAttention(qkv, bias, heads_, scale));
 }
 
@@ -150,8 +150,13 @@ torch::Tensor SwinBlockImpl::forward(const torch::Tensor& x, int height, int wid
   // fp32 + low type is fp32: the residual stream stays fp32 in reduced precision.
   auto y = x + h.view({b, tokens, c});
   // Exact (erf) GELU: the tanh approximation moves the output (TRAP).
-  auto hidden = RunLinear(fc1_, fc1_low_, LayerNormToLow(norm2_, y, low_type_));
-  return y + RunLinear(fc2_, fc2_low_, torch::gelu(hidden));
+  // In bf16 on the CPU, fc1 applies the GELU and fc2 adds the residual as they write their
+  // outputs (onednn_linear.h).
+  LinearEpilogue gelu, residual;
+  gelu.gelu = true;
+  residual.residual = y;
+  auto hidden = RunLinear(fc1_, fc1_low_, LayerNormToLow(norm2_, y, low_type_), gelu);
+  return RunLinear(fc2_, fc2_low_, hidden, residual);
 }
 
 PatchMergingImpl::PatchMergingImpl(int dim) {
@@ -172,9 +177,10 @@ torch::Tensor PatchMergingImpl::forward(const torch::Tensor& x, int height, int 
   auto x2 = h.slice(1, 0, c10::nullopt, 2).slice(2, 1, c10::nullopt, 2);
   auto x3 = h.slice(1, 1, c10::nullopt, 2).slice(2, 1, c10::nullopt, 2);
   h = torch::cat({x0, x1, x2, x3}, -1).view({b, -1, 4 * c});
-  const auto type =
-      reduction_low_.weight.defined() ? reduction_low_.weight.scalar_type() : torch::kFloat32;
-  return RunLinear(reduction_, reduction_low_, LayerNormToLow(norm_, h, type)).to(torch::kFloat32);
+  LinearEpilogue to_float;
+  to_float.float_out = true;
+  return RunLinear(reduction_, reduction_low_, LayerNormToLow(norm_, h, reduction_low_.type),
+                   to_float);
 }
 
 void PatchMergingImpl::UseLowPrecision(c10::ScalarType type) {

@@ -13,7 +13,9 @@ deps="${SM4DEPTH_DEPS:-all}"
 case "$deps" in all|build) ;; *) echo "install-deps: SM4DEPTH_DEPS is all or build, not '$deps'" >&2; exit 2;; esac
 # libopenblas0-openmp: without it Debian's libtorch runs matrix products on the reference BLAS
 # (about 3 GFLOP/s here) and one base07 frame takes tens of seconds instead of about two.
-torch="libtorch-dev libopenblas0-openmp"
+# libdnnl-dev: the oneDNN Debian's LibTorch runs on, called directly for the bf16 linears
+# (core/onednn_linear.h); not with a CUDA LibTorch, which bundles its own.
+torch="libtorch-dev libopenblas0-openmp libdnnl-dev"
 if [ "${SM4DEPTH_TORCH:-debian}" = none ]; then torch=""; fi
 packages="build-essential cmake ninja-build ccache pkg-config ca-certificates
   $torch libopencv-dev
