@@ -11,6 +11,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 rounds="${1:-2}"
 authors="${AUTHORS:?AUTHORS=/path/to/time_authors.py (the authors network timer)}"
+# Debian's python3 (python3-torch is Debian's): TRAP, a `python3` earlier on PATH (a pyenv
+# shim here) has no torch, and its failure would leave the authors' column empty.
+python="${PYTHON:-/usr/bin/python3}"
 [ -x build/bin/bench_forward ] || { echo "compare_authors: build first (bash scripts/build.sh)" >&2; exit 2; }
 [ -f "$authors" ] || { echo "compare_authors: $authors: no such file" >&2; exit 2; }
 out=$(mktemp)
@@ -26,7 +29,7 @@ for env_name in ci own; do
     for precision in fp32 bf16; do
       ours "${envs[@]}" | sed "s/^/$env_name $precision /" >>"$out"
     done
-    "${envs[@]}" python3 "$authors" --batch 1 --runs 5 2>/dev/null |
+    "${envs[@]}" "$python" "$authors" --batch 1 --runs 5 2>/dev/null |
       awk '/^run/ {print $NF}' | sed "s/^/$env_name authors /" >>"$out"
     echo "round $r ($env_name): $(grep -c "^$env_name " "$out") timings so far" >&2
   done

@@ -259,6 +259,8 @@ absl::Status Finish(DepthModel::Impl& impl) {
     impl.net->to(impl.device);
     if (impl.info.precision != Precision::kFloat32) {
       impl.net->UseLowPrecision(LowType(impl.info.precision));
+    } else if (impl.device.is_cpu()) {
+      impl.net->UseOnednnLinears();
     }
     impl.net->PrepareForInput(impl.info.input_height, impl.info.input_width);
   } catch (const std::exception& e) {

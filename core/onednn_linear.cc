@@ -39,8 +39,10 @@ enum Kind { kBf16 = 0, kBf16Gelu = 1, kFloat = 2, kFloatPlusResidual = 3 };
 struct PackedLinear::Impl {
   int64_t n = 0, k = 0;
   bool has_bias = false;
+  dt type = dt::bf16;  // of the input and the weights
   dnnl::memory::desc weights_desc;
-  dnnl::memory weights;  // oneDNN's blocked layout, allocated by oneDNN
+  dnnl::memory weights;  // bf16: oneDNN's blocked layout, allocated by oneDNN; fp32: plain
+  at::Tensor weight;     // fp32: the layer's own weight tensor, which `weights` reads
   at::Tensor bias;       // fp32 (N): added to the fp32 accumulators
   std::mutex mu;
   std::map<std::pair<int64_t, int>, dnnl::matmul> primitives;  // by (rows, Kind)
@@ -49,8 +51,8 @@ struct PackedLinear::Impl {
     std::lock_guard<std::mutex> lock(mu);
     auto it = primitives.find({m, kind});
     if (it != primitives.end()) return it->second;
-    const bool float_out = kind == kFloat || kind == kFloatPlusResidual;
-    dnnl::memory::desc src({m, k}, dt::bf16, tag::ab);
+    const bool float_out = type == dt::f32 || kind == kFloat || kind == kFloatPlusResidual;
+    dnnl::memory::desc src({m, k}, type, tag::ab);
     dnnl::memory::desc dst({m, n}, float_out ? dt::f32 : dt::bf16, tag::ab);
     dnnl::post_ops post;
     if (kind == kBf16Gelu) post.append_eltwise(1.f, dnnl::algorithm::eltwise_gelu_erf, 0.f, 0.f);
@@ -72,17 +74,37 @@ PackedLinear::PackedLinear(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) 
 PackedLinear::~PackedLinear() = default;
 
 std::shared_ptr<const PackedLinear> PackedLinear::Create(const at::Tensor& weight,
-                                                         const at::Tensor& bias) {
+                                                         const at::Tensor& bias,
+                                                         at::ScalarType type) {
   if (const char* off = std::getenv("SM4DEPTH_DISABLE_ONEDNN_LINEAR"); off && *off && *off != '0') {
     return nullptr;
   }
-  if (!weight.device().is_cpu() || weight.dim() != 2 || !CpuSupportsBf16()) return nullptr;
+  if (!weight.device().is_cpu() || weight.dim() != 2 || weight.scalar_type() != at::kFloat) {
+    return nullptr;
+  }
+  if (type != at::kFloat && (type != at::kBFloat16 || !CpuSupportsBf16())) return nullptr;
   try {
     auto impl = std::make_unique<Impl>();
     impl->n = weight.size(0);
     impl->k = weight.size(1);
     impl->has_bias = bias.defined();
+    if (impl->has_bias) impl->bias = bias.detach().to(at::kFloat).contiguous();
     const int64_t n = impl->n, k = impl->k;
+    if (type == at::kFloat) {
+      // fp32 reads the layer's own weights in place: (N, K) row-major is (K, N) "ba". Packing
+      // them would gain about 6 % more at the stage-3 shapes for a second copy of every
+      // weight (350 MB for base07).
+      impl->type = dt::f32;
+      impl->weight = weight.detach().contiguous();
+      impl->weights_desc = dnnl::memory::desc({k, n}, dt::f32, tag::ba);
+      dnnl::matmul::primitive_desc probe(
+          dnnl::matmul::desc(dnnl::memory::desc({1, k}, dt::f32, tag::ab), impl->weights_desc,
+                             dnnl::memory::desc({1, n}, dt::f32, tag::ab)),
+          Engine());
+      if (std::strncmp(probe.impl_info_str(), "ref", 3) == 0) return nullptr;
+      impl->weights = dnnl::memory(impl->weights_desc, Engine(), impl->weight.data_ptr());
+      return std::shared_ptr<const PackedLinear>(new PackedLinear(std::move(impl)));
+    }
     // The layout the matmul wants for these bf16 weights. It does not depend on the row count
     // (checked with oneDNN 2.6 for 1 to 16464 rows at every base07 shape), so every
     // primitive made later for another row count reads the same packed copy.
@@ -101,7 +123,6 @@ std::shared_ptr<const PackedLinear> PackedLinear::Create(const at::Tensor& weigh
     dnnl::stream stream(Engine());
     dnnl::reorder(plain, impl->weights).execute(stream, plain, impl->weights);
     stream.wait();
-    if (impl->has_bias) impl->bias = bias.detach().to(at::kFloat).contiguous();
     return std::shared_ptr<const PackedLinear>(new PackedLinear(std::move(impl)));
   } catch (const dnnl::error&) {
     return nullptr;  // ATen's path, as before
@@ -111,7 +132,8 @@ std::shared_ptr<const PackedLinear> PackedLinear::Create(const at::Tensor& weigh
 at::Tensor PackedLinear::Forward(const at::Tensor& x, bool gelu, const at::Tensor& residual,
                                  bool float_out) const {
   Impl& impl = *impl_;
-  const at::Tensor in = x.to(at::kBFloat16).contiguous();
+  const bool fp32 = impl.type == dt::f32;
+  const at::Tensor in = x.to(fp32 ? at::kFloat : at::kBFloat16).contiguous();
   TORCH_CHECK(in.dim() >= 1 && in.size(-1) == impl.k, "PackedLinear: input's last dimension is ",
               in.size(-1), ", the layer's ", impl.k);
   TORCH_CHECK(!(gelu && residual.defined()), "PackedLinear: GELU or a residual, not both");
@@ -122,7 +144,7 @@ at::Tensor PackedLinear::Forward(const at::Tensor& x, bool gelu, const at::Tenso
                     : float_out        ? kFloat
                     : gelu             ? kBf16Gelu
                                        : kBf16;
-  const bool out_float = kind == kFloat || kind == kFloatPlusResidual;
+  const bool out_float = fp32 || kind == kFloat || kind == kFloatPlusResidual;
   at::Tensor out = at::empty(sizes, in.options().dtype(out_float ? at::kFloat : at::kBFloat16));
   at::Tensor res;
   if (residual.defined()) {
@@ -136,7 +158,7 @@ at::Tensor PackedLinear::Forward(const at::Tensor& x, bool gelu, const at::Tenso
   at::internal::lazy_init_num_threads();
   const dnnl::memory::desc out_desc({m, impl.n}, out_float ? dt::f32 : dt::bf16, tag::ab);
   std::unordered_map<int, dnnl::memory> args = {
-      {DNNL_ARG_SRC, dnnl::memory({{m, impl.k}, dt::bf16, tag::ab}, Engine(), in.data_ptr())},
+      {DNNL_ARG_SRC, dnnl::memory({{m, impl.k}, impl.type, tag::ab}, Engine(), in.data_ptr())},
       {DNNL_ARG_WEIGHTS, impl.weights},
       {DNNL_ARG_DST, dnnl::memory(out_desc, Engine(), out.data_ptr())}};
   if (impl.has_bias) {
@@ -159,7 +181,8 @@ at::Tensor PackedLinear::Forward(const at::Tensor& x, bool gelu, const at::Tenso
 struct PackedLinear::Impl {};
 PackedLinear::PackedLinear(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
 PackedLinear::~PackedLinear() = default;
-std::shared_ptr<const PackedLinear> PackedLinear::Create(const at::Tensor&, const at::Tensor&) {
+std::shared_ptr<const PackedLinear> PackedLinear::Create(const at::Tensor&, const at::Tensor&,
+                                                         at::ScalarType) {
   return nullptr;
 }
 at::Tensor PackedLinear::Forward(const at::Tensor&, bool, const at::Tensor&, bool) const {

@@ -43,10 +43,13 @@ LowLinear MakeLowLinear(const torch::Tensor& weight, const torch::Tensor& bias,
   torch::NoGradGuard no_grad;
   LowLinear low;
   low.type = type;
-  if (type == torch::kBFloat16 && weight.device().is_cpu()) {
-    low.packed = PackedLinear::Create(weight.to(torch::kFloat32), bias.defined() ? bias.to(torch::kFloat32) : bias);
+  if ((type == torch::kBFloat16 || type == torch::kFloat32) && weight.device().is_cpu()) {
+    low.packed = PackedLinear::Create(weight.detach().to(torch::kFloat32),
+                                      bias.defined() ? bias.detach().to(torch::kFloat32) : bias,
+                                      type);
     if (low.packed) return low;
   }
+  if (type == torch::kFloat32) return low;  // the module itself
   low.weight = weight.detach().to(type).contiguous();
   if (bias.defined()) low.bias = bias.detach().to(type);
   return low;

@@ -4,7 +4,8 @@
 // copy is undefined runs in fp32 exactly as before: one mechanism, no second pipeline.
 //
 // What runs in the low type (measured on this CPU with LibTorch 1.13, 2 threads): the Swin
-// linears (oneDNN, 2x fp32), the window-attention products (oneDNN batched matmul, 40x ATen's
+// linears (oneDNN, 2x fp32; bf16 on the CPU calls oneDNN itself with packed weights and the
+// GELU and residual fused, onednn_linear.h, another 13 %), the window-attention products (oneDNN batched matmul, 40x ATen's
 // fp32 bmm loop), GELU (6x: ATen's fp32 erf GELU is slow), the decoder's 3x3 convolutions
 // (2x) with their BatchNorms folded in. What stays fp32: every LayerNorm (ATen's bf16
 // LayerNorm is 14x slower than fp32 here: TRAP) and the Swin residual stream, the softmaxes
@@ -45,6 +46,8 @@ struct LowConv {
   torch::Tensor weight, bias;  // undefined: fp32 (and the BatchNorm runs on its own)
 };
 
+// type kFloat32: oneDNN on the CPU over the layer's own weights (onednn_linear.h), else the
+// module itself (no copy).
 LowLinear MakeLowLinear(const torch::nn::Linear& linear, c10::ScalarType type);
 // From fp32 weight (out, in) and bias (out; may be undefined), e.g. with a scale folded in.
 LowLinear MakeLowLinear(const torch::Tensor& weight, const torch::Tensor& bias,

@@ -26,6 +26,8 @@ void Sm4DepthNetImpl::PrepareForInput(int height, int width) {
   backbone_->PrepareForInput(height, width);
 }
 
+void Sm4DepthNetImpl::UseOnednnLinears() { backbone_->UseLowPrecision(torch::kFloat32); }
+
 void Sm4DepthNetImpl::UseLowPrecision(c10::ScalarType type) {
   backbone_->UseLowPrecision(type);
   decoder_->UseLowPrecision(type);

@@ -56,6 +56,10 @@ class Sm4DepthNetImpl : public torch::nn::Module {
   // decoder's convolutions (BatchNorms folded), made once from the loaded fp32 weights; what
   // stays fp32 is listed in reduced_precision.h. Call after loading and moving to the device.
   void UseLowPrecision(c10::ScalarType type);
+  // fp32 on the CPU: the backbone's linears through oneDNN on their own weights, with fc1's
+  // GELU and fc2's residual fused (onednn_linear.h); the rest unchanged. Layers oneDNN cannot
+  // take stay ATen's.
+  void UseOnednnLinears();
   const NetworkConfig& config() const { return config_; }
 
  private:

@@ -61,6 +61,13 @@ torch::Tensor WindowAttentionImpl::forward(const torch::Tensor& windows, const t
 
 void WindowAttentionImpl::UseLowPrecision(c10::ScalarType type) {
   torch::NoGradGuard no_grad;
+  if (type == torch::kFloat32) {
+    // fp32 through oneDNN: the weights as they are, the scale applied to q as before (folding
+    // it into the weights would round them differently).
+    qkv_low_ = MakeLowLinear(qkv_, type);
+    proj_low_ = MakeLowLinear(proj_, type);
+    return;
+  }
   // q * scale folded into the weights (in fp32, before rounding): no pass over the scores.
   const int64_t c = proj_->weight.size(0);
   auto scale = torch::ones({3 * c}, qkv_->weight.options());

@@ -1,4 +1,4 @@
-// The bf16 linear through oneDNN (core/onednn_linear.h) against ATen's bf16 path it replaces
+// The linear through oneDNN (core/onednn_linear.h), bf16 against ATen's bf16 path it replaces
 // (RunLinear without a packed copy): every epilogue (none, GELU, residual, fp32 out), with and
 // without a bias, inputs of two and three dimensions, the row counts of the base07 stages and
 // odd ones, one object used for several row counts. Outputs agree within bf16 rounding (the
@@ -100,6 +100,49 @@ TEST(OnednnLinear, EveryEpilogueAgreesWithAtensBf16Linear) {
       EXPECT_TRUE(at::equal(RunLinear(linear, packed, x.to(at::kFloat)), plain)) << where;
     }
   }
+}
+
+// fp32 (the backbone's linears in fp32 on the CPU): oneDNN over the layer's own weights,
+// within fp32 rounding of ATen's fp32 linear, GELU and residual add.
+TEST(OnednnLinear, Fp32AgreesWithAtensFp32Linear) {
+  c10::InferenceMode guard;
+  at::manual_seed(5);
+  if (PackedLinear::Create(at::randn({16, 16}), at::Tensor(), at::kFloat) == nullptr) {
+    GTEST_SKIP() << "no oneDNN in this build";
+  }
+  for (bool bias : {true, false}) {
+    torch::nn::Linear linear(torch::nn::LinearOptions(512, 2048).bias(bias));
+    LowLinear packed = MakeLowLinear(linear, torch::kFloat32);
+    ASSERT_NE(packed.packed, nullptr);
+    EXPECT_FALSE(packed.weight.defined());  // no copy of the weights
+    for (const std::vector<int64_t>& shape :
+         std::vector<std::vector<int64_t>>{{972, 512}, {2, 49, 512}, {3, 512}}) {
+      auto x = at::randn(shape);
+      auto out_shape = shape;
+      out_shape.back() = 2048;
+      auto residual = at::randn(out_shape);
+      auto want = linear->forward(x);
+      auto got = RunLinear(linear, packed, x);
+      EXPECT_EQ(got.scalar_type(), torch::kFloat);
+      EXPECT_LE(MeanRelative(got, want), 1e-6);
+      EXPECT_LE(MaxAbs(got, want), 1e-4);
+      LinearEpilogue gelu;
+      gelu.gelu = true;
+      EXPECT_LE(MeanRelative(RunLinear(linear, packed, x, gelu), at::gelu(want)), 1e-6);
+      LinearEpilogue plus;
+      plus.residual = residual;
+      EXPECT_LE(MaxAbs(RunLinear(linear, packed, x, plus), residual + want), 1e-4);
+    }
+  }
+  // Without packing, the fp32 "copy" is the module itself: nothing is made.
+  ::setenv("SM4DEPTH_DISABLE_ONEDNN_LINEAR", "1", 1);
+  torch::nn::Linear small(4, 4);
+  LowLinear plain = MakeLowLinear(small, torch::kFloat32);
+  ::unsetenv("SM4DEPTH_DISABLE_ONEDNN_LINEAR");
+  EXPECT_EQ(plain.packed, nullptr);
+  EXPECT_FALSE(plain.weight.defined());
+  auto x = at::randn({3, 4});
+  EXPECT_TRUE(at::equal(RunLinear(small, plain, x), small->forward(x)));
 }
 
 TEST(OnednnLinear, RefusesAnInputOfTheWrongWidthAndCanBeTurnedOff) {
