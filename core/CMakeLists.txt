@@ -47,14 +47,16 @@ target_include_directories(sm4depth_core SYSTEM PRIVATE ${TORCH_INCLUDE_DIRS})
 # oneDNN itself for the bf16 Swin linears (core/onednn_linear.h): Debian's libdnnl-dev, the
 # oneDNN 2.6 that Debian's LibTorch is linked with (one copy in the process). Without it those
 # linears run through ATen's bf16 linear, as before.
+# Not with a CUDA LibTorch (PyTorch's own builds): it carries its own oneDNN inside
+# libtorch_cpu, and a second one in the process could bind its symbols to the wrong copy.
 find_path(SM4DEPTH_DNNL_INCLUDE_DIR dnnl.hpp)
 find_library(SM4DEPTH_DNNL_LIBRARY NAMES dnnl)
-if(SM4DEPTH_DNNL_INCLUDE_DIR AND SM4DEPTH_DNNL_LIBRARY)
+if(SM4DEPTH_DNNL_INCLUDE_DIR AND SM4DEPTH_DNNL_LIBRARY AND NOT TORCH_CUDA_LIBRARIES)
   target_compile_definitions(sm4depth_core PRIVATE SM4DEPTH_HAVE_ONEDNN)
   target_include_directories(sm4depth_core SYSTEM PRIVATE ${SM4DEPTH_DNNL_INCLUDE_DIR})
   target_link_libraries(sm4depth_core PRIVATE ${SM4DEPTH_DNNL_LIBRARY})
 else()
-  message(WARNING "No oneDNN (libdnnl-dev): the bf16 Swin linears use ATen's slower path")
+  message(WARNING "No oneDNN (libdnnl-dev), or a CUDA LibTorch: the backbone's linears on the CPU use ATen's slower path")
 endif()
 
 # The CUDA code paths (core/device_execution.h: the model's own stream, asynchronous copies,
