@@ -9,6 +9,7 @@
 #include <cpuid.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cstdlib>
 #include <cstring>
 #include <thread>
@@ -111,9 +112,11 @@ struct DepthModel::Impl {
   Sm4DepthNet net{nullptr};
   std::unique_ptr<DeviceExecution> execution;  // the stream, copies back, CUDA graphs
   std::unique_ptr<InputPool> inputs;
-  // The batch tensor of the largest batch so far that needed gathering (more than one image,
-  // or mirrors): smaller batches use its first rows. Predict runs on one thread at a time.
+  // The batch tensor of the largest batch so far that needed gathering (inputs that do not lie
+  // side by side, or mirrors): smaller batches use its first rows. Predict runs on one thread
+  // at a time.
   torch::Tensor gathered;
+  std::atomic<int64_t> gathered_batches{0};
 };
 
 DepthModel::DepthModel(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {
@@ -138,6 +141,7 @@ const ModelInfo& DepthModel::info() const { return impl_->info; }
 int DepthModel::captured_cuda_graphs() const { return impl_->execution->captured_graphs(); }
 std::string DepthModel::cuda_graph_error() const { return impl_->execution->graph_error(); }
 InputPool& DepthModel::inputs() { return *impl_->inputs; }
+int64_t DepthModel::gathered_batches() const { return impl_->gathered_batches.load(); }
 
 namespace {
 
@@ -327,10 +331,40 @@ absl::StatusOr<std::unique_ptr<DepthModel>> DepthModel::CreateRandom(absl::strin
 
 namespace {
 
+// Lets a cv::Mat own a tensor: OpenCV's way for foreign memory (cv2's NumpyAllocator does the
+// same for NumPy arrays), a UMatData whose allocator lets the owner go when the last Mat that
+// shares it goes. Mats OpenCV makes from such a Mat (clone, create at another size) take
+// OpenCV's own memory.
+class TensorOwner final : public cv::MatAllocator {
+ public:
+  cv::UMatData* allocate(int dims, const int* sizes, int type, void* data, size_t* step,
+                         cv::AccessFlag flags, cv::UMatUsageFlags usage) const override {
+    return cv::Mat::getStdAllocator()->allocate(dims, sizes, type, data, step, flags, usage);
+  }
+  bool allocate(cv::UMatData* u, cv::AccessFlag flags, cv::UMatUsageFlags usage) const override {
+    return cv::Mat::getStdAllocator()->allocate(u, flags, usage);
+  }
+  void deallocate(cv::UMatData* u) const override {
+    if (u == nullptr || u->refcount != 0 || u->urefcount != 0) return;
+    delete static_cast<torch::Tensor*>(u->userdata);
+    delete u;
+  }
+};
+
+// A 2-D map as a CV_32F Mat over the tensor's own memory (no copy; a conversion or a gather
+// only where the tensor is not already float and contiguous on the CPU): the answer is
+// encoded from the network's output as it lies.
 cv::Mat ToMat(const torch::Tensor& map2d) {
-  auto t = map2d.to(torch::kCPU, torch::kFloat32).contiguous();
-  cv::Mat m(static_cast<int>(t.size(0)), static_cast<int>(t.size(1)), CV_32F);
-  std::memcpy(m.data, t.data_ptr<float>(), sizeof(float) * t.numel());
+  static const TensorOwner* const owner = new TensorOwner;  // never destroyed: Mats may outlive
+  torch::Tensor t = map2d.to(torch::kCPU, torch::kFloat32).contiguous();
+  cv::Mat m(static_cast<int>(t.size(0)), static_cast<int>(t.size(1)), CV_32F,
+            t.data_ptr<float>());
+  auto* u = new cv::UMatData(owner);
+  u->data = u->origdata = m.data;
+  u->size = sizeof(float) * static_cast<size_t>(t.numel());
+  u->userdata = new torch::Tensor(std::move(t));
+  m.u = u;
+  m.addref();
   return m;
 }
 
@@ -388,11 +422,13 @@ absl::StatusOr<std::vector<DepthPrediction>> DepthModel::PredictInputs(
     const int64_t h = info.input_height, w = info.input_width;
     const bool cuda = impl_->device.is_cuda();
     torch::Tensor input;
-    if (batch == 1) {
-      // The buffer the image was aligned into is the network's input: no copy (on CUDA it is
-      // page-locked, and the copy to the device is the DMA below).
-      input = torch::from_blob(inputs[0].data(), {1, 3, h, w}, torch::kFloat32);
+    if (batch == static_cast<int>(inputs.size()) && InputPool::Adjacent(inputs)) {
+      // The buffers the images were aligned into are the network's input: one buffer, or
+      // neighbours in the pool's ring (InputPool::AcquireInSequence). No copy (on CUDA they
+      // are page-locked, and the copy to the device is the DMA below).
+      input = torch::from_blob(inputs[0].data(), {batch, 3, h, w}, torch::kFloat32);
     } else {
+      impl_->gathered_batches.fetch_add(1, std::memory_order_relaxed);
       // The batch's one gathering copy, into a tensor kept from call to call (pinned on CUDA).
       if (!impl_->gathered.defined() || impl_->gathered.size(0) < batch) {
         impl_->gathered = torch::empty(

@@ -1,5 +1,6 @@
 #include "sm4depth/model_input.h"
 
+#include <algorithm>
 #include <cstdlib>
 #include <mutex>
 #include <new>
@@ -8,9 +9,18 @@
 
 namespace sm4depth {
 
+// Buffers side by side in one allocation; a slot is out from AcquireInSequence until its
+// buffer's last copy goes.
+struct Ring {
+  InputPool::Memory memory;
+  std::vector<bool> out;  // under State::mu
+};
+
 struct InputBuffer::Block {
   InputPool::Memory memory;
   int width = 0, height = 0;
+  std::shared_ptr<Ring> ring;  // a ring's slot (memory is a view into it), or null
+  int slot = -1;
 };
 
 float* InputBuffer::data() const { return block_ ? block_->memory.data : nullptr; }
@@ -25,11 +35,18 @@ struct InputPool::State {
   std::vector<std::unique_ptr<InputBuffer::Block>> free;
   int keep = 0;
   int64_t allocations = 0;
+  int ring_slots = 0;
+  std::shared_ptr<Ring> ring;  // made at the first AcquireInSequence after UseRing
+  int64_t ring_misses = 0;
 
   void GiveBack(InputBuffer::Block* b) {
     std::unique_ptr<InputBuffer::Block> block(b);
     std::lock_guard<std::mutex> lock(mu);
-    if (static_cast<int>(free.size()) < keep) free.push_back(std::move(block));
+    if (block->ring) {
+      block->ring->out[static_cast<size_t>(block->slot)] = false;
+    } else if (static_cast<int>(free.size()) < keep) {
+      free.push_back(std::move(block));
+    }
   }
 };
 
@@ -53,6 +70,66 @@ InputPool::InputPool(int width, int height, Allocator allocator, int keep)
 }
 
 InputPool::~InputPool() = default;
+
+void InputPool::UseRing(int slots) {
+  std::lock_guard<std::mutex> lock(state_->mu);
+  slots = std::max(0, slots);
+  if (slots == state_->ring_slots) return;
+  state_->ring_slots = slots;
+  state_->ring.reset();  // buffers still out keep the old one alive until they go
+}
+
+int InputPool::ring_slots() const {
+  std::lock_guard<std::mutex> lock(state_->mu);
+  return state_->ring_slots;
+}
+
+InputBuffer InputPool::AcquireInSequence(uint64_t sequence) {
+  const size_t floats = size_t{3} * static_cast<size_t>(width_) * height_;
+  std::unique_ptr<InputBuffer::Block> block;
+  {
+    std::lock_guard<std::mutex> lock(state_->mu);
+    if (state_->ring_slots > 0) {
+      if (!state_->ring) {
+        // Once per ring (under the lock: a second caller waits rather than allocating twice).
+        auto ring = std::make_shared<Ring>();
+        ring->memory = allocator_(sizeof(float) * floats * state_->ring_slots);
+        ring->out.assign(static_cast<size_t>(state_->ring_slots), false);
+        state_->ring = std::move(ring);
+        ++state_->allocations;
+      }
+      const size_t slot =
+          static_cast<size_t>(sequence % static_cast<uint64_t>(state_->ring_slots));
+      if (state_->ring->out[slot]) {
+        ++state_->ring_misses;
+      } else {
+        state_->ring->out[slot] = true;
+        block = std::make_unique<InputBuffer::Block>();
+        block->width = width_;
+        block->height = height_;
+        block->ring = state_->ring;
+        block->slot = static_cast<int>(slot);
+        block->memory = Memory{state_->ring->memory.data + slot * floats, nullptr};
+      }
+    }
+  }
+  if (!block) return Acquire();  // no ring, or the slot is out (Acquire takes the lock itself)
+  InputBuffer out;
+  std::shared_ptr<State> state = state_;
+  out.block_ = std::shared_ptr<InputBuffer::Block>(
+      block.release(), [state](InputBuffer::Block* b) { state->GiveBack(b); });
+  return out;
+}
+
+bool InputPool::Adjacent(const std::vector<InputBuffer>& buffers) {
+  for (size_t i = 1; i < buffers.size(); ++i) {
+    if (buffers[i].empty() || buffers[0].empty() || buffers[i].size() != buffers[0].size() ||
+        buffers[i].data() != buffers[0].data() + i * buffers[0].size()) {
+      return false;
+    }
+  }
+  return true;
+}
 
 InputBuffer InputPool::Acquire() {
   std::unique_ptr<InputBuffer::Block> block;
@@ -81,6 +158,11 @@ InputBuffer InputPool::Acquire() {
 int64_t InputPool::allocations() const {
   std::lock_guard<std::mutex> lock(state_->mu);
   return state_->allocations;
+}
+
+int64_t InputPool::ring_misses() const {
+  std::lock_guard<std::mutex> lock(state_->mu);
+  return state_->ring_misses;
 }
 
 }  // namespace sm4depth

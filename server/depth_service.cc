@@ -77,6 +77,13 @@ ServiceCore::~ServiceCore() {
 }
 
 void ServiceCore::InstallModel(std::shared_ptr<DepthModel> model) {
+  // Frames are aligned into a ring of the model's pool, at their queue sequence numbers, so a
+  // batch (consecutive numbers) is one block of memory the network runs on as it lies. Four
+  // batches' worth: the frames in flight of a busy server (one batch running, the next ones
+  // ready) fit without one waiting for a slot (a frame whose slot is still out takes a pooled
+  // buffer, and its batch is gathered by one copy). A batch of one needs no ring.
+  const int b = scheduler_.options().max_batch_size;
+  if (model) model->inputs().UseRing(b > 1 ? 4 * b : 0);
   {
     std::lock_guard<std::mutex> lock(model_mu_);
     model_ = std::move(model);
@@ -134,7 +141,8 @@ void ServiceCore::Preprocess(const std::shared_ptr<FrameState>& frame) {
     // would fail at the network without a model, so it fails here.
     auto prepared = m ? PrepareFrame(frame->request, limits_.max_frame_pixels, m->inputs(),
                                      limits_.max_message_bytes,
-                                     /*keep_aligned=*/frame->stabilizer != nullptr)
+                                     /*keep_aligned=*/frame->stabilizer != nullptr,
+                                     frame->sequence())
                       : absl::StatusOr<PreparedFrame>(absl::UnavailableError("no model installed"));
     frame->preprocess_us = Micros(clock_.Now() - t0);
     metrics_->preprocess_seconds.Observe(frame->preprocess_us * 1e-6);
@@ -179,8 +187,10 @@ void ServiceCore::Execute(Batch batch) {
   for (const auto& frame : frames) SM4DEPTH_FAULT_POINT(kRun, frame->stream_id());
   const std::shared_ptr<DepthModel> m = model();
   const SteadyTime t0 = clock_.Now();
+  const int64_t gathered_before = m ? m->gathered_batches() : 0;
   absl::StatusOr<std::vector<DepthPrediction>> predictions =
       m ? m->PredictInputs(images, options) : absl::UnavailableError("no model installed");
+  if (m && m->gathered_batches() != gathered_before) metrics_->gathered_batches.Add();
   const int64_t inference_us = Micros(clock_.Now() - t0);
   images.clear();
   metrics_->batches.Add();

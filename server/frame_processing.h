@@ -6,6 +6,7 @@
 
 #include <memory>
 #include <mutex>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -37,10 +38,13 @@ struct PreparedFrame {
 // stabiliser looks at (PredictOptions::stabilizer_image).
 // A raw image is read where it lies in the request; an encoded one is decoded into a buffer
 // the calling thread keeps for its next frame of the same size (frames up to 3840 x 2160).
+// input_sequence: the frame's place in the batches (ScheduledFrame::sequence), which picks its
+// buffer in the pool's ring (InputPool::AcquireInSequence); without it, any pooled buffer.
 absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
                                            int64_t max_frame_pixels, InputPool& inputs,
                                            int64_t max_message_bytes = 0,
-                                           bool keep_aligned = false);
+                                           bool keep_aligned = false,
+                                           std::optional<uint64_t> input_sequence = {});
 
 // How many decode buffers PrepareFrame's threads hold for their next frames (one at most per
 // thread that has decoded a JPEG or PNG): what a count of live image buffers must allow for.

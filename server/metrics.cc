@@ -137,6 +137,10 @@ std::string ServiceMetrics::RenderPrometheus() const {
   }
   RenderScalar(&out, "sm4depth_batches_total", "counter", "Batches run by the network.",
                batches.value());
+  RenderScalar(&out, "sm4depth_gathered_batches_total", "counter",
+               "Batches whose inputs did not lie side by side in the input ring and were copied "
+               "into one tensor.",
+               gathered_batches.value());
   RenderHistogram(&out, "sm4depth_batch_frames", "Frames per batch.", batch_frames);
   RenderHistogram(&out, "sm4depth_queue_seconds",
                   "Admission to the start of the frame's batch.", queue_seconds);

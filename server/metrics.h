@@ -83,6 +83,7 @@ struct ServiceMetrics {
   // sm4depth_frames_dropped_total{reason}: read from the scheduler at scrape time.
   std::function<std::map<std::string, double>()> dropped_frames;
   Counter batches;               // sm4depth_batches_total
+  Counter gathered_batches;      // sm4depth_gathered_batches_total (inputs copied together)
   Histogram batch_frames;        // sm4depth_batch_frames
   Histogram queue_seconds, preprocess_seconds, inference_seconds, postprocess_seconds,
       total_seconds;

@@ -39,6 +39,7 @@ bool Scheduler::HasRoomLocked(uint64_t stream_id) const {
 void Scheduler::QueueLocked(const FramePtr& frame) {
   frame->state_ = ScheduledFrame::State::kPreparing;
   frame->queued_at_ = clock_->Now();
+  frame->sequence_ = next_sequence_++;
   frame->counted_ = true;
   queue_.push_back(frame);
   ++queued_count_;
@@ -314,6 +315,14 @@ std::optional<Batch> Scheduler::FormBatchLocked(SteadyTime now) {
                queue_.end());
   queued_count_ -= static_cast<int>(batch.frames.size());
   ready_count_ -= static_cast<int>(batch.frames.size());
+  // Batches take consecutive sequence numbers, so with full batches each starts where the
+  // last ended: batch k holds k*B ... k*B + B-1, never across the input ring's end (a multiple
+  // of B slots). A partial batch shifts that; when it leaves the queue empty, the next frame
+  // starts a multiple of B again (later frames already queued keep their numbers).
+  if (queue_.empty() && options_.max_batch_size > 1) {
+    const uint64_t b = static_cast<uint64_t>(options_.max_batch_size);
+    next_sequence_ = (next_sequence_ + b - 1) / b * b;
+  }
   executor_busy_ = true;
   running_ = static_cast<int>(batch.frames.size());
   running_frames_ = batch.frames;

@@ -73,6 +73,10 @@ class ScheduledFrame {
   // When the frame was queued (after any hold) and when its batch was formed.
   SteadyTime queued_at() const { return queued_at_; }
   SteadyTime dispatched_at() const { return dispatched_at_; }
+  // Numbered as frames are queued (in the queue's order, which is the order batches take
+  // them in), set before the frame is handed out for preparation: the frame's slot in the
+  // model's input ring (InputPool::AcquireInSequence), so that a batch is one block of memory.
+  uint64_t sequence() const { return sequence_; }
 
  private:
   friend class Scheduler;
@@ -82,6 +86,7 @@ class ScheduledFrame {
   const std::optional<SteadyTime> deadline_;
   State state_ = State::kNew;
   bool counted_ = false;  // admitted into the stream's counts (so Release must uncount it)
+  uint64_t sequence_ = 0;
   SteadyTime queued_at_{};
   SteadyTime ready_at_{};
   SteadyTime dispatched_at_{};
@@ -222,6 +227,7 @@ class Scheduler {
   std::map<uint64_t, StreamCounts> streams_;
   int queued_count_ = 0;
   int ready_count_ = 0;
+  uint64_t next_sequence_ = 0;
   bool executor_busy_ = false;
   int running_ = 0;
   bool admitting_ = true;

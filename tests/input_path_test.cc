@@ -145,6 +145,59 @@ TEST(InputPool, ReusesWhatIsGivenBackAndHoldsAtMostKeep) {
   EXPECT_EQ(pool.allocations(), 5);
 }
 
+TEST(InputPool, RingGivesNeighboursInSequenceAndAnotherBufferWhileASlotIsOut) {
+  InputPool pool(64, 32, nullptr, /*keep=*/2);
+  // Without a ring: a pooled buffer, as Acquire.
+  EXPECT_EQ(pool.ring_slots(), 0);
+  EXPECT_FALSE(pool.AcquireInSequence(0).empty());
+  pool.UseRing(4);
+  const size_t floats = size_t{3} * 64 * 32;
+  const int64_t allocations = pool.allocations();
+  const float* base = nullptr;
+  for (int round = 0; round < 3; ++round) {
+    std::vector<InputBuffer> batch;
+    for (uint64_t s = 4u * round; s < 4u * round + 4; ++s) batch.push_back(pool.AcquireInSequence(s));
+    if (round == 0) base = batch[0].data();
+    EXPECT_EQ(batch[0].data(), base) << "round " << round << ": sequence 4k is slot 0";
+    EXPECT_TRUE(InputPool::Adjacent(batch)) << "round " << round;
+    EXPECT_EQ(batch[3].data(), base + 3 * floats);
+    EXPECT_EQ(batch[2].size(), floats);
+    // A batch in another order, or with a gap, does not lie as one block.
+    EXPECT_FALSE(InputPool::Adjacent({batch[1], batch[0]}));
+    EXPECT_FALSE(InputPool::Adjacent({batch[0], batch[2]}));
+    EXPECT_TRUE(InputPool::Adjacent({batch[1], batch[2]}));
+  }
+  EXPECT_EQ(pool.allocations(), allocations + 1) << "the ring is one allocation, reused";
+  EXPECT_EQ(pool.ring_misses(), 0);
+  {
+    // Across the ring's end: slots 3, 0, 1. Each is a ring buffer; together they are no block.
+    std::vector<InputBuffer> wrapped = {pool.AcquireInSequence(7), pool.AcquireInSequence(8),
+                                        pool.AcquireInSequence(9)};
+    EXPECT_EQ(wrapped[1].data(), base);
+    EXPECT_FALSE(InputPool::Adjacent(wrapped));
+    // Slot 0 is still out: sequence 12 takes another buffer (never the one in use) and says so.
+    InputBuffer other = pool.AcquireInSequence(12);
+    EXPECT_NE(other.data(), base);
+    EXPECT_EQ(other.size(), floats);
+    EXPECT_EQ(pool.ring_misses(), 1);
+    InputBuffer copy = wrapped[1];
+    wrapped.clear();
+    EXPECT_NE(pool.AcquireInSequence(16).data(), base) << "a copy still holds slot 0";
+    EXPECT_EQ(pool.ring_misses(), 2);
+  }
+  // Given back when the last copy went: slot 0 is free again.
+  EXPECT_EQ(pool.AcquireInSequence(20).data(), base);
+  // A ring of another size replaces it (a new allocation); buffers of the old one stay valid.
+  InputBuffer old = pool.AcquireInSequence(1);
+  old.data()[0] = 2.5f;
+  pool.UseRing(2);
+  InputBuffer fresh = pool.AcquireInSequence(1);
+  EXPECT_NE(fresh.data(), old.data());
+  EXPECT_EQ(old.data()[0], 2.5f);
+  pool.UseRing(0);
+  EXPECT_FALSE(pool.AcquireInSequence(5).empty());
+}
+
 TEST(InputPool, BuffersMayOutliveThePool) {
   InputBuffer kept;
   {

@@ -303,6 +303,55 @@ TEST(PredictInputs, BufferedInputsGiveWhatAlignedImagesGive) {
   EXPECT_EQ(std::memcmp(copy.data(), kept.data(), copy.size() * sizeof(float)), 0);
 }
 
+TEST(PredictInputs, NeighboursInTheRingRunAsTheyLieAndDepthMapsOwnTheOutput) {
+  auto m = Tiny();
+  m->inputs().UseRing(4);
+  const std::vector<cv::Mat> imgs = {RandomImage(3), RandomImage(4), RandomImage(5)};
+  auto in_ring = [&](uint64_t sequence, const cv::Mat& img) {
+    InputBuffer b = m->inputs().AcquireInSequence(sequence);
+    NormalizeToChw(img, b.data(), false);
+    return b;
+  };
+  auto same = [](const cv::Mat& a, const cv::Mat& b) {
+    return a.size() == b.size() && std::memcmp(a.data, b.data, a.total() * sizeof(float)) == 0;
+  };
+  auto reference = m->Predict(imgs);  // buffers from the pool's free list: gathered
+  ASSERT_TRUE(reference.ok());
+  const int64_t gathered = m->gathered_batches();
+  EXPECT_GE(gathered, 1);
+  // Sequences 0..2: slots 0..2, one block, no copy; bit for bit the gathered batch.
+  auto ring = m->PredictInputs({in_ring(0, imgs[0]), in_ring(1, imgs[1]), in_ring(2, imgs[2])});
+  ASSERT_TRUE(ring.ok());
+  EXPECT_EQ(m->gathered_batches(), gathered) << "neighbours in the ring were copied";
+  for (int i = 0; i < 3; ++i) {
+    EXPECT_TRUE(same((*ring)[i].depth, (*reference)[i].depth)) << i;
+    EXPECT_EQ((*ring)[i].range_domain_probabilities, (*reference)[i].range_domain_probabilities);
+  }
+  // Across the ring's end (slots 3, 0, 1): gathered, the same bits.
+  auto wrapped = m->PredictInputs({in_ring(3, imgs[0]), in_ring(4, imgs[1]), in_ring(5, imgs[2])});
+  ASSERT_TRUE(wrapped.ok());
+  EXPECT_EQ(m->gathered_batches(), gathered + 1);
+  for (int i = 0; i < 3; ++i) EXPECT_TRUE(same((*wrapped)[i].depth, (*reference)[i].depth)) << i;
+
+  // The depth maps are views of the network's output that keep it alive: they outlive the
+  // batch and later runs unchanged, and the frames of one batch do not share pixels.
+  std::vector<cv::Mat> kept = {(*ring)[0].depth, (*ring)[1].depth};
+  const cv::Mat copy0 = kept[0].clone(), copy1 = kept[1].clone();
+  ring = absl::InternalError("dropped");
+  reference = absl::InternalError("dropped");
+  for (int i = 0; i < 2; ++i) ASSERT_TRUE(m->PredictInputs({in_ring(8, imgs[2])}).ok());
+  EXPECT_TRUE(same(kept[0], copy0));
+  EXPECT_TRUE(same(kept[1], copy1));
+  kept[0].setTo(cv::Scalar(-1.0f));
+  EXPECT_TRUE(same(kept[1], copy1));
+  EXPECT_EQ(kept[0].type(), CV_32F);
+  EXPECT_TRUE(kept[0].isContinuous());
+  // Resizing such a Mat in place takes OpenCV's own memory.
+  kept[0].create(10, 10, CV_32F);
+  kept[0].setTo(cv::Scalar(1.0f));
+  EXPECT_EQ(cv::sum(kept[0])[0], 100.0);
+}
+
 TEST(PredictInputs, RefusesBuffersOfAnotherSize) {
   auto m = Tiny();
   InputPool other(kAlignedWidth, kAlignedHeight - 32);

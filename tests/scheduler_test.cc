@@ -127,6 +127,51 @@ TEST_F(SchedulerTest, FramesAccumulateWhileTheExecutorIsBusy) {
   EXPECT_EQ(second->frames.size(), 3u);
 }
 
+TEST_F(SchedulerTest, BatchesTakeConsecutiveSequenceNumbersStartingAtMultiplesOfTheBatch) {
+  // The numbers pick the frames' slots in the model's input ring: a batch whose numbers follow
+  // one another (and start at a multiple of the batch size, so it never passes the ring's end)
+  // runs on the ring's memory as it lies.
+  Make(Options(4, 10, 64, 16, DropPolicy::kBlock));
+  auto sequences = [](const Batch& b) {
+    std::vector<uint64_t> v;
+    for (const auto& f : b.frames) v.push_back(f->sequence());
+    return v;
+  };
+  for (int i = 0; i < 8; ++i) Ready(1 + i % 3);  // three streams, queue order 0..7
+  auto first = scheduler->Poll();
+  ASSERT_TRUE(first);
+  EXPECT_EQ(sequences(*first), (std::vector<uint64_t>{0, 1, 2, 3}));
+  scheduler->BatchDone();
+  auto second = scheduler->Poll();
+  ASSERT_TRUE(second);
+  EXPECT_EQ(sequences(*second), (std::vector<uint64_t>{4, 5, 6, 7}));
+  scheduler->BatchDone();
+  // A partial batch (the delay passed with two frames) that empties the queue: the next frame
+  // starts at the next multiple of four.
+  Ready(1);
+  Ready(2);
+  clock.Advance(milliseconds(10));
+  auto partial = scheduler->Poll();
+  ASSERT_TRUE(partial);
+  EXPECT_EQ(sequences(*partial), (std::vector<uint64_t>{8, 9}));
+  scheduler->BatchDone();
+  for (int i = 0; i < 4; ++i) Ready(3);
+  auto realigned = scheduler->Poll();
+  ASSERT_TRUE(realigned);
+  EXPECT_EQ(sequences(*realigned), (std::vector<uint64_t>{12, 13, 14, 15}));
+  scheduler->BatchDone();
+  // A partial batch that leaves frames queued does not renumber them.
+  for (int i = 0; i < 3; ++i) Ready(4);
+  FramePtr preparing = Frame(5);
+  ASSERT_EQ(scheduler->Admit(preparing), Admission::kQueued);  // not ready yet
+  Ready(6);
+  clock.Advance(milliseconds(10));
+  auto skipped = scheduler->Poll();
+  ASSERT_TRUE(skipped);
+  EXPECT_EQ(sequences(*skipped), (std::vector<uint64_t>{16, 17, 18, 20}));
+  EXPECT_EQ(preparing->sequence(), 19u);
+}
+
 TEST_F(SchedulerTest, PreparingFramesAreNotBatchedButCountTowardTheQueue) {
   Make(Options(4, 0, 2, 8, DropPolicy::kBlock));
   FramePtr a = Frame(1);

@@ -139,6 +139,32 @@ TEST_F(ServiceTest, ThreeConcurrentStreamsAnswerInOrderBatchedAcrossStreams) {
   }
 }
 
+TEST(ServiceInputRing, FullBatchesRunOnTheAlignedInputsWithoutACopy) {
+  // Frames are aligned into the model's input ring at their queue numbers, so a batch of four
+  // is one block the network reads as it lies. One stream, four frames in flight, a queue delay
+  // no batch waits out: four batches of four, none gathered.
+  server::ServerOptions o = TestServerOptions();
+  o.max_queue_delay_us = 60'000'000;
+  o.max_inflight_per_stream = 4;
+  auto server = StartTestServer(o);
+  ASSERT_NE(server, nullptr);
+  auto stub = v1::DepthService::NewStub(Channel(server->port()));
+  std::vector<v1::DepthRequest> requests;
+  for (int i = 0; i < 16; ++i) requests.push_back(GoodRequest(i, SyntheticImage(320, 240, i)));
+  const std::vector<v1::DepthResponse> answers = RunStream(stub.get(), requests);
+  ASSERT_EQ(answers.size(), 16u);
+  for (int i = 0; i < 16; ++i) {
+    EXPECT_EQ(answers[i].frame_id(), static_cast<uint64_t>(i));
+    EXPECT_EQ(Code(answers[i]), 0) << answers[i].status().message();
+    EXPECT_EQ(answers[i].timings().batch_size(), 4u) << "frame " << i;
+  }
+  auto m = ScrapeMetrics(server->metrics_port());
+  EXPECT_EQ(m["sm4depth_batches_total"], 4);
+  ASSERT_EQ(m.count("sm4depth_gathered_batches_total"), 1u);
+  EXPECT_EQ(m["sm4depth_gathered_batches_total"], 0) << "a batch's inputs were copied together";
+  server->Shutdown();
+}
+
 TEST_F(ServiceTest, DepthEqualsOfflineInferForTheSameFrame) {
   const std::string dir = MakeTempDir("svc-parity");
   cv::Mat img = SyntheticImage(400, 300, 5);

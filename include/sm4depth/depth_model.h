@@ -125,13 +125,17 @@ class DepthModel {
   absl::StatusOr<std::vector<DepthPrediction>> Predict(
       const std::vector<cv::Mat>& aligned, const std::vector<PredictOptions>& options = {});
   // The same over inputs already in the network's layout (AlignImageToInput into buffers from
-  // inputs()): a batch of one without flip-TTA runs on the buffer as it is; larger batches
-  // and mirrors are gathered into one batch tensor the model keeps and reuses.
+  // inputs()): without flip-TTA, a batch of one, or of buffers that lie side by side in order
+  // (InputPool::AcquireInSequence with consecutive numbers), runs on them as they are; other
+  // batches and mirrors are gathered into one batch tensor the model keeps and reuses
+  // (counted by gathered_batches). Depth maps share the network's output (no copy).
   absl::StatusOr<std::vector<DepthPrediction>> PredictInputs(
       const std::vector<InputBuffer>& inputs, const std::vector<PredictOptions>& options = {});
   // Buffers of the input size for Predict (page-locked host memory when the model is on CUDA).
   // Thread-safe: the service's preparation pool fills them while the device thread runs.
   InputPool& inputs();
+  // PredictInputs batches that were gathered (one copy of each input) since the model loaded.
+  int64_t gathered_batches() const;
   // Runs every batch size from 1 to max_batch_size once, so first requests are not slow (and,
   // with cuda_graphs, captures their graphs).
   absl::Status Warmup(int max_batch_size);

@@ -2,7 +2,9 @@
 // straight into a buffer from an InputPool (AlignImageToInput, fov_alignment.h), and
 // DepthModel::Predict runs a batch of one on that memory as it is: between the image's bytes
 // and the network there is that one pass and no copy. Buffers go back to their pool and are
-// reused, so a steady stream allocates no frame-sized input memory. No LibTorch here.
+// reused, so a steady stream allocates no frame-sized input memory. Frames that take
+// consecutive sequence numbers (AcquireInSequence) get neighbouring buffers of one ring, so a
+// batch of them is one tensor as it lies: no gathering copy for batches either. No LibTorch.
 #ifndef SM4DEPTH_MODEL_INPUT_H_
 #define SM4DEPTH_MODEL_INPUT_H_
 
@@ -10,6 +12,7 @@
 #include <cstdint>
 #include <functional>
 #include <memory>
+#include <vector>
 
 namespace sm4depth {
 
@@ -49,11 +52,23 @@ class InputPool {
   InputPool& operator=(const InputPool&) = delete;
 
   InputBuffer Acquire();
+  // A ring of `slots` buffers side by side in one allocation (made at its first use; 0, the
+  // default, means none). A batch of frames whose sequence numbers follow one another, without
+  // passing the ring's end, then lies as one [batch, 3, h, w] block (Adjacent).
+  void UseRing(int slots);
+  int ring_slots() const;
+  // The ring's buffer sequence % slots when it is free; otherwise (a frame of that slot is
+  // still out) or without a ring, a buffer as Acquire gives. Never blocks.
+  InputBuffer AcquireInSequence(uint64_t sequence);
+  // Whether the buffers lie one after the other in memory, in this order (one or none: true).
+  static bool Adjacent(const std::vector<InputBuffer>& buffers);
   int width() const { return width_; }
   int height() const { return height_; }
-  // Buffers allocated so far (an acquire that reused a buffer does not count): for tests and
-  // for the metrics of a steady state.
+  // Buffers allocated so far (an acquire that reused a buffer does not count; a ring counts
+  // once): for tests and for the metrics of a steady state.
   int64_t allocations() const;
+  // AcquireInSequence calls that found their ring slot still out (and took another buffer).
+  int64_t ring_misses() const;
 
  private:
   struct State;
