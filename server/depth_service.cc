@@ -79,11 +79,12 @@ ServiceCore::~ServiceCore() {
 void ServiceCore::InstallModel(std::shared_ptr<DepthModel> model) {
   // Frames are aligned into a ring of the model's pool, at their queue sequence numbers, so a
   // batch (consecutive numbers) is one block of memory the network runs on as it lies. Four
-  // batches' worth: the frames in flight of a busy server (one batch running, the next ones
-  // ready) fit without one waiting for a slot (a frame whose slot is still out takes a pooled
-  // buffer, and its batch is gathered by one copy). A batch of one needs no ring.
+  // batches' worth up to batches of 8 (46 MB at 4): the frames in flight of a busy server (one
+  // batch running, the next ones ready) fit without one waiting for a slot (a frame whose slot
+  // is still out takes a pooled buffer, and its batch is gathered by one copy). Two batches'
+  // worth above (92 MB at 16, 367 MB at 64). A batch of one needs no ring.
   const int b = scheduler_.options().max_batch_size;
-  if (model) model->inputs().UseRing(b > 1 ? 4 * b : 0);
+  if (model) model->inputs().UseRing(b <= 1 ? 0 : b <= 8 ? 4 * b : 2 * b);
   {
     std::lock_guard<std::mutex> lock(model_mu_);
     model_ = std::move(model);
