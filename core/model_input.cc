@@ -114,11 +114,7 @@ InputBuffer InputPool::AcquireInSequence(uint64_t sequence) {
     }
   }
   if (!block) return Acquire();  // no ring, or the slot is out (Acquire takes the lock itself)
-  InputBuffer out;
-  std::shared_ptr<State> state = state_;
-  out.block_ = std::shared_ptr<InputBuffer::Block>(
-      block.release(), [state](InputBuffer::Block* b) { state->GiveBack(b); });
-  return out;
+  return Lend(std::move(block));
 }
 
 bool InputPool::Adjacent(const std::vector<InputBuffer>& buffers) {
@@ -148,6 +144,10 @@ InputBuffer InputPool::Acquire() {
     std::lock_guard<std::mutex> lock(state_->mu);
     ++state_->allocations;
   }
+  return Lend(std::move(block));
+}
+
+InputBuffer InputPool::Lend(std::unique_ptr<InputBuffer::Block> block) {
   InputBuffer out;
   std::shared_ptr<State> state = state_;
   out.block_ = std::shared_ptr<InputBuffer::Block>(

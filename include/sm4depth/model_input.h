@@ -72,6 +72,8 @@ class InputPool {
 
  private:
   struct State;
+  // Hands the block out; it comes back to GiveBack when the buffer's last copy goes.
+  InputBuffer Lend(std::unique_ptr<InputBuffer::Block> block);
   int width_, height_;
   Allocator allocator_;
   std::shared_ptr<State> state_;  // buffers still out keep it alive after the pool goes
