@@ -2,7 +2,8 @@
 // of a raw frame (validation and FOV alignment into the network's input) and the answer
 // (mapping the depth back to the original grid and encoding it as FLOAT16).
 //   build/bin/bench_frame_processing --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
-// BM_PrepareEncoded: the same frame sent as JPEG (decoding included).
+// BM_PrepareEncoded: the same frame sent as JPEG (decoding included). BM_Stabilise: what a
+// stabilised stream adds per frame (vtest's frame).
 // Cases: opencv-doc's aloe at fx = 3740 (a narrow field of view: the window is padded far past
 // the image), a 1920 x 1080 frame at fx = 1000, and vtest.avi's 768 x 576 at fx = 700.
 #include <benchmark/benchmark.h>
@@ -13,6 +14,8 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include "frame_processing.h"
+#include "sm4depth/fov_alignment.h"
+#include "sm4depth/video_stabilizer.h"
 
 namespace {
 
@@ -100,9 +103,38 @@ void BM_Answer(benchmark::State& state) {
   state.SetLabel(c.name);
 }
 
+// A stabilised stream's work beside the network, per frame, at the input size (DepthModel::
+// PredictInputs does it between the encoder and the decoder and after the decoder): the grey
+// of the input into a reused buffer, the centres, and the depth filtered in place (a static
+// scene: the filter runs on every pixel). Its preparation is BM_Prepare's.
+void BM_Stabilise(benchmark::State& state) {
+  const Case& c = kCases[2];
+  auto prepared = PrepareFrame(Request(c), sm4depth::kDefaultMaxFramePixels, Inputs());
+  const int h = sm4depth::kAlignedHeight, w = sm4depth::kAlignedWidth;
+  cv::Mat network_depth(h, w, CV_32F), depth;
+  cv::randu(network_depth, 2.0f, 3.0f);
+  std::vector<float> centers(64);
+  for (size_t i = 0; i < centers.size(); ++i) centers[i] = 0.5f + 0.3f * static_cast<float>(i);
+  const std::vector<float> domains = {0.7f, 0.2f, 0.07f, 0.03f};
+  sm4depth::VideoStabilizer stabilizer{sm4depth::StabilizerOptions{}};
+  for (auto _ : state) {
+    state.PauseTiming();
+    network_depth.copyTo(depth);  // the network's output, which the filter writes into
+    state.ResumeTiming();
+    sm4depth::StabilizerReport report;
+    cv::Mat grey = stabilizer.GreyBuffer(h, w);
+    sm4depth::GreyFromInput(prepared->input.data(), h, w, &grey);
+    benchmark::DoNotOptimize(stabilizer.StabilizeCentersOnGrey(centers, domains, grey, 0, &report));
+    stabilizer.FilterDepth(depth, &report);
+    benchmark::DoNotOptimize(depth.data);
+  }
+  state.SetLabel(c.name);
+}
+
 BENCHMARK(BM_Prepare)->DenseRange(0, 2)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_PrepareEncoded)->DenseRange(0, 2)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_Answer)->DenseRange(0, 2)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_Stabilise)->Unit(benchmark::kMillisecond)->UseRealTime();
 
 }  // namespace
 

@@ -382,7 +382,6 @@ absl::StatusOr<std::vector<DepthPrediction>> DepthModel::Predict(
     return absl::InvalidArgumentError("Predict: one PredictOptions per image, or none");
   }
   std::vector<InputBuffer> inputs;
-  std::vector<PredictOptions> with_images(aligned.size());
   for (size_t i = 0; i < aligned.size(); ++i) {
     const cv::Mat& a = aligned[i];
     if (a.type() != CV_32FC3 || a.rows != info.input_height || a.cols != info.input_width) {
@@ -392,10 +391,8 @@ absl::StatusOr<std::vector<DepthPrediction>> DepthModel::Predict(
     }
     inputs.push_back(impl_->inputs->Acquire());
     NormalizeToChw(a, inputs.back().data(), false);
-    if (!options.empty()) with_images[i] = options[i];
-    if (with_images[i].stabilizer_image.empty()) with_images[i].stabilizer_image = a;
   }
-  return PredictInputs(inputs, with_images);
+  return PredictInputs(inputs, options);
 }
 
 absl::StatusOr<std::vector<DepthPrediction>> DepthModel::PredictInputs(
@@ -477,9 +474,12 @@ absl::StatusOr<std::vector<DepthPrediction>> DepthModel::PredictInputs(
             VideoStabilizer* s = opt(i).stabilizer;
             if (s == nullptr) continue;
             std::vector<float> raw(rows + i * n, rows + (i + 1) * n);
-            std::vector<float> used =
-                s->StabilizeCenters(raw, ToVector(probs[i]), options[i].stabilizer_image,
-                                    opt(i).timestamp_us, &reports[i]);
+            // The stabiliser looks at the frame the network saw: the grey of its input, in a
+            // buffer of the stabiliser's that the stream's frames reuse.
+            cv::Mat grey = s->GreyBuffer(static_cast<int>(h), static_cast<int>(w));
+            GreyFromInput(inputs[i].data(), static_cast<int>(h), static_cast<int>(w), &grey);
+            std::vector<float> used = s->StabilizeCentersOnGrey(
+                raw, ToVector(probs[i]), grey, opt(i).timestamp_us, &reports[i]);
             if (!reports[i].scale_applied) continue;
             std::copy(used.begin(), used.end(), rows + i * n);
             if (mirror_slot[i] >= 0) std::copy(used.begin(), used.end(), rows + mirror_slot[i] * n);
@@ -511,7 +511,7 @@ absl::StatusOr<std::vector<DepthPrediction>> DepthModel::PredictInputs(
         r.bin_centers = ToVector(host[1][i]);
         r.range_domain_probabilities = ToVector(host[2][i]);
         if (VideoStabilizer* s = opt(i).stabilizer) {
-          r.depth = s->FilterDepth(r.depth, &reports[i]);
+          s->FilterDepth(r.depth, &reports[i]);  // in place: the frame's own output
           r.stabilization = reports[i];
         }
       }

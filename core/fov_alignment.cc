@@ -274,6 +274,28 @@ void NormalizeToChw(const cv::Mat& aligned, float* out, bool mirror) {
   }
 }
 
+void GreyFromInput(const float* chw, int height, int width, cv::Mat* grey) {
+  grey->create(height, width, CV_32F);
+  // 255 (w_R R + w_G G + w_B B) with each channel x * std + mean: one multiply-add per plane.
+  constexpr float kLuma[3] = {0.299f, 0.587f, 0.114f};
+  float gain[3];
+  float offset = 0;
+  for (int c = 0; c < 3; ++c) {
+    gain[c] = 255.0f * kLuma[c] * kInputStd[c];
+    offset += 255.0f * kLuma[c] * kInputMean[c];
+  }
+  const size_t plane = static_cast<size_t>(height) * width;
+  for (int y = 0; y < height; ++y) {
+    const float* r = chw + static_cast<size_t>(y) * width;
+    const float* g = r + plane;
+    const float* b = g + plane;
+    float* out = grey->ptr<float>(y);
+    for (int x = 0; x < width; ++x) {
+      out[x] = gain[0] * r[x] + gain[1] * g[x] + gain[2] * b[x] + offset;
+    }
+  }
+}
+
 absl::Status AlignImageToInput(const cv::Mat& image, PixelOrder order, const FovAlignment& a,
                                float* chw) {
   // One aligned row at a time, normalised into the planes as soon as it is blended: the

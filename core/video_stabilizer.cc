@@ -1,7 +1,9 @@
 #include "sm4depth/video_stabilizer.h"
 
 #include <algorithm>
+#include <array>
 #include <cmath>
+#include <optional>
 
 #include <opencv2/imgproc.hpp>
 
@@ -11,8 +13,8 @@ namespace {
 // Centres below 1 mm (possible only with untrained weights: bin widths may be negative) are
 // averaged as 1 mm: the average is in log-depth.
 constexpr double kMinCenterM = 1e-3;
-constexpr int kHistogramBins = 32;
 
+// Flicker's and MovingPixelChange's grey: of OpenCV's BGR frames, in a new Mat.
 cv::Mat ToGrey(const cv::Mat& image) {
   cv::Mat grey;
   if (image.channels() == 3) {
@@ -28,24 +30,47 @@ cv::Mat ToGrey(const cv::Mat& image) {
   return out;
 }
 
-cv::Mat Histogram(const cv::Mat& grey) {
-  cv::Mat h = cv::Mat::zeros(1, kHistogramBins, CV_64F);
-  double* bins = h.ptr<double>();
+// The stabiliser's grey (CV_32F, 0..255) of an RGB(A) or grey image, 8-bit or float in [0, 1],
+// written into *grey's memory (a GreyBuffer of the image's size); scratch holds an 8-bit
+// image's luma in between. The luma is OpenCV's RGB2GRAY, as GreyFromInput's.
+void RgbToGrey(const cv::Mat& image, cv::Mat& scratch, cv::Mat* grey) {
+  CV_Assert(image.depth() == CV_8U || image.depth() == CV_32F);
+  const double scale = image.depth() == CV_32F ? 255.0 : 1.0;
+  const int channels = image.channels();
+  CV_Assert(channels == 1 || channels == 3 || channels == 4);
+  if (channels == 1) {
+    image.convertTo(*grey, CV_32F, scale);
+    return;
+  }
+  const int code = channels == 3 ? cv::COLOR_RGB2GRAY : cv::COLOR_RGBA2GRAY;
+  if (image.depth() == CV_32F) {
+    cv::cvtColor(image, *grey, code);
+    grey->convertTo(*grey, CV_32F, scale);  // in place: element by element
+  } else {
+    cv::cvtColor(image, scratch, code);
+    scratch.convertTo(*grey, CV_32F);
+  }
+}
+
+using GreyHistogram = std::array<double, VideoStabilizer::kHistogramBins>;
+
+GreyHistogram Histogram(const cv::Mat& grey) {
+  constexpr int bins = VideoStabilizer::kHistogramBins;
+  GreyHistogram h{};
   for (int y = 0; y < grey.rows; ++y) {
     const float* row = grey.ptr<float>(y);
     for (int x = 0; x < grey.cols; ++x) {
-      const int b = std::clamp(static_cast<int>(row[x] * kHistogramBins / 256.0f), 0,
-                               kHistogramBins - 1);
-      bins[b] += 1;
+      h[std::clamp(static_cast<int>(row[x] * bins / 256.0f), 0, bins - 1)] += 1;
     }
   }
   const double total = std::max(1.0, static_cast<double>(grey.total()));
-  return h / total;
+  for (double& b : h) b /= total;
+  return h;
 }
 
-double Hellinger(const cv::Mat& p, const cv::Mat& q) {
+double Hellinger(const GreyHistogram& p, const GreyHistogram& q) {
   double bc = 0;
-  for (int i = 0; i < kHistogramBins; ++i) bc += std::sqrt(p.at<double>(i) * q.at<double>(i));
+  for (size_t i = 0; i < p.size(); ++i) bc += std::sqrt(p[i] * q[i]);
   return std::sqrt(std::max(0.0, 1.0 - bc));
 }
 
@@ -72,16 +97,46 @@ VideoStabilizer::VideoStabilizer(const StabilizerOptions& options)
     : options_(options),
       alpha_(1.0 - std::pow(0.5, 1.0 / std::max(1e-3, options.half_life_frames))) {}
 
+cv::Mat VideoStabilizer::GreyBuffer(int rows, int cols) {
+  cv::Mat* spare = nullptr;
+  for (cv::Mat& m : grey_buffers_) {
+    // One reference, the list's own: no pending frame, last_grey_ or caller holds it.
+    if (m.u->refcount != 1) continue;
+    if (m.rows == rows && m.cols == cols) return m;
+    spare = &m;
+  }
+  if (spare != nullptr) {
+    spare->create(rows, cols, CV_32F);  // the frames changed size: the old memory goes
+    return *spare;
+  }
+  cv::Mat fresh(rows, cols, CV_32F);
+  if (grey_buffers_.size() < kMaxGreyBuffers) grey_buffers_.push_back(fresh);
+  return fresh;
+}
+
 std::vector<float> VideoStabilizer::StabilizeCenters(
     const std::vector<float>& raw, const std::vector<float>& domains, const cv::Mat& image,
     int64_t timestamp_us, StabilizerReport* report) {
+  cv::Mat grey;
+  if (!image.empty()) {
+    grey = GreyBuffer(image.rows, image.cols);
+    RgbToGrey(image, convert_scratch_, &grey);
+  }
+  return StabilizeCentersOnGrey(raw, domains, grey, timestamp_us, report);
+}
+
+std::vector<float> VideoStabilizer::StabilizeCentersOnGrey(
+    const std::vector<float>& raw, const std::vector<float>& domains, const cv::Mat& grey,
+    int64_t timestamp_us, StabilizerReport* report) {
+  CV_Assert(grey.empty() || grey.type() == CV_32F);
   StabilizerReport r;
   r.raw_median_m = Median(raw);
   Pending frame;
-  frame.grey = image.empty() ? cv::Mat() : ToGrey(image);
+  frame.grey = grey;
   frame.previous_grey = last_grey_;
   last_grey_ = frame.grey;
-  cv::Mat histogram = frame.grey.empty() ? cv::Mat() : Histogram(frame.grey);
+  std::optional<GreyHistogram> histogram;
+  if (!frame.grey.empty()) histogram = Histogram(frame.grey);
 
   const char* reason = nullptr;
   const auto& o = options_;
@@ -96,8 +151,8 @@ std::vector<float> VideoStabilizer::StabilizeCenters(
   } else if (o.max_median_jump > 0 && r.raw_median_m > 0 && last_raw_median_ > 0 &&
              std::abs(std::log(r.raw_median_m / last_raw_median_)) > o.max_median_jump) {
     reason = "scale";
-  } else if (o.max_histogram_distance > 0 && !histogram.empty() && !last_histogram_.empty() &&
-             Hellinger(histogram, last_histogram_) > o.max_histogram_distance) {
+  } else if (o.max_histogram_distance > 0 && histogram && last_histogram_ &&
+             Hellinger(*histogram, *last_histogram_) > o.max_histogram_distance) {
     reason = "image";
   }
   frame.reset = reason != nullptr;
@@ -130,31 +185,35 @@ std::vector<float> VideoStabilizer::StabilizeCenters(
   return used;
 }
 
-cv::Mat VideoStabilizer::FilterDepth(const cv::Mat& depth, StabilizerReport* report) {
+void VideoStabilizer::FilterDepth(cv::Mat& depth, StabilizerReport* report) {
   CV_Assert(depth.type() == CV_32F);
   CV_Assert(!pending_.empty());  // FilterDepth without StabilizeCenters: a caller's bug
   Pending frame = std::move(pending_.front());
   pending_.pop_front();
-  if (frame.reset) last_depth_.release();
-  if (!options_.pixels || frame.reset || last_depth_.empty() ||
-      last_depth_.size() != depth.size() || frame.grey.empty() || frame.previous_grey.empty() ||
+  if (frame.reset) have_last_depth_ = false;
+  if (!options_.pixels) return;
+  if (frame.reset || !have_last_depth_ || last_depth_.size() != depth.size() ||
+      frame.grey.empty() || frame.previous_grey.empty() ||
       frame.grey.size() != frame.previous_grey.size()) {
-    if (options_.pixels) last_depth_ = depth.clone();
-    return depth;
+    depth.copyTo(last_depth_);  // into its own memory, reused from frame to frame
+    have_last_depth_ = true;
+    return;
   }
-  cv::Mat now = frame.grey, before = frame.previous_grey;
-  if (now.size() != depth.size()) {
-    cv::resize(frame.grey, now, depth.size(), 0, 0, cv::INTER_AREA);
-    cv::resize(frame.previous_grey, before, depth.size(), 0, 0, cv::INTER_AREA);
+  const cv::Mat* now = &frame.grey;
+  const cv::Mat* before = &frame.previous_grey;
+  if (now->size() != depth.size()) {
+    cv::resize(frame.grey, resized_now_, depth.size(), 0, 0, cv::INTER_AREA);
+    cv::resize(frame.previous_grey, resized_before_, depth.size(), 0, 0, cv::INTER_AREA);
+    now = &resized_now_;
+    before = &resized_before_;
   }
   const float blend = static_cast<float>(options_.blend);
   const float threshold = static_cast<float>(options_.motion_threshold);
-  cv::Mat out = depth.clone();
   for (int y = 0; y < depth.rows; ++y) {
-    const float* g = now.ptr<float>(y);
-    const float* g0 = before.ptr<float>(y);
+    const float* g = now->ptr<float>(y);
+    const float* g0 = before->ptr<float>(y);
     const float* prev = last_depth_.ptr<float>(y);
-    float* d = out.ptr<float>(y);
+    float* d = depth.ptr<float>(y);
     for (int x = 0; x < depth.cols; ++x) {
       // Moving pixels (and invalid ones) pass through exactly as the network gave them.
       if (std::abs(g[x] - g0[x]) < threshold && d[x] > 0 && prev[x] > 0) {
@@ -162,9 +221,8 @@ cv::Mat VideoStabilizer::FilterDepth(const cv::Mat& depth, StabilizerReport* rep
       }
     }
   }
-  last_depth_ = out.clone();  // the caller owns `out` and may write into it
+  depth.copyTo(last_depth_);  // the caller owns `depth` and may write into it
   if (report != nullptr) report->pixels_applied = true;
-  return out;
 }
 
 double Flicker(const std::vector<cv::Mat>& images, const std::vector<cv::Mat>& depths,

@@ -141,9 +141,7 @@ void ServiceCore::Preprocess(const std::shared_ptr<FrameState>& frame) {
     // Aligned into a buffer of the model's pool (its input size, pinned on CUDA); the frame
     // would fail at the network without a model, so it fails here.
     auto prepared = m ? PrepareFrame(frame->request, limits_.max_frame_pixels, m->inputs(),
-                                     limits_.max_message_bytes,
-                                     /*keep_aligned=*/frame->stabilizer != nullptr,
-                                     frame->sequence())
+                                     limits_.max_message_bytes, frame->sequence())
                       : absl::StatusOr<PreparedFrame>(absl::UnavailableError("no model installed"));
     frame->preprocess_us = Micros(clock_.Now() - t0);
     metrics_->preprocess_seconds.Observe(frame->preprocess_us * 1e-6);
@@ -182,7 +180,6 @@ void ServiceCore::Execute(Batch batch) {
     o.flip_tta = frame->request.flip_tta();
     o.stabilizer = frame->stabilizer.get();
     o.timestamp_us = frame->timestamp_us;
-    o.stabilizer_image = frame->prepared.aligned;
     options.push_back(o);
   }
   for (const auto& frame : frames) SM4DEPTH_FAULT_POINT(kRun, frame->stream_id());
@@ -202,7 +199,6 @@ void ServiceCore::Execute(Batch batch) {
     frame->inference_us = inference_us;
     frame->batch_size = static_cast<uint32_t>(frames.size());
     frame->prepared.input = InputBuffer();  // back to the pool for the next frame
-    frame->prepared.aligned.release();
     metrics_->queue_seconds.Observe(Micros(frame->dispatched_at() - frame->queued_at()) * 1e-6);
     if (!predictions.ok()) {
       spdlog::error("batch of {} failed: {}", frames.size(), std::string(predictions.status().message()));

@@ -135,7 +135,7 @@ int64_t HeldDecodeBuffers() { return held_decode_buffers.load(); }
 
 absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
                                            int64_t max_frame_pixels, InputPool& inputs,
-                                           int64_t max_message_bytes, bool keep_aligned,
+                                           int64_t max_message_bytes,
                                            std::optional<uint64_t> input_sequence) {
   const int aligned_width = inputs.width(), aligned_height = inputs.height();
   if (!v1::DepthEncoding_IsValid(request.depth_encoding())) {
@@ -196,13 +196,8 @@ absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
     out.intrinsics.cy = image.rows / 2.0;
   }
   out.input = input_sequence ? inputs.AcquireInSequence(*input_sequence) : inputs.Acquire();
-  if (keep_aligned) {
-    auto aligned = AlignImage(image, order, out.alignment);
-    if (!aligned.ok()) return aligned.status();
-    out.aligned = std::move(*aligned);
-    NormalizeToChw(out.aligned, out.input.data());
-  } else if (absl::Status st = AlignImageToInput(image, order, out.alignment, out.input.data());
-             !st.ok()) {
+  if (absl::Status st = AlignImageToInput(image, order, out.alignment, out.input.data());
+      !st.ok()) {
     return st;
   }
   return out;

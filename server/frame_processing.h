@@ -25,7 +25,6 @@ struct PreparedFrame {
   // The network's input, sampled straight from the request's pixels (AlignImageToInput) into
   // a buffer of the pool: the one pass between the received bytes and the network.
   InputBuffer input;
-  cv::Mat aligned;  // CV_32FC3 RGB in [0, 1] at the input size: only with keep_aligned
   FovAlignment alignment;
   Intrinsics intrinsics;  // with the principal point resolved
 };
@@ -34,8 +33,8 @@ struct PreparedFrame {
 // is the network's input size). INVALID_ARGUMENT names the problem; RESOURCE_EXHAUSTED for
 // images over the pixel limit, and for a frame whose answer would not fit in
 // `max_message_bytes` (0: no message limit, in process); both from the image header, before
-// decoding allocates or the network runs. keep_aligned: also the aligned RGB image, which a
-// stabiliser looks at (PredictOptions::stabilizer_image).
+// decoding allocates or the network runs. A stabilised frame is prepared as any other: its
+// stabiliser looks at the input itself (PredictOptions::stabilizer).
 // A raw image is read where it lies in the request; an encoded one is decoded into a buffer
 // the calling thread keeps for its next frame of the same size (frames up to 3840 x 2160).
 // input_sequence: the frame's place in the batches (ScheduledFrame::sequence), which picks its
@@ -43,7 +42,6 @@ struct PreparedFrame {
 absl::StatusOr<PreparedFrame> PrepareFrame(const v1::DepthRequest& request,
                                            int64_t max_frame_pixels, InputPool& inputs,
                                            int64_t max_message_bytes = 0,
-                                           bool keep_aligned = false,
                                            std::optional<uint64_t> input_sequence = {});
 
 // How many decode buffers PrepareFrame's threads hold for their next frames (one at most per

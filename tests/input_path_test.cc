@@ -26,6 +26,7 @@
 #include "sm4depth/fov_alignment.h"
 #include "sm4depth/image_decode.h"
 #include "sm4depth/model_input.h"
+#include "sm4depth/video_stabilizer.h"
 
 extern "C" {
 void* __libc_malloc(size_t);
@@ -216,18 +217,18 @@ TEST(InputPath, PreparedInputIsAlignThenNormaliseBitForBit) {
     const cv::Mat img = Picture(c, 1);
     auto prepared = PrepareFrame(RawRequest(img, c.f), kDefaultMaxFramePixels, pool);
     ASSERT_TRUE(prepared.ok()) << prepared.status();
-    EXPECT_TRUE(prepared->aligned.empty());
     auto aligned = AlignImage(img, PixelOrder::kBgr, prepared->alignment);
     ASSERT_TRUE(aligned.ok());
     std::vector<float> expected(prepared->input.size());
     NormalizeToChw(*aligned, expected.data());
     EXPECT_EQ(std::memcmp(expected.data(), prepared->input.data(), expected.size() * 4), 0)
         << c.name;
-    // A stabilised stream also keeps the aligned image, and the same input.
-    auto kept = PrepareFrame(RawRequest(img, c.f), kDefaultMaxFramePixels, pool, 0, true);
-    ASSERT_TRUE(kept.ok());
-    EXPECT_EQ(cv::norm(kept->aligned, *aligned, cv::NORM_INF), 0) << c.name;
-    EXPECT_EQ(std::memcmp(expected.data(), kept->input.data(), expected.size() * 4), 0) << c.name;
+    // What a stabiliser looks at, the grey of the input, is the aligned image's (RGB2GRAY).
+    cv::Mat grey, want;
+    GreyFromInput(prepared->input.data(), kAlignedHeight, kAlignedWidth, &grey);
+    cv::cvtColor(*aligned, want, cv::COLOR_RGB2GRAY);
+    want *= 255.0;
+    EXPECT_LT(cv::norm(grey, want, cv::NORM_INF), 1e-3) << c.name;
   }
 }
 
@@ -235,17 +236,18 @@ TEST(InputPath, SteadyStateAllocatesNoFrameSizedBufferBesideTheAnswer) {
 #ifndef SM4DEPTH_COUNTING_MALLOC
   GTEST_SKIP() << "sanitizer build: its allocator cannot be counted here";
 #else
-  // The counter sees what it is there to see: an image-sized buffer, and the aligned image a
-  // stabilised stream keeps (the path every frame took before the one-pass alignment).
+  // The counter sees what it is there to see: an image-sized buffer, and an aligned image
+  // (the path every frame took before the one-pass alignment).
   {
     const int64_t before = large_allocations;
     cv::Mat frame(1080, 1920, CV_8UC3);
     ASSERT_EQ(large_allocations - before, 1);
     InputPool warm(kAlignedWidth, kAlignedHeight);
-    const v1::DepthRequest r = RawRequest(Picture(kCameras[2], 1), kCameras[2].f);
-    ASSERT_TRUE(PrepareFrame(r, kDefaultMaxFramePixels, warm).ok());
+    const cv::Mat img = Picture(kCameras[2], 1);
+    auto p = PrepareFrame(RawRequest(img, kCameras[2].f), kDefaultMaxFramePixels, warm);
+    ASSERT_TRUE(p.ok());
     const int64_t kept = large_allocations;
-    ASSERT_TRUE(PrepareFrame(r, kDefaultMaxFramePixels, warm, 0, /*keep_aligned=*/true).ok());
+    ASSERT_TRUE(AlignImage(img, PixelOrder::kBgr, p->alignment).ok());
     ASSERT_EQ(large_allocations - kept, 1);
   }
   InputPool pool(kAlignedWidth, kAlignedHeight);
@@ -285,6 +287,65 @@ TEST(InputPath, SteadyStateAllocatesNoFrameSizedBufferBesideTheAnswer) {
       EXPECT_LE(pool.allocations(), 3) << what;
     }
   }
+#endif
+}
+
+// A stabilised stream (issue 16) on top of the plain one: frames are prepared as any other,
+// and the stabiliser's part of the network's pass (DepthModel::PredictInputs: the input's
+// grey, the centres, the depth filtered in place and kept for the next frame) allocates no
+// frame-sized buffer once its few grey buffers and its depth copy exist. Frames of the stream
+// come alone and two to a batch (both step 1s, then both step 2s). The depth maps stand in
+// for the network's output, made before counting.
+TEST(InputPath, StabilisedStreamAllocatesNoFrameSizedBufferPerFrame) {
+#ifndef SM4DEPTH_COUNTING_MALLOC
+  GTEST_SKIP() << "sanitizer build: its allocator cannot be counted here";
+#else
+  InputPool pool(kAlignedWidth, kAlignedHeight);
+  const Camera c = kCameras[2];
+  std::vector<v1::DepthRequest> requests;
+  // A static scene with sensor noise: the depth filter runs on most pixels every frame.
+  const cv::Mat scene = Picture(c, 50);
+  for (int i = 0; i < 12; ++i) {
+    cv::Mat noisy;
+    cv::RNG rng(60 + i);
+    cv::Mat noise(scene.size(), CV_8SC3);
+    rng.fill(noise, cv::RNG::UNIFORM, -1, 2);
+    cv::add(scene, noise, noisy, cv::noArray(), CV_8UC3);
+    requests.push_back(RawRequest(noisy, c.f));
+  }
+  std::vector<float> centers(64);
+  for (size_t i = 0; i < centers.size(); ++i) centers[i] = 0.5f + 0.3f * static_cast<float>(i);
+  const std::vector<float> domains = {0.7f, 0.2f, 0.07f, 0.03f};
+  VideoStabilizer stabilizer{StabilizerOptions{}};
+  int filtered = 0;
+  size_t next = 0;
+  for (int round = 0; next < requests.size(); ++round) {
+    const size_t batch = round % 2 == 0 ? 1 : 2;
+    std::vector<PreparedFrame> frames;
+    std::vector<cv::Mat> depths;
+    for (size_t j = 0; j < batch && next < requests.size(); ++j, ++next) {
+      auto p = PrepareFrame(requests[next], kDefaultMaxFramePixels, pool);
+      ASSERT_TRUE(p.ok()) << p.status();
+      frames.push_back(std::move(*p));
+      depths.emplace_back(kAlignedHeight, kAlignedWidth, CV_32F, cv::Scalar(3.0f + 0.01f * next));
+    }
+    std::vector<StabilizerReport> reports(frames.size());
+    const int64_t before = large_allocations;
+    for (size_t j = 0; j < frames.size(); ++j) {
+      cv::Mat grey = stabilizer.GreyBuffer(kAlignedHeight, kAlignedWidth);
+      GreyFromInput(frames[j].input.data(), kAlignedHeight, kAlignedWidth, &grey);
+      stabilizer.StabilizeCentersOnGrey(centers, domains, grey, 0, &reports[j]);
+    }
+    for (size_t j = 0; j < frames.size(); ++j) stabilizer.FilterDepth(depths[j], &reports[j]);
+    const int64_t stabilising = large_allocations - before;
+    for (const StabilizerReport& r : reports) filtered += r.pixels_applied ? 1 : 0;
+    if (round < 2) continue;  // the first frames make the grey buffers and the depth copy
+    EXPECT_EQ(stabilising, 0) << "round " << round << " (" << frames.size()
+                              << " frames): frame-sized allocations while stabilising";
+  }
+  EXPECT_EQ(filtered, static_cast<int>(requests.size()) - 1)
+      << "the filter ran on every frame but the first";
+  EXPECT_LE(pool.allocations(), 3);
 #endif
 }
 

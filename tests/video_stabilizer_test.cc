@@ -7,8 +7,11 @@
 
 #include <cmath>
 #include <random>
+#include <set>
 
 #include <opencv2/imgproc.hpp>
+
+#include "sm4depth/fov_alignment.h"
 
 namespace sm4depth {
 namespace {
@@ -148,7 +151,8 @@ TEST(VideoStabilizer, StaticPixelsAreFilteredAndMovingOnesPassThrough) {
     }
     StabilizerReport r;
     s.StabilizeCenters(BaseCenters(), kDomains, img, 0, &r);
-    cv::Mat out = s.FilterDepth(depth, &r).clone();
+    cv::Mat out = depth.clone();
+    s.FilterDepth(out, &r);  // in place
     EXPECT_EQ(r.pixels_applied, t > 0);
     // Where the image changed by more than 10 grey levels, the depth is the network's.
     if (t > 0) {
@@ -186,11 +190,114 @@ TEST(VideoStabilizer, BothPartsOffGiveTheInputBackUnchanged) {
     cv::Mat depth(48, 64, CV_32F, cv::Scalar(3.0f + t));
     StabilizerReport r;
     EXPECT_EQ(s.StabilizeCenters(c, kDomains, StaticImage(), 0, &r), c);
-    cv::Mat out = s.FilterDepth(depth, &r);
-    EXPECT_EQ(out.data, depth.data);
+    const cv::Mat before = depth.clone();
+    s.FilterDepth(depth, &r);
+    EXPECT_EQ(cv::norm(depth, before, cv::NORM_INF), 0);
     EXPECT_FALSE(r.scale_applied);
     EXPECT_FALSE(r.pixels_applied);
   }
+}
+
+// The service's stabiliser looks at the network's input (GreyFromInput into a GreyBuffer),
+// a library caller's at the RGB image (StabilizeCenters): the same grey, so the same resets,
+// the same filtered pixels and, to float rounding, the same depth.
+TEST(VideoStabilizer, TheNetworksInputAndItsRgbImageAreTheSameToTheStabiliser) {
+  VideoStabilizer from_image{StabilizerOptions{}}, from_input{StabilizerOptions{}};
+  std::mt19937 rng(11);
+  std::normal_distribution<float> noise(0.0f, 0.02f);
+  for (int t = 0; t < 30; ++t) {
+    cv::Mat img = StaticImage();
+    cv::rectangle(img, cv::Rect((t * 3) % 40, 12, 10, 10), cv::Scalar(250, 30, 200), cv::FILLED);
+    if (t == 20) img = cv::Scalar(240, 240, 240);  // a cut: the histogram test resets
+    cv::Mat rgb;
+    img.convertTo(rgb, CV_32FC3, 1 / 255.0);
+    std::vector<float> chw(3 * rgb.total());
+    NormalizeToChw(rgb, chw.data());
+    cv::Mat depth(48, 64, CV_32F);
+    for (int y = 0; y < 48; ++y) {
+      for (int x = 0; x < 64; ++x) depth.at<float>(y, x) = 5.0f * (1.0f + noise(rng));
+    }
+    const std::vector<float> c = Scaled(BaseCenters(), 1.0 + 0.03 * std::sin(t));
+    StabilizerReport r1, r2;
+    const std::vector<float> u1 = from_image.StabilizeCenters(c, kDomains, rgb, 0, &r1);
+    cv::Mat grey = from_input.GreyBuffer(48, 64);
+    GreyFromInput(chw.data(), 48, 64, &grey);
+    const std::vector<float> u2 = from_input.StabilizeCentersOnGrey(c, kDomains, grey, 0, &r2);
+    cv::Mat d1 = depth.clone(), d2 = depth.clone();
+    from_image.FilterDepth(d1, &r1);
+    from_input.FilterDepth(d2, &r2);
+    EXPECT_EQ(u1, u2) << t;
+    EXPECT_EQ(r1.reset, r2.reset) << t;
+    EXPECT_EQ(r1.reset_reason, r2.reset_reason) << t;
+    EXPECT_EQ(r1.pixels_applied, r2.pixels_applied) << t;
+    EXPECT_LE(cv::norm(d1, d2, cv::NORM_INF), 1e-5) << t;
+    if (t == 20) EXPECT_EQ(r2.reset_reason, "image");
+    if (t != 0 && t != 20 && t != 21) EXPECT_TRUE(r2.pixels_applied) << t;  // 21: cut back
+  }
+}
+
+// Counts the buffers cv::Mat allocates while it is OpenCV's default allocator (delegating to
+// OpenCV's own; static, since the Mats it made come back to it when they go).
+class CountingMatAllocator : public cv::MatAllocator {
+ public:
+  cv::UMatData* allocate(int dims, const int* sizes, int type, void* data, size_t* step,
+                         cv::AccessFlag flags, cv::UMatUsageFlags usage) const override {
+    cv::UMatData* u = base_->allocate(dims, sizes, type, data, step, flags, usage);
+    if (u != nullptr) {
+      u->currAllocator = this;
+      if (data == nullptr) ++allocations;
+    }
+    return u;
+  }
+  bool allocate(cv::UMatData* u, cv::AccessFlag flags, cv::UMatUsageFlags usage) const override {
+    return base_->allocate(u, flags, usage);
+  }
+  void deallocate(cv::UMatData* u) const override { base_->deallocate(u); }
+  void unmap(cv::UMatData* u) const override {
+    if (u->urefcount == 0 && u->refcount == 0) deallocate(u);
+  }
+  mutable int64_t allocations = 0;
+
+ private:
+  const cv::MatAllocator* base_ = cv::Mat::getStdAllocator();
+};
+
+// Grey buffers are handed out again once no frame looks at them, and never while one does;
+// with pixel filtering, a steady stream's frames allocate no image buffer (the depth is
+// filtered in place and copied into the one kept for the next frame).
+TEST(VideoStabilizer, GreyBuffersAreReusedOnlyWhenNoFrameHoldsThem) {
+  static CountingMatAllocator* counting = new CountingMatAllocator;
+  cv::MatAllocator* previous = cv::Mat::getDefaultAllocator();
+  cv::Mat::setDefaultAllocator(counting);
+  VideoStabilizer s{StabilizerOptions{}};
+  std::set<const uchar*> seen;
+  cv::Mat depth(48, 64, CV_32F, cv::Scalar(4.0f));
+  int64_t warm = 0;
+  for (int t = 0; t < 40; ++t) {
+    if (t == 6) warm = counting->allocations;
+    const int batch = 1 + t % 3;  // 1, 2 or 3 frames of the stream between the two steps
+    std::vector<cv::Mat> held;
+    std::vector<StabilizerReport> r(batch);
+    for (int j = 0; j < batch; ++j) {
+      cv::Mat grey = s.GreyBuffer(48, 64);
+      for (const cv::Mat& h : held) EXPECT_NE(grey.data, h.data) << "a buffer still in use";
+      grey = cv::Scalar(100 + j);
+      s.StabilizeCentersOnGrey(BaseCenters(), kDomains, grey, 0, &r[j]);
+      held.push_back(grey);
+      seen.insert(grey.data);
+    }
+    held.clear();
+    for (int j = 0; j < batch; ++j) s.FilterDepth(depth, &r[j]);
+  }
+  const int64_t steady = counting->allocations - warm;
+  cv::Mat::setDefaultAllocator(previous);
+  EXPECT_EQ(steady, 0) << "image buffers allocated by frames 6 to 39";
+  EXPECT_LE(seen.size(), 5u) << "a steady stream cycles through a few buffers";
+  // Frames of another size: the buffers follow.
+  cv::Mat other = s.GreyBuffer(24, 32);
+  EXPECT_EQ(other.rows, 24);
+  EXPECT_EQ(other.cols, 32);
+  EXPECT_EQ(other.type(), CV_32F);
 }
 
 }  // namespace

@@ -83,15 +83,13 @@ struct PredictOptions {
   bool stage_depths = false;  // also return r4..r1
   // Video stabilisation (video_stabilizer.h): the image's stream's stabiliser, or null. Between
   // the scene transformer and the decoder, Predict gives it the raw centres and decodes with
-  // the centres it returns (the flip-TTA pass too); after the decoder it filters the depth.
+  // the centres it returns (the flip-TTA pass too); after the decoder it filters the depth
+  // (in place). Its motion and histogram tests look at the grey of the network's input
+  // (GreyFromInput, into the stabiliser's reused buffers): the aligned image, not kept.
   // Images of one stream must come in stream order, within a batch and across calls; the
   // stabiliser is used on the calling thread only.
   VideoStabilizer* stabilizer = nullptr;
   int64_t timestamp_us = 0;  // for the stabiliser's gap test (<= 0: unknown)
-  // The aligned RGB image (CV_32FC3) the stabiliser's motion and histogram tests look at.
-  // Predict over aligned images fills it in; over InputBuffers, a stabilised frame brings it
-  // (without it the stabiliser sees no image: no motion test, no histogram test).
-  cv::Mat stabilizer_image;
 };
 
 struct DepthPrediction {

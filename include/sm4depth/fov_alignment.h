@@ -107,6 +107,12 @@ void NormalizeRowToChw(const float* rgb, int width, size_t plane, float* out);
 // With mirror, columns are reversed (the flip-TTA pass).
 void NormalizeToChw(const cv::Mat& aligned_rgb, float* out, bool mirror = false);
 
+// The grey image of a network input (3 planes as NormalizeToChw writes them, the
+// normalisation undone): CV_32F, 0..255, OpenCV's RGB2GRAY luma (0.299 R + 0.587 G + 0.114 B)
+// of the aligned image, to float rounding. Written into *grey, which keeps its memory when it
+// is height x width CV_32F already (what a stabilised stream's frames reuse).
+void GreyFromInput(const float* chw, int height, int width, cv::Mat* grey);
+
 // AlignImage and the normalisation in one pass, straight into the network's input: 3 planes
 // of aligned_height x aligned_width floats at chw (an InputBuffer, model_input.h). Bit for bit
 // NormalizeToChw(AlignImage(...)), without the aligned image in between. Errors as AlignImage.

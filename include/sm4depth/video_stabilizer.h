@@ -15,14 +15,17 @@
 // range-domain distribution (Jensen-Shannon divergence), of the raw centres' median (|log
 // ratio|), of the image's grey histogram (Hellinger distance), or of the timestamp.
 // Frames must be given in stream order; one object per stream; not thread-safe. Every
-// StabilizeCenters is followed by one FilterDepth (or AbandonPending), and several frames may be
-// in between the two steps (a batch holding more than one frame of the stream: all their
-// StabilizeCenters, then all their FilterDepth, both in stream order).
+// StabilizeCenters (or StabilizeCentersOnGrey) is followed by one FilterDepth (or
+// AbandonPending), and several frames may be in between the two steps (a batch holding more
+// than one frame of the stream: all their StabilizeCenters, then all their FilterDepth, both in
+// stream order).
 #ifndef SM4DEPTH_VIDEO_STABILIZER_H_
 #define SM4DEPTH_VIDEO_STABILIZER_H_
 
+#include <array>
 #include <cstdint>
 #include <deque>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -54,21 +57,33 @@ struct StabilizerReport {
 
 class VideoStabilizer {
  public:
+  static constexpr int kHistogramBins = 32;  // of the grey histograms the cut test compares
   explicit VideoStabilizer(const StabilizerOptions& options);
 
   // Step 1 of a frame: cut detection and the centres to decode with. `image` is the frame the
-  // network saw (any size; 8-bit or float in [0, 1], 1 or 3 channels); `timestamp_us` <= 0 when
-  // unknown. With scale off, returns raw_centers unchanged.
+  // network saw, RGB (any size; 8-bit or float in [0, 1], 1, 3 or 4 channels), converted into
+  // a grey buffer of the stabiliser's (GreyBuffer); `timestamp_us` <= 0 when unknown. With
+  // scale off, returns raw_centers unchanged.
   std::vector<float> StabilizeCenters(const std::vector<float>& raw_centers,
                                       const std::vector<float>& range_domain_probabilities,
                                       const cv::Mat& image, int64_t timestamp_us,
                                       StabilizerReport* report);
+  // The same over the frame's grey image (CV_32F, 0..255, or empty: no image tests), which
+  // the stabiliser keeps, without a copy, while later steps look at it: write it into a
+  // GreyBuffer and leave it alone afterwards.
+  std::vector<float> StabilizeCentersOnGrey(const std::vector<float>& raw_centers,
+                                            const std::vector<float>& range_domain_probabilities,
+                                            const cv::Mat& grey, int64_t timestamp_us,
+                                            StabilizerReport* report);
+  // A rows x cols CV_32F buffer for the next frame's grey: one the stabiliser no longer looks
+  // at when it has one (a steady stream cycles through a few and allocates none), else new.
+  cv::Mat GreyBuffer(int rows, int cols);
 
-  // Step 2 of the oldest frame that has had step 1 only: the depth map (CV_32F, metres;
-  // 0 = invalid) after the decoder. With pixels off, or at a reset, returns `depth` itself
-  // (not a copy).
-  cv::Mat FilterDepth(const cv::Mat& depth, StabilizerReport* report);
-  // The frames between the two steps will not get step 2 (their network pass failed).
+  // Step 2 of the oldest frame that has had step 1 only: filters the depth map (CV_32F,
+  // metres; 0 = invalid) after the decoder in place, and keeps a copy of the result for the
+  // next frame (in one buffer, reused). With pixels off, or at a reset, `depth` is left as it
+  // is.
+  void FilterDepth(cv::Mat& depth, StabilizerReport* report);
   void AbandonPending() { pending_.clear(); }
 
  private:
@@ -84,10 +99,18 @@ class VideoStabilizer {
   std::vector<double> log_centers_;
   std::vector<float> last_domains_;
   double last_raw_median_ = 0;
-  cv::Mat last_histogram_;  // 32 bins, sums to 1
+  std::optional<std::array<double, kHistogramBins>> last_histogram_;  // sums to 1
   int64_t last_timestamp_us_ = 0;
   cv::Mat last_grey_;   // CV_32F, 0..255, at the image's own size
-  cv::Mat last_depth_;  // the previous stabilised depth
+  cv::Mat last_depth_;  // the previous stabilised depth (when have_last_depth_)
+  bool have_last_depth_ = false;
+  // Buffers of GreyBuffer: each is free again when this list holds its only reference. At
+  // most kMaxGreyBuffers (a stream's frames in flight at once are a few batches' worth).
+  static constexpr size_t kMaxGreyBuffers = 16;
+  std::vector<cv::Mat> grey_buffers_;
+  // Scratch reused by StabilizeCenters's conversion and by FilterDepth where the grey and
+  // the depth differ in size.
+  cv::Mat convert_scratch_, resized_now_, resized_before_;
 };
 
 // Flicker of a depth sequence on a static camera: over consecutive frames, the median over
