@@ -88,7 +88,13 @@ TEST(BenchCommand, FourStreamsThroughAServerShareItFairly) {
   REQUIRE_VTEST();
   testing::ServerProcess server({"--random-weights", "tiny:5", "--max-batch-size", "4"}, "bench");
   ASSERT_TRUE(server.ok()) << server.log();
-  BenchRun r = Bench("--server " + server.address() + " --streams 4 --seconds 3", "server");
+  // Windows of 8 s: per-stream throughput is a count of answers, and a closed loop of 4
+  // streams x window 4 serves every stream 4 times per 16 frames, so a measurement that starts
+  // or ends inside such a cycle is off by up to 4 frames per stream. In 3 windows of 3 s
+  // (about 22 frames per stream with the tiny network) that alone gave 20 against 23, a
+  // ratio of 0.87, on a fair scheduler (CI, 2026-12-17). Over 3 x 8 s, about 60 frames per
+  // stream, it stays under 7 %.
+  BenchRun r = Bench("--server " + server.address() + " --streams 4 --seconds 8", "server");
   ASSERT_EQ(r.code, 0) << r.output;
   EXPECT_NE(r.json.at("backend").get<std::string>(), "in process");
   const nlohmann::json& result = r.json.at("result");
