@@ -7,7 +7,7 @@
 //   stabiliser (the same one for the same options again);
 // - a refused frame is INVALID_ARGUMENT or RESOURCE_EXHAUSTED with a message (the service
 //   answers it alone with that status);
-// - an accepted frame is aligned to exactly the network's input size, CV_32FC3;
+// - an accepted frame is aligned into an input buffer of exactly the network's input size;
 // - its answer fits in max_message_bytes: PrepareFrame refuses from the header any frame whose
 //   answer would not (issue 14: an oversized answer used to fail the whole stream).
 //
@@ -67,7 +67,6 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   }
   FUZZ_CHECK(frame->input.width() == kFuzzAlignedWidth &&
              frame->input.height() == kFuzzAlignedHeight);
-  FUZZ_CHECK(frame->aligned.empty());  // kept only for a stabilised stream
   FUZZ_CHECK(frame->intrinsics.cx.has_value() && frame->intrinsics.cy.has_value());
 
   // The network's part, faked: a constant depth on the aligned grid, 4 range domains, 64 bins
