@@ -84,6 +84,7 @@ class VideoStabilizer {
   // next frame (in one buffer, reused). With pixels off, or at a reset, `depth` is left as it
   // is.
   void FilterDepth(cv::Mat& depth, StabilizerReport* report);
+  // The frames between the two steps will not get step 2 (their network pass failed).
   void AbandonPending() { pending_.clear(); }
 
  private:
