@@ -1,11 +1,15 @@
 #include "depth_server.h"
 
+#include <cstdint>
+#include <limits>
+
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
 #include <grpcpp/resource_quota.h>
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 #include "sm4depth/checkpoint.h"
 #include "spdlog/spdlog.h"
 
@@ -18,6 +22,45 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
   if (!policy.ok()) return policy.status();
   auto precision = ParsePrecision(options.precision);
   if (!precision.ok()) return precision.status();
+  // Every numeric limit by its flag, in one table: the message names the one flag that is
+  // wrong, what it takes and what it got (one message that listed every limit left the user to
+  // find the wrong one).
+  const ServerOptions& o = options;
+  constexpr int64_t kNone = std::numeric_limits<int64_t>::max();
+  const struct {
+    const char* flag;
+    int64_t value, min, max;
+    const char* note;
+  } ranges[] = {
+      {"--threads", o.threads, 0, kNone, " (0: one per core)"},
+      {"--preprocess-threads", o.preprocess_threads, 1, kNone, ""},
+      {"--max-batch-size", o.max_batch_size, 1, 64, ""},
+      {"--max-queue-delay-us", o.max_queue_delay_us, 0, kNone, ""},
+      {"--max-queue-frames", o.max_queue_frames, 1, kNone, ""},
+      {"--max-inflight-per-stream", o.max_inflight_per_stream, 1, kNone, ""},
+      {"--max-frame-pixels", o.max_frame_pixels, 1, kNone, ""},
+      {"--max-message-bytes", o.max_message_bytes, int64_t{1} << 20, (int64_t{1} << 31) - 1,
+       " (1 MiB to 2 GiB)"},
+      {"--shutdown-grace-ms", o.shutdown_grace_ms, 0, kNone, ""},
+      {"--max-streams", o.max_streams, 1, kNone, ""},
+      {"--max-streams-per-connection", o.max_streams_per_connection, 1, kNone, ""},
+      {"--keepalive-min-ping-interval-ms", o.keepalive_min_ping_interval_ms, 1, kNone, ""},
+      {"--keepalive-max-ping-strikes", o.keepalive_max_ping_strikes, 0, kNone, ""},
+      {"--max-connection-idle-ms", o.max_connection_idle_ms, 1, kNone, ""},
+      {"--max-connection-age-ms", o.max_connection_age_ms, 1, kNone, ""},
+      {"--max-connection-age-grace-ms", o.max_connection_age_grace_ms, 0, kNone, ""},
+      {"--handshake-timeout-ms", o.handshake_timeout_ms, 1, kNone, ""},
+      {"--grpc-max-threads", o.grpc_max_threads, 2, kNone, ""},
+      {"--grpc-memory-bytes", o.grpc_memory_bytes, int64_t{64} << 20, kNone, " (64 MiB)"},
+  };
+  for (const auto& r : ranges) {
+    if (r.value >= r.min && r.value <= r.max) continue;
+    return absl::InvalidArgumentError(
+        r.max == kNone ? absl::StrFormat("%s must be at least %d%s, got %d", r.flag, r.min, r.note,
+                                         r.value)
+                       : absl::StrFormat("%s must be in %d..%d%s, got %d", r.flag, r.min, r.max,
+                                         r.note, r.value));
+  }
   {
     // Device and precision refused at start-up, before anything listens or loads.
     ModelOptions mo;
@@ -26,30 +69,6 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
     mo.threads = options.threads;
     mo.cuda_graphs = options.cuda_graphs;
     if (absl::Status st = CheckModelOptions(mo); !st.ok()) return st;
-  }
-  if (options.max_batch_size < 1 || options.max_batch_size > 64) {
-    return absl::InvalidArgumentError("--max-batch-size must be 1..64");
-  }
-  if (options.max_queue_frames < 1 || options.max_inflight_per_stream < 1 ||
-      options.max_queue_delay_us < 0 || options.preprocess_threads < 1 ||
-      options.max_frame_pixels < 1 || options.threads < 0) {
-    return absl::InvalidArgumentError(
-        "--max-queue-frames, --max-inflight-per-stream, --preprocess-threads and "
-        "--max-frame-pixels must be positive; --max-queue-delay-us and --threads >= 0");
-  }
-  if (options.max_message_bytes < (1 << 20) || options.max_message_bytes > (int64_t{1} << 31) - 1) {
-    return absl::InvalidArgumentError("--max-message-bytes must be between 1 MiB and 2 GiB");
-  }
-  if (options.max_streams < 1 || options.max_streams_per_connection < 1 ||
-      options.keepalive_min_ping_interval_ms < 1 || options.keepalive_max_ping_strikes < 0 ||
-      options.max_connection_idle_ms < 1 || options.max_connection_age_ms < 1 ||
-      options.max_connection_age_grace_ms < 0 || options.handshake_timeout_ms < 1 ||
-      options.grpc_max_threads < 2 || options.grpc_memory_bytes < (int64_t{64} << 20)) {
-    return absl::InvalidArgumentError(
-        "--max-streams, --max-streams-per-connection, --keepalive-min-ping-interval-ms, "
-        "--max-connection-idle-ms, --max-connection-age-ms and --handshake-timeout-ms must be "
-        "positive; --keepalive-max-ping-strikes and --max-connection-age-grace-ms >= 0; "
-        "--grpc-max-threads >= 2; --grpc-memory-bytes >= 64 MiB");
   }
   if (options.grpc_memory_bytes < 2 * options.max_message_bytes) {
     // One message read and one written at a time at the least; fewer fails every large frame.

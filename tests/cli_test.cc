@@ -178,8 +178,35 @@ TEST(CliErrors, EveryBadArgumentOrInputIsOneLineAndExitCodeTwo) {
                  "empty field-of-view window");
   ExpectBadInput("infer" + ok + out + " --no-such-flag", "no-such-flag");
   ExpectBadInput("", "subcommand");
+  ExpectBadInput("frobnicate --fx 1", "'frobnicate' is not a command; the commands are video, ");
+  ExpectBadInput("infer" + ok + out + " --no-such-flag", "(see sm4depth infer --help)");
   ExpectBadInput("info " + Tmp() + "/none.safetensors", "cannot open");
   ExpectBadInput("convert " + dir + "/checkpoint.pth " + Tmp() + "/x.bin", "must end in .safetensors");
+}
+
+// Numeric flags say what they take and what they got (CLI11's own checks print the double
+// range, "not in range 0.000000 to 1797693...", also for a value that is not a number).
+TEST(CliErrors, NumericFlagsSayWhatTheyTakeAndWhatTheyGot) {
+  const std::string video = "video /nonexistent.avi --random-weights tiny --fx 9 --fy 9 --out " +
+                            Tmp() + "/v --frames-csv " + Tmp() + "/v/f.csv";
+  ExpectBadInput(video + " --stride 0", "--stride: must be a whole number >= 1, got '0'");
+  ExpectBadInput(video + " --stride 1.5", "--stride: must be a whole number >= 1, got '1.5'");
+  ExpectBadInput(video + " --start -1", "--start: must be a whole number >= 0, got '-1'");
+  ExpectBadInput(video + " --max-frames abc", "--max-frames: must be a whole number >= 1, got 'abc'");
+  ExpectBadInput(video + " --max-batch-size 65",
+                 "--max-batch-size: must be a whole number in 1..64, got '65'");
+  ExpectBadInput(video + " --threads -2", "--threads: must be a whole number >= 0, got '-2'");
+  ExpectBadInput(video + " --stabilize --blend 1", "--blend: must be a number in [0, 0.999], got '1'");
+  ExpectBadInput("bench --server 127.0.0.1:1 --seconds 0", "--seconds: must be a number > 0, got '0'");
+  ExpectBadInput("bench --server 127.0.0.1:1 --fps nan", "--fps: must be a number > 0, got 'nan'");
+  ExpectBadInput("video /x.avi --server 127.0.0.1:1 --connect-timeout -3 --fx 9 --fy 9",
+                 "--connect-timeout: must be a number > 0, got '-3'");
+  ExpectBadInput("stereo --sbs 0 --sgbm-block x", "--sgbm-block: must be a whole number >= 1");
+  for (const char* flag : {"--stride 0", "--max-frames abc", "--threads -2"}) {
+    Result r = RunCli(video + " " + flag);
+    EXPECT_EQ(r.output.find("0.000000"), std::string::npos) << r.output;
+    EXPECT_NE(r.output.find("(see sm4depth video --help)"), std::string::npos) << r.output;
+  }
 }
 
 TEST(CliCheckpoint, ConvertThenInfo) {

@@ -385,11 +385,34 @@ TEST(Limits, InconsistentOrNonPositiveLimitsAreRefusedAtStartUp) {
     set(o);
     return !server::DepthServer::Start(o).ok();
   };
-  EXPECT_TRUE(refused([](server::ServerOptions& o) { o.max_streams = 0; }));
-  EXPECT_TRUE(refused([](server::ServerOptions& o) { o.max_streams_per_connection = 0; }));
-  EXPECT_TRUE(refused([](server::ServerOptions& o) { o.handshake_timeout_ms = 0; }));
-  EXPECT_TRUE(refused([](server::ServerOptions& o) { o.max_connection_age_ms = 0; }));
-  EXPECT_TRUE(refused([](server::ServerOptions& o) { o.grpc_max_threads = 1; }));
+  // Each refusal names its one flag, what it takes and what it got.
+  auto message = [](void (*set)(server::ServerOptions&)) {
+    server::ServerOptions o = TestServerOptions();
+    set(o);
+    auto started = server::DepthServer::Start(o);
+    return started.ok() ? std::string("started") : std::string(started.status().message());
+  };
+  EXPECT_EQ(message([](server::ServerOptions& o) { o.max_streams = 0; }),
+            "--max-streams must be at least 1, got 0");
+  EXPECT_EQ(message([](server::ServerOptions& o) { o.max_streams_per_connection = -3; }),
+            "--max-streams-per-connection must be at least 1, got -3");
+  EXPECT_EQ(message([](server::ServerOptions& o) { o.handshake_timeout_ms = 0; }),
+            "--handshake-timeout-ms must be at least 1, got 0");
+  EXPECT_EQ(message([](server::ServerOptions& o) { o.max_connection_age_ms = 0; }),
+            "--max-connection-age-ms must be at least 1, got 0");
+  EXPECT_EQ(message([](server::ServerOptions& o) { o.grpc_max_threads = 1; }),
+            "--grpc-max-threads must be at least 2, got 1");
+  EXPECT_EQ(message([](server::ServerOptions& o) { o.max_batch_size = 65; }),
+            "--max-batch-size must be in 1..64, got 65");
+  EXPECT_EQ(message([](server::ServerOptions& o) { o.max_queue_delay_us = -5; }),
+            "--max-queue-delay-us must be at least 0, got -5");
+  EXPECT_EQ(message([](server::ServerOptions& o) { o.threads = -2; }),
+            "--threads must be at least 0 (0: one per core), got -2");
+  // A negative drain grace was taken before and drained nothing.
+  EXPECT_EQ(message([](server::ServerOptions& o) { o.shutdown_grace_ms = -1; }),
+            "--shutdown-grace-ms must be at least 0, got -1");
+  EXPECT_EQ(message([](server::ServerOptions& o) { o.max_message_bytes = 10; }),
+            "--max-message-bytes must be in 1048576..2147483647 (1 MiB to 2 GiB), got 10");
   // Pings the client library sends every 20 s would all be strikes.
   EXPECT_TRUE(refused([](server::ServerOptions& o) { o.keepalive_min_ping_interval_ms = 30000; }));
   // gRPC's memory quota must hold a message each way.

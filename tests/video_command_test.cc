@@ -401,6 +401,17 @@ TEST(ImageCommand, StillsNamedByTheirStemAndABadOneFailsAlone) {
   EXPECT_EQ(r.code, 2) << r.output;
   EXPECT_NE(r.output.find("broken.png"), std::string::npos) << r.output;
   EXPECT_NE(r.output.find("1 of 3 images could not be read"), std::string::npos) << r.output;
+  // The bad image is named once in its line (ReadImageFile names it already).
+  const std::string named_twice = dir + "/broken.png: " + dir + "/broken.png";
+  EXPECT_EQ(r.output.find(named_twice), std::string::npos) << r.output;
+  EXPECT_NE(r.output.find("wrote 2 frames to"), std::string::npos) << r.output;
+  // The summary's rate counts frames written: failed frames are answered but write nothing.
+  Result none = RunCli("image " + dir + "/first.png --fx 1 --fy 1 --random-weights tiny --out " +
+                       dir + "/none --depth-exr");
+  EXPECT_EQ(none.code, 2) << none.output;
+  EXPECT_NE(none.output.find("1 of 1 frames have no depth"), std::string::npos) << none.output;
+  EXPECT_NE(none.output.find("wrote 0 frames"), std::string::npos) << none.output;
+  EXPECT_NE(none.output.find(" 0.00 fps"), std::string::npos) << none.output;
   EXPECT_EQ(List(dir + "/o/depth"), (std::vector<std::string>{"first.exr", "second.exr"}));
   EXPECT_EQ(List(dir + "/o/pointcloud").size(), 2u);
   auto csv = ReadCsv(dir + "/o/f.csv");

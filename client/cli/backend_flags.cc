@@ -4,6 +4,7 @@
 #include <iostream>
 
 #include "absl/strings/str_cat.h"
+#include "flag_checks.h"
 #include "sm4depth/embedded.h"
 
 namespace sm4depth::cli {
@@ -38,7 +39,7 @@ void BackendFlags::Add(CLI::App* cmd) {
   std::vector<CLI::Option*> local = weights.Add(cmd);
   auto* batch = cmd->add_option("--max-batch-size", max_batch_size,
                                 "in process: frames per network pass")
-                    ->check(CLI::Range(1, 64))
+                    ->check(WholeNumber(1, 64))
                     ->capture_default_str();
   local.push_back(batch);
   auto* srv = cmd->add_option(
@@ -49,10 +50,10 @@ void BackendFlags::Add(CLI::App* cmd) {
   security.Add(cmd, srv);
   cmd->add_option("--connect-timeout", connect_timeout_s,
                   "seconds to wait for a SERVING server (at the start and after losing one)")
-      ->check(CLI::PositiveNumber)
+      ->check(NumberAbove(0))
       ->capture_default_str();
   cmd->add_option("--window", window, "frames in flight (sent, not yet written)")
-      ->check(CLI::Range(1, 256))
+      ->check(WholeNumber(1, 256))
       ->capture_default_str();
   cmd->add_option("--transport", transport,
                   "how frames travel: raw (pixels) or png, both lossless; jpeg changes the pixels")
@@ -60,7 +61,7 @@ void BackendFlags::Add(CLI::App* cmd) {
       ->capture_default_str();
   cmd->add_option("--jpeg-quality", jpeg_quality,
                   "send frames as JPEG of this quality (1-100), for thin links: lossy")
-      ->check(CLI::Range(1, 100));
+      ->check(WholeNumber(1, 100));
   cmd->add_option("--wire-depth", wire_depth,
                   "depth encoding on the wire: float32 (exact) or float16 (half the bytes)")
       ->check(CLI::IsMember({"float32", "float16"}))

@@ -18,6 +18,7 @@
 #include "absl/strings/str_join.h"
 #include "backend_flags.h"
 #include "exit_codes.h"
+#include "flag_checks.h"
 #include "frame_source.h"
 #include "interrupt.h"
 #include "json_output.h"
@@ -391,27 +392,27 @@ std::function<int()> AddBenchCommand(CLI::App& app) {
   cmd->add_option("--video", f->video, "frames to send (decoded once, looped)")
       ->capture_default_str();
   cmd->add_option("--frames", f->frames, "how many of the video's frames to loop over")
-      ->check(CLI::PositiveNumber)
+      ->check(WholeNumber(1))
       ->capture_default_str();
   cmd->add_option("--fx", f->fx, "focal length in pixels of the frames")->capture_default_str();
   cmd->add_option("--fy", f->fy, "focal length in pixels of the frames")->capture_default_str();
   cmd->add_option("--streams", f->streams, "concurrent sessions")
-      ->check(CLI::Range(1, 1024))
+      ->check(WholeNumber(1, 1024))
       ->capture_default_str();
   auto* fps = cmd->add_option("--fps", f->fps, "frames per second per stream (open loop)")
-                  ->check(CLI::PositiveNumber);
+                  ->check(NumberAbove(0));
   auto* max = cmd->add_flag("--max", f->max,
                             "as fast as each stream's window allows (closed loop; the default)");
   fps->excludes(max);
   cmd->add_option("--seconds", f->seconds, "length of each measurement window")
-      ->check(CLI::PositiveNumber)
+      ->check(NumberAbove(0))
       ->capture_default_str();
   cmd->add_option("--max-windows", f->max_windows, "give up after this many windows")
-      ->check(CLI::Range(3, 1000))
+      ->check(WholeNumber(3, 1000))
       ->capture_default_str();
   cmd->add_option("--stability", f->stability_percent,
                   "percent within which the last three windows must agree")
-      ->check(CLI::PositiveNumber)
+      ->check(NumberAbove(0))
       ->capture_default_str();
   cmd->add_option("--json", f->json, "also write the figures as JSON to this file ('-': stdout)");
   f->backend.Add(cmd);

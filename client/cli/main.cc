@@ -8,6 +8,7 @@
 #include <functional>
 #include <iostream>
 #include <map>
+#include <string>
 
 #include <opencv2/core/utils/logger.hpp>
 
@@ -43,6 +44,20 @@ int main(int argc, char** argv) {
   add(sm4depth::cli::AddInfoCommand);
   add(sm4depth::cli::AddBenchCommand);
   add(sm4depth::cli::AddHealthCommand);
+  // An unknown first word would otherwise get CLI11's "A subcommand is required".
+  if (argc > 1 && argv[1][0] != '-') {
+    std::string known;
+    bool found = false;
+    for (const CLI::App* sub : app.get_subcommands({})) {
+      found = found || sub->check_name(argv[1]);
+      known += (known.empty() ? "" : ", ") + sub->get_name();
+    }
+    if (!found) {
+      std::cerr << "sm4depth: '" << argv[1] << "' is not a command; the commands are " << known
+                << " (see sm4depth --help)\n";
+      return sm4depth::cli::kExitBadInput;
+    }
+  }
   try {
     app.parse(argc, argv);
   } catch (const CLI::CallForHelp&) {
@@ -55,7 +70,10 @@ int main(int argc, char** argv) {
     std::cout << app.version() << "\n";
     return sm4depth::cli::kExitOk;
   } catch (const CLI::ParseError& e) {
-    std::cerr << "sm4depth: " << e.what() << " (see sm4depth --help)\n";
+    // Point at the help of the command whose flags were wrong.
+    std::string help = "sm4depth";
+    for (const CLI::App* sub : app.get_subcommands()) help += " " + sub->get_name();
+    std::cerr << "sm4depth: " << e.what() << " (see " << help << " --help)\n";
     return sm4depth::cli::kExitBadInput;
   }
   for (CLI::App* sub : app.get_subcommands()) {

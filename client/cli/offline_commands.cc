@@ -21,6 +21,7 @@
 #include "absl/strings/str_split.h"
 #include "depth_outputs.h"
 #include "exit_codes.h"
+#include "flag_checks.h"
 #include "json_output.h"
 #include "weights_flags.h"
 #include "sm4depth/atomic_file.h"
@@ -261,7 +262,7 @@ std::function<int()> AddInferCommand(CLI::App& app) {
       ->capture_default_str();
   cmd->add_option("--max-frame-pixels", flags->max_frame_pixels,
                   "refuse images (and field-of-view windows) with more pixels")
-      ->check(CLI::PositiveNumber)
+      ->check(WholeNumber(1))
       ->capture_default_str();
   return [flags] { return RunInfer(*flags); };
 }

@@ -24,6 +24,7 @@
 #include "backend_flags.h"
 #include "depth_outputs.h"
 #include "exit_codes.h"
+#include "flag_checks.h"
 #include "frame_source.h"
 #include "interrupt.h"
 #include "progress.h"
@@ -129,14 +130,14 @@ struct SelectionFlags {
   FrameSelection selection;
   void Add(CLI::App* cmd) {
     cmd->add_option("--start", selection.start, "first source frame (0-based)")
-        ->check(CLI::NonNegativeNumber)
+        ->check(WholeNumber(0))
         ->capture_default_str();
     cmd->add_option("--stride", selection.stride, "every K-th frame from --start")
-        ->check(CLI::PositiveNumber)
+        ->check(WholeNumber(1))
         ->capture_default_str();
     cmd->add_option("--max-frames", selection.max_frames,
                     "frames processed (after the stride); default: all")
-        ->check(CLI::PositiveNumber);
+        ->check(WholeNumber(1));
   }
 };
 
@@ -240,9 +241,11 @@ int Conclude(const RunOutcome& run, FrameOutputs& outputs, const std::string& ex
   absl::Status close = outputs.Close();
   std::string summary = outputs.Summary();
   if (!extra_summary.empty()) summary = absl::StrCat(summary, ", ", extra_summary);
-  const double fps = run.seconds > 0 ? run.done / run.seconds : 0;
-  std::cout << absl::StrFormat("wrote %d frames to %s: %s; %.1f s, %.2f fps (%s)\n",
-                               run.done - run.failed, dir, summary, run.seconds, fps, backend);
+  // Frames written per second: failed frames are answered too, but write nothing.
+  const int64_t written = run.done - run.failed;
+  const double fps = run.seconds > 0 ? written / run.seconds : 0;
+  std::cout << absl::StrFormat("wrote %d frames to %s: %s; %.1f s, %.2f fps (%s)\n", written,
+                               dir, summary, run.seconds, fps, backend);
   std::cout.flush();
   if (!run.write_status.ok()) return Fail(run.write_status);
   if (!close.ok()) return Fail(close);
@@ -278,12 +281,12 @@ struct StabilizeFlags {
                   ->check(CLI::IsMember({"both", "scale", "pixels"}));
     cmd->add_option("--half-life", half_life_frames,
                     "frames over which the stabilised scale follows a change halfway")
-        ->check(CLI::Range(0.01, 1e6))
+        ->check(NumberIn(0.01, 1e6))
         ->needs(s)
         ->capture_default_str();
     cmd->add_option("--blend", blend,
                     "weight of the previous depth on static pixels, in [0, 1)")
-        ->check(CLI::Range(0.0, 0.999))
+        ->check(NumberIn(0.0, 0.999))
         ->needs(s)
         ->capture_default_str();
   }
@@ -417,7 +420,11 @@ int RunImage(const ImageFlags& f) {
         camera = std::move(*c);
       }
       if (!bad.ok()) {
-        std::cerr << "sm4depth: " << f.images[i] << ": " << bad.message() << "\n";
+        // ReadImageFile's messages name the file; the camera's do not.
+        if (image.ok()) {
+          bad = absl::Status(bad.code(), absl::StrCat(f.images[i], ": ", bad.message()));
+        }
+        std::cerr << "sm4depth: " << bad.message() << "\n";
         if (bad_inputs++ == 0) first_bad = bad;
         continue;
       }
@@ -727,14 +734,14 @@ std::function<int()> AddStereoCommand(CLI::App& app) {
       ->capture_default_str();
   cmd->add_option("--sgbm-disparities", f->sgbm.num_disparities,
                   "SGBM disparity range, a multiple of 16 (0: a quarter of the width)")
-      ->check(CLI::NonNegativeNumber)
+      ->check(WholeNumber(0))
       ->capture_default_str();
   cmd->add_option("--sgbm-block", f->sgbm.block_size, "SGBM block size (odd)")
-      ->check(CLI::PositiveNumber)
+      ->check(WholeNumber(1))
       ->capture_default_str();
   cmd->add_option("--max-depth", f->sgbm.max_depth_m,
                   "stereo depth beyond this (metres) is left out of the comparison")
-      ->check(CLI::PositiveNumber)
+      ->check(NumberAbove(0))
       ->capture_default_str();
   f->selection.Add(cmd);
   f->outputs.Add(cmd, /*with_preview=*/true);

@@ -6,6 +6,7 @@
 #include <iostream>
 
 #include "absl/strings/str_cat.h"
+#include "flag_checks.h"
 
 namespace sm4depth::cli {
 namespace {
@@ -42,7 +43,7 @@ std::vector<CLI::Option*> WeightsFlags::Add(CLI::App* cmd) {
       "--cuda-graphs", cuda_graphs,
       "CUDA: capture each batch size's forward as a CUDA graph and replay it"));
   added.push_back(cmd->add_option("--threads", threads, "intra-op threads (0: one per core)")
-                      ->check(CLI::NonNegativeNumber)
+                      ->check(WholeNumber(0))
                       ->capture_default_str());
   return added;
 }

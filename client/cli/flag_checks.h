@@ -1,0 +1,91 @@
+// Checks for the CLI's numeric flags, with messages a user can act on.
+//
+// Trap: CLI11 2.1's own PositiveNumber and NonNegativeNumber are double ranges whose message
+// prints the bounds with std::to_string ("--stride: Value 0 not in range 0.000000 to
+// 179769313486231570814527423731704356798070567525844996598917476803157...000000"), and they
+// say the same for a value that is not a number at all ("--max-frames abc"). CLI::Range says
+// "not in range" for "abc" too. These say what the flag takes and what it got:
+//   --stride: must be a whole number >= 1, got '0'
+//   --window: must be a whole number in 1..256, got 'abc'
+//   --connect-timeout: must be a number > 0, got '-3'
+// Every numeric flag of `sm4depth` uses one of them (cli_test checks a few of each kind).
+#pragma once
+
+#include <CLI/CLI.hpp>
+
+#include <charconv>
+#include <cmath>
+#include <cstdint>
+#include <cstdlib>
+#include <limits>
+#include <string>
+
+#include "absl/strings/str_format.h"
+
+namespace sm4depth::cli {
+
+namespace flag_checks_internal {
+
+inline bool ParseWhole(const std::string& s, int64_t* v) {
+  const char* end = s.data() + s.size();
+  auto r = std::from_chars(s.data(), end, *v);
+  return r.ec == std::errc() && r.ptr == end && !s.empty();
+}
+
+inline bool ParseNumber(const std::string& s, double* v) {
+  if (s.empty()) return false;
+  char* end = nullptr;
+  *v = std::strtod(s.c_str(), &end);
+  return end == s.c_str() + s.size() && std::isfinite(*v);
+}
+
+}  // namespace flag_checks_internal
+
+// A whole number in [min, max]; max defaults to "no upper bound".
+inline CLI::Validator WholeNumber(int64_t min,
+                                  int64_t max = std::numeric_limits<int64_t>::max()) {
+  const bool bounded = max != std::numeric_limits<int64_t>::max();
+  const std::string want = bounded ? absl::StrFormat("a whole number in %d..%d", min, max)
+                                   : absl::StrFormat("a whole number >= %d", min);
+  const std::string desc =
+      bounded ? absl::StrFormat("%d..%d", min, max) : absl::StrFormat(">=%d", min);
+  return CLI::Validator(
+      [min, max, want](std::string& s) -> std::string {
+        int64_t v = 0;
+        if (!flag_checks_internal::ParseWhole(s, &v) || v < min || v > max) {
+          return absl::StrFormat("must be %s, got '%s'", want, s);
+        }
+        return std::string();
+      },
+      desc);
+}
+
+// A finite number above `above` (exclusive): durations, rates, distances.
+inline CLI::Validator NumberAbove(double above) {
+  const std::string want = absl::StrFormat("a number > %g", above);
+  return CLI::Validator(
+      [above, want](std::string& s) -> std::string {
+        double v = 0;
+        if (!flag_checks_internal::ParseNumber(s, &v) || !(v > above)) {
+          return absl::StrFormat("must be %s, got '%s'", want, s);
+        }
+        return std::string();
+      },
+      absl::StrFormat(">%g", above));
+}
+
+// A finite number in [min, max].
+inline CLI::Validator NumberIn(double min, double max) {
+  const std::string want = absl::StrFormat("a number in [%g, %g]", min, max);
+  return CLI::Validator(
+      [min, max, want](std::string& s) -> std::string {
+        double v = 0;
+        if (!flag_checks_internal::ParseNumber(s, &v) || v < min || v > max) {
+          return absl::StrFormat("must be %s, got '%s'", want, s);
+        }
+        return std::string();
+      },
+      absl::StrFormat("[%g, %g]", min, max));
+}
+
+}  // namespace sm4depth::cli
