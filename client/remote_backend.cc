@@ -335,9 +335,40 @@ struct DepthClient::Shared {
       }
       std::this_thread::sleep_for(std::chrono::milliseconds(200));
     }
+    // Waiting for ready, the checks only ran out of time: one that fails fast says why the
+    // connection is not up (refused, TLS on one side only, a name that does not resolve).
+    if (last.empty()) last = WhyNotConnected();
     return absl::UnavailableError(absl::StrCat(
         "no sm4depth-server at ", options.targets, " was reachable and SERVING within ",
         timeout.count() / 1000.0, " s", last.empty() ? "" : absl::StrCat(" (", last, ")")));
+  }
+
+  std::string WhyNotConnected() {
+    for (auto& e : endpoints) {
+      grpc::ClientContext ctx;
+      for (const auto& [key, value] : options.metadata) ctx.AddMetadata(key, value);
+      ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(1));
+      grpc::health::v1::HealthCheckRequest req;
+      req.set_service(kHealthServiceName);
+      grpc::health::v1::HealthCheckResponse resp;
+      grpc::Status st = e->health->Check(&ctx, req, &resp);
+      if (!st.ok() && st.error_code() != grpc::StatusCode::DEADLINE_EXCEEDED) {
+        // The two ways a TLS mismatch shows, each with what to change.
+        const bool tls = options.tls.enabled || !options.tls.ca_file.empty() ||
+                         !options.tls.cert_file.empty() || options.credentials != nullptr;
+        const std::string& why = st.error_message();
+        if (!tls && absl::StrContains(why, "Socket closed")) {
+          return absl::StrCat(why, "; a TLS server closes plain-text connections: give --tls-ca "
+                                   "(or --tls for the system's roots)");
+        }
+        if (tls && absl::StrContains(why, "wrong version number")) {
+          return absl::StrCat(why, "; a plain-text server answers TLS like this: connect without "
+                                   "--tls and --tls-ca");
+        }
+        return why;
+      }
+    }
+    return std::string();
   }
 
   absl::Status MarkServing() {

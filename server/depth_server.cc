@@ -1,6 +1,12 @@
 #include "depth_server.h"
 
+#include <netdb.h>
+#include <sys/socket.h>
+#include <unistd.h>
+
+#include <cerrno>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
@@ -8,12 +14,48 @@
 #include <grpcpp/health_check_service_interface.h>
 #include <grpcpp/resource_quota.h>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "sm4depth/checkpoint.h"
 #include "spdlog/spdlog.h"
 
 namespace sm4depth::server {
+
+namespace {
+
+// Why gRPC could not listen, for the one-line error: gRPC only logs it (its error text names
+// the system call deep inside). Bind the address once ourselves and say what the system said.
+std::string WhyNoBind(const std::string& listen) {
+  std::string host = listen;
+  if (absl::StartsWith(host, "ipv4:") || absl::StartsWith(host, "ipv6:")) host = host.substr(5);
+  const size_t colon = host.rfind(':');
+  if (colon == std::string::npos || absl::StartsWith(listen, "unix")) return "see the log above";
+  const std::string port = host.substr(colon + 1);
+  host = host.substr(0, colon);
+  if (host.size() >= 2 && host.front() == '[') host = host.substr(1, host.size() - 2);
+  addrinfo hints{};
+  hints.ai_family = AF_UNSPEC;
+  hints.ai_socktype = SOCK_STREAM;
+  hints.ai_flags = AI_PASSIVE | AI_NUMERICSERV;
+  addrinfo* res = nullptr;
+  if (int rc = ::getaddrinfo(host.empty() ? nullptr : host.c_str(), port.c_str(), &hints, &res);
+      rc != 0) {
+    return ::gai_strerror(rc);
+  }
+  std::string why = "see the log above";
+  const int fd = ::socket(res->ai_family, res->ai_socktype, res->ai_protocol);
+  if (fd >= 0) {
+    const int one = 1;
+    ::setsockopt(fd, SOL_SOCKET, SO_REUSEADDR, &one, sizeof(one));  // as gRPC binds
+    if (::bind(fd, res->ai_addr, res->ai_addrlen) != 0) why = std::strerror(errno);
+    ::close(fd);
+  }
+  ::freeaddrinfo(res);
+  return why;
+}
+
+}  // namespace
 
 DepthServer::DepthServer(const ServerOptions& options) : options_(options) {}
 
@@ -82,6 +124,13 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
         "--keepalive-min-ping-interval-ms must be below the client library's ping interval (",
         kClientKeepaliveTimeMs, " ms)"));
   }
+  // Addresses before anything listens: a bad --metrics-listen must not start gRPC first.
+  if (auto port = ListenPort("--listen", options.listen); !port.ok()) return port.status();
+  if (!options.metrics_listen.empty()) {
+    if (auto port = ListenPort("--metrics-listen", options.metrics_listen); !port.ok()) {
+      return port.status();
+    }
+  }
   auto credentials = MakeServerCredentials(options.security, options.listen);
   if (!credentials.ok()) return credentials.status();
   if (options.checkpoint.empty() == options.random_weights.empty()) {
@@ -117,6 +166,10 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
   grpc::EnableDefaultHealthCheckService(true);
   if (options.reflection) grpc::reflection::InitProtoReflectionServerBuilderPlugin();
   grpc::ServerBuilder builder;
+  // Trap: gRPC listens with SO_REUSEPORT by default, so a second server on a port in use
+  // "starts" and the kernel splits new connections between the two (a stale server with an old
+  // checkpoint would answer half the streams). Off: the second one fails to bind.
+  builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);
   builder.AddListeningPort(options.listen, credentials->credentials, &server->port_);
   builder.SetMaxReceiveMessageSize(static_cast<int>(options.max_message_bytes));
   builder.SetMaxSendMessageSize(static_cast<int>(options.max_message_bytes));
@@ -152,8 +205,8 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
   builder.RegisterService(server->service_.get());
   server->grpc_server_ = builder.BuildAndStart();
   if (!server->grpc_server_ || server->port_ == 0) {
-    return absl::UnavailableError(absl::StrCat("cannot listen on ", options.listen,
-                                               " (address in use or invalid?)"));
+    return absl::UnavailableError(
+        absl::StrCat("cannot listen on ", options.listen, ": ", WhyNoBind(options.listen)));
   }
   server->SetHealth(false);
 

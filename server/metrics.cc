@@ -15,6 +15,7 @@
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "security.h"
 
 namespace sm4depth::server {
 
@@ -243,13 +244,10 @@ MetricsHttpServer::MetricsHttpServer(const ServiceMetrics* metrics, std::functio
 MetricsHttpServer::~MetricsHttpServer() { Stop(); }
 
 absl::StatusOr<int> MetricsHttpServer::Start(const std::string& listen) {
+  auto parsed = ListenPort("--metrics-listen", listen);
+  if (!parsed.ok()) return parsed.status();
+  const int port = *parsed;
   const size_t colon = listen.rfind(':');
-  int port = 0;
-  if (colon == std::string::npos || !absl::SimpleAtoi(listen.substr(colon + 1), &port) ||
-      port < 0 || port > 65535) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("--metrics-listen must be HOST:PORT, got '", listen, "'"));
-  }
   std::string host = listen.substr(0, colon);
   if (host.size() >= 2 && host.front() == '[') host = host.substr(1, host.size() - 2);
   addrinfo hints{};

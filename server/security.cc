@@ -11,6 +11,7 @@
 
 #include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
+#include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
 #include "sm4depth/credential_files.h"
@@ -136,6 +137,25 @@ std::string ListenHost(const std::string& listen) {
 }
 
 }  // namespace
+
+absl::StatusOr<int> ListenPort(const std::string& flag, const std::string& listen) {
+  if (absl::StartsWith(listen, "unix:") || absl::StartsWith(listen, "unix-abstract:")) return 0;
+  std::string rest = listen;
+  if (absl::StartsWith(rest, "ipv4:") || absl::StartsWith(rest, "ipv6:")) rest = rest.substr(5);
+  const size_t bracket = rest.rfind(']');
+  const size_t colon = rest.rfind(':');
+  const bool has_port =
+      colon != std::string::npos && (bracket == std::string::npos || colon > bracket);
+  const std::string digits = has_port ? rest.substr(colon + 1) : "";
+  int port = -1;
+  if (digits.empty() || digits.size() > 5 ||
+      digits.find_first_not_of("0123456789") != std::string::npos ||
+      !absl::SimpleAtoi(digits, &port) || port > 65535) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        flag, " must be HOST:PORT with a port in 0..65535 (0: any free port), got '", listen, "'"));
+  }
+  return port;
+}
 
 bool IsLoopbackListenAddress(const std::string& listen) {
   if (absl::StartsWith(listen, "unix:") || absl::StartsWith(listen, "unix-abstract:")) return true;

@@ -25,6 +25,11 @@ struct SecurityOptions {
 // --insecure).
 bool IsLoopbackListenAddress(const std::string& listen);
 
+// The port of a HOST:PORT listen address ([V6]:PORT, ipv4:/ipv6: prefixes; unix: addresses have
+// none and give 0), checked to be a number in 0..65535. Trap: gRPC takes "127.0.0.1:99999" and
+// listens on port 99999 - 65536 = 34463 without a word.
+absl::StatusOr<int> ListenPort(const std::string& flag, const std::string& listen);
+
 struct ServerCredentials {
   std::shared_ptr<grpc::ServerCredentials> credentials;
   bool tls = false;

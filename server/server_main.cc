@@ -1,9 +1,12 @@
 // sm4depth-server: the streaming depth service. SIGTERM/SIGINT stop it gracefully (exit 0).
 #include <CLI/CLI.hpp>
 
-#include <csignal>
-#include <iostream>
+#include <grpc/support/log.h>
 #include <pthread.h>
+
+#include <csignal>
+#include <cstring>
+#include <iostream>
 
 #include "absl/strings/str_cat.h"
 #include "depth_server.h"
@@ -41,6 +44,25 @@ class JsonMessageFlag : public spdlog::custom_flag_formatter {
   }
 };
 
+// gRPC's own log lines ("E1217 13:11:42.070797765 21542 chttp2_server.cc:1045] ...") went to
+// stderr beside ours in their own format: with --log-format json, a log collector got lines
+// that are not JSON. They go through spdlog instead, at their own level (gRPC writes errors
+// unless GRPC_VERBOSITY asks for more).
+void LogFromGrpc(gpr_log_func_args* args) {
+  const char* slash = std::strrchr(args->file, '/');
+  const char* file = slash != nullptr ? slash + 1 : args->file;
+  switch (args->severity) {
+    case GPR_LOG_SEVERITY_ERROR:
+      spdlog::error("grpc: {} ({}:{})", args->message, file, args->line);
+      break;
+    case GPR_LOG_SEVERITY_INFO:
+      spdlog::info("grpc: {} ({}:{})", args->message, file, args->line);
+      break;
+    default:
+      spdlog::debug("grpc: {} ({}:{})", args->message, file, args->line);
+  }
+}
+
 void ConfigureLogging(const std::string& format) {
   auto logger = spdlog::stderr_logger_mt("sm4depth-server");
   if (format == "json") {
@@ -52,6 +74,7 @@ void ConfigureLogging(const std::string& format) {
     logger->set_pattern("%Y-%m-%d %H:%M:%S.%e %^%l%$ %v");
   }
   spdlog::set_default_logger(logger);
+  gpr_set_log_function(LogFromGrpc);
 }
 
 }  // namespace

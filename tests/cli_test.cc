@@ -202,6 +202,7 @@ TEST(CliErrors, NumericFlagsSayWhatTheyTakeAndWhatTheyGot) {
   ExpectBadInput("video /x.avi --server 127.0.0.1:1 --connect-timeout -3 --fx 9 --fy 9",
                  "--connect-timeout: must be a number > 0, got '-3'");
   ExpectBadInput("stereo --sbs 0 --sgbm-block x", "--sgbm-block: must be a whole number >= 1");
+  ExpectBadInput("health 127.0.0.1:1 --timeout 0", "--timeout: must be a number > 0, got '0'");
   for (const char* flag : {"--stride 0", "--max-frames abc", "--threads -2"}) {
     Result r = RunCli(video + " " + flag);
     EXPECT_EQ(r.output.find("0.000000"), std::string::npos) << r.output;

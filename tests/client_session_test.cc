@@ -304,6 +304,8 @@ TEST(DepthClient, UnreachableServerFailsWithinTheConnectTimeout) {
   absl::Status st = client->WaitForServing(std::chrono::milliseconds(800));
   EXPECT_TRUE(absl::IsUnavailable(st)) << st;
   EXPECT_NE(st.message().find("127.0.0.1:1"), std::string::npos);
+  // And why: a last check that does not wait for the connection reports its error.
+  EXPECT_NE(st.message().find("Connection refused"), std::string::npos) << st;
   EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(5));
   // A session reports the same through its frames and Close.
   auto results = RunPull(*client, 3, 2);

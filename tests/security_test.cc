@@ -9,12 +9,16 @@
 #include <sys/socket.h>
 #include <unistd.h>
 
+#include <algorithm>
+#include <cerrno>
 #include <chrono>
+#include <cstring>
 #include <cstdio>
 #include <future>
 #include <thread>
 
 #include "absl/strings/match.h"
+#include "absl/strings/str_cat.h"
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "service_test_support.h"
 #include "sm4depth/client.h"
@@ -185,7 +189,30 @@ TEST(Security, ATlsServerRefusesAPlainTextClientAndServesATlsOne) {
   co.tls = {};
   auto plain = DepthClient::Create(co);
   ASSERT_TRUE(plain.ok());
-  EXPECT_FALSE((*plain)->WaitForServing(1500ms).ok());
+  absl::Status refused = (*plain)->WaitForServing(1500ms);
+  EXPECT_FALSE(refused.ok());
+  // It says why, and what to change.
+  EXPECT_TRUE(absl::StrContains(refused.message(),
+                                "a TLS server closes plain-text connections: give --tls-ca"))
+      << refused;
+
+  // The CLI: the same, on one line, without gRPC's own log lines (one per reconnection).
+  const std::string cli = testing::BinaryDir() + "/sm4depth health --timeout 2 ";
+  std::string out;
+  EXPECT_EQ(RunCommand(cli + co.targets + " 2>&1", &out), 1) << out;
+  EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << out;
+  EXPECT_TRUE(absl::StrContains(out, "give --tls-ca")) << out;
+  auto plain_server = StartTestServer(TestServerOptions());
+  ASSERT_NE(plain_server, nullptr);
+  out.clear();
+  EXPECT_EQ(RunCommand(cli + "127.0.0.1:" + std::to_string(plain_server->port()) + " --tls-ca " +
+                           certs + "/ca.pem 2>&1",
+                       &out),
+            1)
+      << out;
+  EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << out;
+  EXPECT_TRUE(absl::StrContains(out, "wrong version number; a plain-text server answers TLS"))
+      << out;
   EXPECT_TRUE(Released(*server));
 }
 
@@ -377,6 +404,46 @@ TEST(Limits, AConnectionThatNeverFinishesItsHandshakeIsClosed) {
   EXPECT_TRUE(closed) << "still open after 10 s";
   EXPECT_LT(seconds, 3.0);
   EXPECT_TRUE(Info(TlsChannel(server->port(), certs)).ok());
+}
+
+TEST(Listen, AddressesAreCheckedBeforeAnythingListens) {
+  EXPECT_EQ(*server::ListenPort("--listen", "0.0.0.0:50051"), 50051);
+  EXPECT_EQ(*server::ListenPort("--listen", "[::1]:0"), 0);
+  EXPECT_EQ(*server::ListenPort("--listen", "ipv4:127.0.0.1:9090"), 9090);
+  EXPECT_EQ(*server::ListenPort("--listen", "unix:/tmp/sm4depth.sock"), 0);
+  // gRPC itself would listen on 99999 - 65536 = 34463 without a word.
+  for (const char* bad : {"127.0.0.1:99999", "127.0.0.1", "[::1]", "host:50051x", "host:-1", ""}) {
+    auto port = server::ListenPort("--listen", bad);
+    ASSERT_FALSE(port.ok()) << bad;
+    EXPECT_EQ(port.status().message(),
+              absl::StrCat("--listen must be HOST:PORT with a port in 0..65535 (0: any free "
+                           "port), got '", bad, "'"));
+  }
+  server::ServerOptions o = TestServerOptions();
+  o.listen = "127.0.0.1:70000";
+  auto started = server::DepthServer::Start(o);
+  ASSERT_FALSE(started.ok());
+  EXPECT_TRUE(absl::StrContains(started.status().message(), "--listen must be HOST:PORT"));
+  o = TestServerOptions();
+  o.metrics_listen = "nonsense";
+  started = server::DepthServer::Start(o);
+  ASSERT_FALSE(started.ok());
+  EXPECT_TRUE(absl::StrContains(started.status().message(), "--metrics-listen must be HOST:PORT"));
+}
+
+// gRPC binds with SO_REUSEPORT unless told not to: a second server on a port in use would
+// start, and the kernel would hand it half the new connections.
+TEST(Listen, ASecondServerOnAPortInUseIsRefusedAndSaysWhy) {
+  auto first = StartTestServer(TestServerOptions());
+  ASSERT_NE(first, nullptr);
+  server::ServerOptions o = TestServerOptions();
+  o.listen = absl::StrCat("127.0.0.1:", first->port());
+  auto second = server::DepthServer::Start(o);
+  ASSERT_FALSE(second.ok()) << "a second server listens on port " << first->port();
+  EXPECT_EQ(second.status().code(), absl::StatusCode::kUnavailable);
+  EXPECT_EQ(second.status().message(),
+            absl::StrCat("cannot listen on ", o.listen, ": ", std::strerror(EADDRINUSE)));
+  EXPECT_TRUE(Info(Channel(first->port())).ok());
 }
 
 TEST(Limits, InconsistentOrNonPositiveLimitsAreRefusedAtStartUp) {

@@ -16,14 +16,20 @@
 #include <sys/wait.h>
 
 #include <atomic>
+#include <cerrno>
 #include <cmath>
 #include <csignal>
 #include <cstdlib>
+#include <cstring>
 #include <limits>
 #include <thread>
 
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <nlohmann/json.hpp>
+
+#include "absl/strings/match.h"
+#include "absl/strings/str_split.h"
 
 #include "sm4depth/depth_encoding.h"
 #include "service_test_support.h"
@@ -775,6 +781,46 @@ TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
     EXPECT_EQ(rc, 2) << out;
     EXPECT_NE(out.find("needs a CPU with AVX512-BF16 or AMX"), std::string::npos) << out;
     EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << out;
+  }
+  for (const std::string listen : {"127.0.0.1:99999", "127.0.0.1", "[::1]:5x"}) {
+    // gRPC itself would listen on 99999 - 65536 without a word.
+    std::string out;
+    int rc = RunCommand(BinaryDir() + "/sm4depth-server --random-weights tiny --listen " + listen,
+                        &out);
+    EXPECT_EQ(rc, 2) << listen << ": " << out;
+    EXPECT_EQ(out, "sm4depth-server: --listen must be HOST:PORT with a port in 0..65535 (0: any "
+                   "free port), got '" + listen + "'\n");
+  }
+  {
+    // A port in use: exit 1 with the system's reason. With --log-format json every line before
+    // it is JSON, gRPC's own error too (it wrote "E1217 13:11:42.07 ... chttp2_server.cc]").
+    const int fd = ::socket(AF_INET, SOCK_STREAM, 0);
+    sockaddr_in addr{};
+    addr.sin_family = AF_INET;
+    addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    socklen_t len = sizeof(addr);
+    ASSERT_EQ(::bind(fd, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)), 0);
+    ASSERT_EQ(::listen(fd, 1), 0);
+    ASSERT_EQ(::getsockname(fd, reinterpret_cast<sockaddr*>(&addr), &len), 0);
+    const std::string listen = "127.0.0.1:" + std::to_string(ntohs(addr.sin_port));
+    std::string out;
+    int rc = RunCommand(BinaryDir() + "/sm4depth-server --random-weights tiny --log-format json "
+                        "--listen " + listen,
+                        &out);
+    ::close(fd);
+    EXPECT_EQ(rc, 1) << out;
+    std::vector<std::string> lines = absl::StrSplit(out, '\n', absl::SkipEmpty());
+    ASSERT_FALSE(lines.empty());
+    EXPECT_EQ(lines.back(), "sm4depth-server: cannot listen on " + listen + ": " +
+                                std::strerror(EADDRINUSE));
+    lines.pop_back();
+    bool grpc_line = false;
+    for (const std::string& line : lines) {
+      auto j = nlohmann::json::parse(line, nullptr, /*allow_exceptions=*/false);
+      ASSERT_TRUE(j.is_object() && j["msg"].is_string()) << line;
+      grpc_line = grpc_line || absl::StartsWith(j["msg"].get<std::string>(), "grpc: ");
+    }
+    EXPECT_TRUE(grpc_line) << out;
   }
   std::string help;
   EXPECT_EQ(RunCommand(BinaryDir() + "/sm4depth-server --help", &help), 0);

@@ -9,6 +9,7 @@
 #include "absl/strings/str_cat.h"
 #include "backend_flags.h"
 #include "exit_codes.h"
+#include "flag_checks.h"
 #include "sm4depth/client.h"
 
 namespace sm4depth::cli {
@@ -38,9 +39,6 @@ int RunHealth(const HealthFlags& flags) {
     const char* listen = std::getenv("SM4DEPTH_LISTEN");
     address = listen != nullptr && *listen != '\0' ? LocalAddressFor(listen) : "127.0.0.1:50051";
   }
-  if (!(flags.timeout_s > 0)) {
-    return Fail(absl::InvalidArgumentError("--timeout must be more than 0 seconds"));
-  }
   ClientOptions options;
   options.targets = address;
   const auto timeout = std::chrono::milliseconds(static_cast<int64_t>(flags.timeout_s * 1000));
@@ -68,6 +66,7 @@ std::function<int()> AddHealthCommand(CLI::App& app) {
                   "HOST:PORT (default: SM4DEPTH_LISTEN with a wildcard host as 127.0.0.1, else "
                   "127.0.0.1:50051)");
   cmd->add_option("--timeout", flags->timeout_s, "seconds to wait for SERVING")
+      ->check(NumberAbove(0))
       ->capture_default_str();
   cmd->add_flag("-q,--quiet", flags->quiet, "print nothing when SERVING");
   flags->security.Add(cmd);
