@@ -343,11 +343,13 @@ struct DepthClient::Shared {
         timeout.count() / 1000.0, " s", last.empty() ? "" : absl::StrCat(" (", last, ")")));
   }
 
+  // At most a second in all, only once the connect timeout has run out.
   std::string WhyNotConnected() {
+    const auto deadline = std::chrono::system_clock::now() + std::chrono::seconds(1);
     for (auto& e : endpoints) {
       grpc::ClientContext ctx;
       for (const auto& [key, value] : options.metadata) ctx.AddMetadata(key, value);
-      ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(1));
+      ctx.set_deadline(deadline);
       grpc::health::v1::HealthCheckRequest req;
       req.set_service(kHealthServiceName);
       grpc::health::v1::HealthCheckResponse resp;
