@@ -1,6 +1,5 @@
 #include "depth_server.h"
 
-#include <netdb.h>
 #include <sys/socket.h>
 #include <unistd.h>
 
@@ -14,7 +13,6 @@
 #include <grpcpp/health_check_service_interface.h>
 #include <grpcpp/resource_quota.h>
 
-#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "sm4depth/checkpoint.h"
@@ -27,31 +25,18 @@ namespace {
 // Why gRPC could not listen, for the one-line error: gRPC only logs it (its error text names
 // the system call deep inside). Bind the address once ourselves and say what the system said.
 std::string WhyNoBind(const std::string& listen) {
-  std::string host = listen;
-  if (absl::StartsWith(host, "ipv4:") || absl::StartsWith(host, "ipv6:")) host = host.substr(5);
-  const size_t colon = host.rfind(':');
-  if (colon == std::string::npos || absl::StartsWith(listen, "unix")) return "see the log above";
-  const std::string port = host.substr(colon + 1);
-  host = host.substr(0, colon);
-  if (host.size() >= 2 && host.front() == '[') host = host.substr(1, host.size() - 2);
-  addrinfo hints{};
-  hints.ai_family = AF_UNSPEC;
-  hints.ai_socktype = SOCK_STREAM;
-  hints.ai_flags = AI_PASSIVE | AI_NUMERICSERV;
-  addrinfo* res = nullptr;
-  if (int rc = ::getaddrinfo(host.empty() ? nullptr : host.c_str(), port.c_str(), &hints, &res);
-      rc != 0) {
-    return ::gai_strerror(rc);
-  }
+  auto address = ResolveForBinding("--listen", listen);
+  if (!address.ok()) return std::string(address.status().message());
   std::string why = "see the log above";
-  const int fd = ::socket(res->ai_family, res->ai_socktype, res->ai_protocol);
+  const int fd = ::socket(address->family, SOCK_STREAM, 0);
   if (fd >= 0) {
     const int one = 1;
     ::setsockopt(fd, SOL_SOCKET, SO_REUSEADDR, &one, sizeof(one));  // as gRPC binds
-    if (::bind(fd, res->ai_addr, res->ai_addrlen) != 0) why = std::strerror(errno);
+    if (::bind(fd, reinterpret_cast<const sockaddr*>(&address->addr), address->length) != 0) {
+      why = std::strerror(errno);
+    }
     ::close(fd);
   }
-  ::freeaddrinfo(res);
   return why;
 }
 
@@ -125,11 +110,10 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
         kClientKeepaliveTimeMs, " ms)"));
   }
   // Addresses before anything listens: a bad --metrics-listen must not start gRPC first.
-  if (auto port = ListenPort("--listen", options.listen); !port.ok()) return port.status();
+  if (auto a = ParseListenAddress("--listen", options.listen); !a.ok()) return a.status();
   if (!options.metrics_listen.empty()) {
-    if (auto port = ListenPort("--metrics-listen", options.metrics_listen); !port.ok()) {
-      return port.status();
-    }
+    auto a = ParseListenAddress("--metrics-listen", options.metrics_listen);
+    if (!a.ok()) return a.status();
   }
   auto credentials = MakeServerCredentials(options.security, options.listen);
   if (!credentials.ok()) return credentials.status();

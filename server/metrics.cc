@@ -1,7 +1,6 @@
 #include "metrics.h"
 
 #include <arpa/inet.h>
-#include <netdb.h>
 #include <netinet/in.h>
 #include <microhttpd.h>
 #include <sys/socket.h>
@@ -12,7 +11,6 @@
 #include <cstring>
 #include <functional>
 
-#include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "security.h"
@@ -244,28 +242,12 @@ MetricsHttpServer::MetricsHttpServer(const ServiceMetrics* metrics, std::functio
 MetricsHttpServer::~MetricsHttpServer() { Stop(); }
 
 absl::StatusOr<int> MetricsHttpServer::Start(const std::string& listen) {
-  auto parsed = ListenPort("--metrics-listen", listen);
-  if (!parsed.ok()) return parsed.status();
-  const int port = *parsed;
-  const size_t colon = listen.rfind(':');
-  std::string host = listen.substr(0, colon);
-  if (host.size() >= 2 && host.front() == '[') host = host.substr(1, host.size() - 2);
-  addrinfo hints{};
-  hints.ai_family = AF_UNSPEC;
-  hints.ai_socktype = SOCK_STREAM;
-  hints.ai_flags = AI_PASSIVE | AI_NUMERICSERV;
-  addrinfo* res = nullptr;
-  const std::string port_text = std::to_string(port);
-  if (int rc = ::getaddrinfo(host.empty() ? nullptr : host.c_str(), port_text.c_str(), &hints, &res);
-      rc != 0) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("--metrics-listen ", listen, ": ", ::gai_strerror(rc)));
-  }
+  auto bind = ResolveForBinding("--metrics-listen", listen);
+  if (!bind.ok()) return bind.status();
+  const int port = bind->port;
   unsigned flags = MHD_USE_INTERNAL_POLLING_THREAD | MHD_USE_EPOLL | MHD_USE_ITC;
-  if (res->ai_family == AF_INET6) flags |= MHD_USE_IPv6;
-  sockaddr_storage addr{};
-  std::memcpy(&addr, res->ai_addr, res->ai_addrlen);
-  ::freeaddrinfo(res);
+  if (bind->family == AF_INET6) flags |= MHD_USE_IPv6;
+  sockaddr_storage addr = bind->addr;
   errno = 0;
   daemon_ = MHD_start_daemon(
       flags, 0, nullptr, nullptr, &Handle, this,

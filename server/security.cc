@@ -3,9 +3,11 @@
 #include <grpcpp/security/auth_metadata_processor.h>
 #include <grpcpp/security/tls_certificate_provider.h>
 #include <grpcpp/security/tls_credentials_options.h>
+#include <netdb.h>
 #include <sys/stat.h>
 
 #include <chrono>
+#include <cstring>
 #include <mutex>
 #include <vector>
 
@@ -124,22 +126,15 @@ class TokenAuthProcessor : public grpc::AuthMetadataProcessor {
   bool missing_reported_ = false;
 };
 
-std::string ListenHost(const std::string& listen) {
-  std::string host = listen;
-  if (absl::StartsWith(host, "ipv4:")) host = host.substr(5);
-  if (absl::StartsWith(host, "ipv6:")) host = host.substr(5);
-  if (!host.empty() && host.front() == '[') {
-    size_t end = host.find(']');
-    return end == std::string::npos ? host : host.substr(1, end - 1);
-  }
-  size_t colon = host.rfind(':');
-  return colon == std::string::npos ? host : host.substr(0, colon);
-}
-
 }  // namespace
 
-absl::StatusOr<int> ListenPort(const std::string& flag, const std::string& listen) {
-  if (absl::StartsWith(listen, "unix:") || absl::StartsWith(listen, "unix-abstract:")) return 0;
+absl::StatusOr<ListenAddress> ParseListenAddress(const std::string& flag,
+                                                 const std::string& listen) {
+  ListenAddress out;
+  if (absl::StartsWith(listen, "unix:") || absl::StartsWith(listen, "unix-abstract:")) {
+    out.unix_socket = true;
+    return out;
+  }
   std::string rest = listen;
   if (absl::StartsWith(rest, "ipv4:") || absl::StartsWith(rest, "ipv6:")) rest = rest.substr(5);
   const size_t bracket = rest.rfind(']');
@@ -147,19 +142,49 @@ absl::StatusOr<int> ListenPort(const std::string& flag, const std::string& liste
   const bool has_port =
       colon != std::string::npos && (bracket == std::string::npos || colon > bracket);
   const std::string digits = has_port ? rest.substr(colon + 1) : "";
-  int port = -1;
   if (digits.empty() || digits.size() > 5 ||
       digits.find_first_not_of("0123456789") != std::string::npos ||
-      !absl::SimpleAtoi(digits, &port) || port > 65535) {
+      !absl::SimpleAtoi(digits, &out.port) || out.port > 65535) {
     return absl::InvalidArgumentError(absl::StrCat(
         flag, " must be HOST:PORT with a port in 0..65535 (0: any free port), got '", listen, "'"));
   }
-  return port;
+  out.host = rest.substr(0, colon);
+  if (out.host.size() >= 2 && out.host.front() == '[' && out.host.back() == ']') {
+    out.host = out.host.substr(1, out.host.size() - 2);
+  }
+  return out;
+}
+
+absl::StatusOr<BindAddress> ResolveForBinding(const std::string& flag, const std::string& listen) {
+  auto address = ParseListenAddress(flag, listen);
+  if (!address.ok()) return address.status();
+  if (address->unix_socket) {
+    return absl::InvalidArgumentError(absl::StrCat(flag, " ", listen, ": a TCP address is needed"));
+  }
+  addrinfo hints{};
+  hints.ai_family = AF_UNSPEC;
+  hints.ai_socktype = SOCK_STREAM;
+  hints.ai_flags = AI_PASSIVE | AI_NUMERICSERV;
+  addrinfo* res = nullptr;
+  const std::string port = std::to_string(address->port);
+  const char* host = address->host.empty() ? nullptr : address->host.c_str();
+  if (int rc = ::getaddrinfo(host, port.c_str(), &hints, &res); rc != 0) {
+    return absl::InvalidArgumentError(absl::StrCat(flag, " ", listen, ": ", ::gai_strerror(rc)));
+  }
+  BindAddress out;
+  std::memcpy(&out.addr, res->ai_addr, res->ai_addrlen);
+  out.length = res->ai_addrlen;
+  out.family = res->ai_family;
+  out.port = address->port;
+  ::freeaddrinfo(res);
+  return out;
 }
 
 bool IsLoopbackListenAddress(const std::string& listen) {
-  if (absl::StartsWith(listen, "unix:") || absl::StartsWith(listen, "unix-abstract:")) return true;
-  const std::string host = absl::AsciiStrToLower(ListenHost(listen));
+  auto address = ParseListenAddress("", listen);
+  if (!address.ok()) return false;
+  if (address->unix_socket) return true;
+  const std::string host = absl::AsciiStrToLower(address->host);
   return host == "localhost" || host == "::1" || absl::StartsWith(host, "127.");
 }
 

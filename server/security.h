@@ -5,6 +5,8 @@
 
 #include <grpcpp/security/server_credentials.h>
 
+#include <sys/socket.h>
+
 #include <memory>
 #include <string>
 
@@ -25,10 +27,27 @@ struct SecurityOptions {
 // --insecure).
 bool IsLoopbackListenAddress(const std::string& listen);
 
-// The port of a HOST:PORT listen address ([V6]:PORT, ipv4:/ipv6: prefixes; unix: addresses have
-// none and give 0), checked to be a number in 0..65535. Trap: gRPC takes "127.0.0.1:99999" and
-// listens on port 99999 - 65536 = 34463 without a word.
-absl::StatusOr<int> ListenPort(const std::string& flag, const std::string& listen);
+// A listen address taken apart: HOST:PORT, [V6]:PORT, with or without gRPC's ipv4:/ipv6:
+// prefix; unix:PATH and unix-abstract:NAME have no host or port. The port must be a number in
+// 0..65535 (0: any free port). Trap: gRPC takes "127.0.0.1:99999" and listens on port
+// 99999 - 65536 = 34463 without a word. `flag` names the address in the error.
+struct ListenAddress {
+  bool unix_socket = false;
+  std::string host;  // without brackets; may be empty (every interface)
+  int port = 0;
+};
+absl::StatusOr<ListenAddress> ParseListenAddress(const std::string& flag,
+                                                 const std::string& listen);
+
+// The socket address to bind for a TCP listen address (getaddrinfo, passive: an empty host is
+// every interface). `flag` and the address name it in the error.
+struct BindAddress {
+  sockaddr_storage addr{};
+  socklen_t length = 0;
+  int family = 0;
+  int port = 0;  // as given (0: the system picks one at bind)
+};
+absl::StatusOr<BindAddress> ResolveForBinding(const std::string& flag, const std::string& listen);
 
 struct ServerCredentials {
   std::shared_ptr<grpc::ServerCredentials> credentials;

@@ -407,13 +407,19 @@ TEST(Limits, AConnectionThatNeverFinishesItsHandshakeIsClosed) {
 }
 
 TEST(Listen, AddressesAreCheckedBeforeAnythingListens) {
-  EXPECT_EQ(*server::ListenPort("--listen", "0.0.0.0:50051"), 50051);
-  EXPECT_EQ(*server::ListenPort("--listen", "[::1]:0"), 0);
-  EXPECT_EQ(*server::ListenPort("--listen", "ipv4:127.0.0.1:9090"), 9090);
-  EXPECT_EQ(*server::ListenPort("--listen", "unix:/tmp/sm4depth.sock"), 0);
+  auto parsed = server::ParseListenAddress("--listen", "0.0.0.0:50051");
+  ASSERT_TRUE(parsed.ok());
+  EXPECT_EQ(parsed->host, "0.0.0.0");
+  EXPECT_EQ(parsed->port, 50051);
+  parsed = server::ParseListenAddress("--listen", "[::1]:0");
+  ASSERT_TRUE(parsed.ok());
+  EXPECT_EQ(parsed->host, "::1");
+  EXPECT_EQ(parsed->port, 0);
+  EXPECT_EQ(server::ParseListenAddress("--listen", "ipv4:127.0.0.1:9090")->port, 9090);
+  EXPECT_TRUE(server::ParseListenAddress("--listen", "unix:/tmp/sm4depth.sock")->unix_socket);
   // gRPC itself would listen on 99999 - 65536 = 34463 without a word.
   for (const char* bad : {"127.0.0.1:99999", "127.0.0.1", "[::1]", "host:50051x", "host:-1", ""}) {
-    auto port = server::ListenPort("--listen", bad);
+    auto port = server::ParseListenAddress("--listen", bad);
     ASSERT_FALSE(port.ok()) << bad;
     EXPECT_EQ(port.status().message(),
               absl::StrCat("--listen must be HOST:PORT with a port in 0..65535 (0: any free "
