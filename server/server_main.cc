@@ -4,10 +4,12 @@
 #include <grpc/support/log.h>
 #include <pthread.h>
 
+#include <algorithm>
 #include <csignal>
 #include <cstring>
 #include <iostream>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "depth_server.h"
 #include "spdlog/pattern_formatter.h"
@@ -87,7 +89,8 @@ int main(int argc, char** argv) {
   std::string log_format = "text";
   CLI::App app{"sm4depth-server: streaming monocular metric depth (SM4Depth) over gRPC"};
   app.set_version_flag("--version", sm4depth::server::kServerVersion);
-  app.set_config("--config", "", "read these flags from a TOML/INI file (same keys)");
+  CLI::Option* config =
+      app.set_config("--config", "", "read these flags from a TOML/INI file (same keys)");
   // A key that is no flag (max_batch_size, a [section]) is an error, not silently ignored.
   app.allow_config_extras(CLI::config_extras_mode::error);
   auto* ckpt = app.add_option("--checkpoint", o.checkpoint,
@@ -198,6 +201,25 @@ int main(int argc, char** argv) {
   } catch (const CLI::CallForVersion&) {
     std::cout << app.version() << "\n";
     return 0;
+  } catch (const CLI::ConfigError& e) {
+    // CLI11 says "INI was not able to parse max_batch_size" for a key that is no flag, and
+    // "... server.++" for a [server] section: say which key, and what the keys are.
+    const std::string what = e.what();
+    const std::string prefix = "INI was not able to parse ";
+    const std::string file = config->results().empty() ? "" : config->results().front();
+    if (!absl::StartsWith(what, prefix)) {
+      std::cerr << "sm4depth-server: --config " << file << ": " << what << "\n";
+      return 2;
+    }
+    std::string key = what.substr(prefix.size());
+    if (absl::EndsWith(key, ".++")) key = "[" + key.substr(0, key.size() - 3) + "]";
+    std::string dashed = key;
+    std::replace(dashed.begin(), dashed.end(), '_', '-');
+    const bool near = dashed != key && app.get_option_no_throw("--" + dashed) != nullptr;
+    std::cerr << "sm4depth-server: --config " << file << ": '" << key << "' is not a flag"
+              << (near ? absl::StrCat(" (did you mean ", dashed, "?)") : std::string())
+              << "; the keys are the flags without '--' (max-batch-size = 4), no [sections]\n";
+    return 2;
   } catch (const CLI::ParseError& e) {
     std::cerr << "sm4depth-server: " << e.what() << " (see --help)\n";
     return 2;

@@ -782,6 +782,27 @@ TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
     EXPECT_NE(out.find("needs a CPU with AVX512-BF16 or AMX"), std::string::npos) << out;
     EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << out;
   }
+  {
+    // A config key that is no flag names the key, and the flag it was probably meant to be.
+    const std::string dir = MakeTempDir("bad-config");
+    WriteFileBytes(dir + "/a.toml", "random-weights = \"tiny\"\nmax_batch_size = 3\n");
+    WriteFileBytes(dir + "/b.toml", "[server]\nrandom-weights = \"tiny\"\n");
+    std::string out;
+    EXPECT_EQ(RunCommand(BinaryDir() + "/sm4depth-server --listen 127.0.0.1:0 --config " + dir +
+                             "/a.toml",
+                         &out),
+              2);
+    EXPECT_EQ(out, "sm4depth-server: --config " + dir + "/a.toml: 'max_batch_size' is not a flag "
+                   "(did you mean max-batch-size?); the keys are the flags without '--' "
+                   "(max-batch-size = 4), no [sections]\n");
+    out.clear();
+    EXPECT_EQ(RunCommand(BinaryDir() + "/sm4depth-server --listen 127.0.0.1:0 --config " + dir +
+                             "/b.toml",
+                         &out),
+              2);
+    EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << out;
+    EXPECT_NE(out.find("'[server]' is not a flag"), std::string::npos) << out;
+  }
   for (const std::string listen : {"127.0.0.1:99999", "127.0.0.1", "[::1]:5x"}) {
     // gRPC itself would listen on 99999 - 65536 without a word.
     std::string out;
