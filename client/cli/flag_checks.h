@@ -39,53 +39,50 @@ inline bool ParseNumber(const std::string& s, double* v) {
   return end == s.c_str() + s.size() && std::isfinite(*v);
 }
 
+// "must be WANT, got 'TEXT'" where ok(TEXT) is false; `desc` is what --help shows.
+template <typename Ok>
+CLI::Validator Checked(const std::string& want, const std::string& desc, Ok ok) {
+  return CLI::Validator(
+      [want, ok](std::string& s) -> std::string {
+        return ok(s) ? std::string() : absl::StrFormat("must be %s, got '%s'", want, s);
+      },
+      desc);
+}
+
 }  // namespace flag_checks_internal
 
 // A whole number in [min, max]; max defaults to "no upper bound".
 inline CLI::Validator WholeNumber(int64_t min,
                                   int64_t max = std::numeric_limits<int64_t>::max()) {
   const bool bounded = max != std::numeric_limits<int64_t>::max();
-  const std::string want = bounded ? absl::StrFormat("a whole number in %d..%d", min, max)
-                                   : absl::StrFormat("a whole number >= %d", min);
-  const std::string desc =
-      bounded ? absl::StrFormat("%d..%d", min, max) : absl::StrFormat(">=%d", min);
-  return CLI::Validator(
-      [min, max, want](std::string& s) -> std::string {
+  return flag_checks_internal::Checked(
+      bounded ? absl::StrFormat("a whole number in %d..%d", min, max)
+              : absl::StrFormat("a whole number >= %d", min),
+      bounded ? absl::StrFormat("%d..%d", min, max) : absl::StrFormat(">=%d", min),
+      [min, max](const std::string& s) {
         int64_t v = 0;
-        if (!flag_checks_internal::ParseWhole(s, &v) || v < min || v > max) {
-          return absl::StrFormat("must be %s, got '%s'", want, s);
-        }
-        return std::string();
-      },
-      desc);
+        return flag_checks_internal::ParseWhole(s, &v) && v >= min && v <= max;
+      });
 }
 
 // A finite number above `above` (exclusive): durations, rates, distances.
 inline CLI::Validator NumberAbove(double above) {
-  const std::string want = absl::StrFormat("a number > %g", above);
-  return CLI::Validator(
-      [above, want](std::string& s) -> std::string {
+  return flag_checks_internal::Checked(
+      absl::StrFormat("a number > %g", above), absl::StrFormat(">%g", above),
+      [above](const std::string& s) {
         double v = 0;
-        if (!flag_checks_internal::ParseNumber(s, &v) || !(v > above)) {
-          return absl::StrFormat("must be %s, got '%s'", want, s);
-        }
-        return std::string();
-      },
-      absl::StrFormat(">%g", above));
+        return flag_checks_internal::ParseNumber(s, &v) && v > above;
+      });
 }
 
 // A finite number in [min, max].
 inline CLI::Validator NumberIn(double min, double max) {
-  const std::string want = absl::StrFormat("a number in [%g, %g]", min, max);
-  return CLI::Validator(
-      [min, max, want](std::string& s) -> std::string {
+  return flag_checks_internal::Checked(
+      absl::StrFormat("a number in [%g, %g]", min, max), absl::StrFormat("[%g, %g]", min, max),
+      [min, max](const std::string& s) {
         double v = 0;
-        if (!flag_checks_internal::ParseNumber(s, &v) || v < min || v > max) {
-          return absl::StrFormat("must be %s, got '%s'", want, s);
-        }
-        return std::string();
-      },
-      absl::StrFormat("[%g, %g]", min, max));
+        return flag_checks_internal::ParseNumber(s, &v) && v >= min && v <= max;
+      });
 }
 
 }  // namespace sm4depth::cli
