@@ -13,11 +13,13 @@
 #include <netdb.h>
 #include <sys/socket.h>
 
+#include <grpc/support/log.h>
 #include <grpcpp/grpcpp.h>
 
 #include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <cstdlib>
 #include <functional>
 #include <random>
 #include <set>
@@ -165,32 +167,34 @@ absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> ChannelCredentials(
     return made;
   }
   if (o.tls.cert_file.empty() != o.tls.key_file.empty()) {
-    return absl::InvalidArgumentError("--tls-cert and --tls-key go together");
+    return absl::InvalidArgumentError(
+        absl::StrCat(o.names.tls_cert, " and ", o.names.tls_key, " go together"));
   }
   std::string token;  // the file's first token
   if (!o.token_file.empty()) {
-    auto tokens = ReadTokenFile(o.token_file, "--token-file");
+    auto tokens = ReadTokenFile(o.token_file, o.names.token_file);
     if (!tokens.ok()) return tokens.status();
     token = std::move(tokens->front());
   }
   if (!UsesTls(o)) {
     if (!token.empty()) {
-      return absl::InvalidArgumentError(
-          "--token-file needs TLS: give --tls-ca (or --tls for the system's roots); a token in "
-          "plain text is readable on the wire, and gRPC sends none there");
+      return absl::InvalidArgumentError(absl::StrCat(
+          o.names.token_file, " needs TLS: give ", o.names.tls_ca, " (or ", o.names.tls,
+          " for the system's roots); a token in plain text is readable on the wire, and gRPC "
+          "sends none there"));
     }
     return grpc::InsecureChannelCredentials();
   }
   grpc::SslCredentialsOptions ssl;  // empty roots: gRPC's default (the system's) roots
   if (!o.tls.ca_file.empty()) {
-    auto ca = ReadPemFile(o.tls.ca_file, "--tls-ca", PemKind::kCertificate);
+    auto ca = ReadPemFile(o.tls.ca_file, o.names.tls_ca, PemKind::kCertificate);
     if (!ca.ok()) return ca.status();
     ssl.pem_root_certs = std::move(*ca);
   }
   if (!o.tls.cert_file.empty()) {
-    auto cert = ReadPemFile(o.tls.cert_file, "--tls-cert", PemKind::kCertificate);
+    auto cert = ReadPemFile(o.tls.cert_file, o.names.tls_cert, PemKind::kCertificate);
     if (!cert.ok()) return cert.status();
-    auto key = ReadPemFile(o.tls.key_file, "--tls-key", PemKind::kPrivateKey);
+    auto key = ReadPemFile(o.tls.key_file, o.names.tls_key, PemKind::kPrivateKey);
     if (!key.ok()) return key.status();
     ssl.pem_cert_chain = std::move(*cert);
     ssl.pem_private_key = std::move(*key);
@@ -355,17 +359,25 @@ struct DepthClient::Shared {
       grpc::health::v1::HealthCheckResponse resp;
       grpc::Status st = e->health->Check(&ctx, req, &resp);
       if (!st.ok() && st.error_code() != grpc::StatusCode::DEADLINE_EXCEEDED) {
-        // The two ways a TLS mismatch shows, each with what to change.
-        const bool tls = options.tls.enabled || !options.tls.ca_file.empty() ||
-                         !options.tls.cert_file.empty() || options.credentials != nullptr;
+        // How TLS on one side only, or a certificate this client cannot check, shows; each
+        // with what to change, named as the caller names its settings.
+        const ClientOptions::SettingNames& n = options.names;
+        const bool tls = UsesTls(options) || options.credentials != nullptr;
         const std::string& why = st.error_message();
         if (!tls && absl::StrContains(why, "Socket closed")) {
-          return absl::StrCat(why, "; a TLS server closes plain-text connections: give --tls-ca "
-                                   "(or --tls for the system's roots)");
+          return absl::StrCat(why, "; a TLS server closes plain-text connections: give ",
+                              n.tls_ca, " (or ", n.tls, " for the system's roots)");
         }
         if (tls && absl::StrContains(why, "wrong version number")) {
-          return absl::StrCat(why, "; a plain-text server answers TLS like this: connect without "
-                                   "--tls and --tls-ca");
+          return absl::StrCat(why, "; a plain-text server answers TLS like this: connect "
+                                   "without ", n.tls, " and ", n.tls_ca);
+        }
+        if (tls && absl::StrContains(why, "certificate verify failed")) {
+          return absl::StrCat(
+              why, "; the server's certificate is not signed by ",
+              options.tls.ca_file.empty() ? "the system's roots: give " + n.tls_ca +
+                                                " with the CA that signed it"
+                                          : n.tls_ca + " " + options.tls.ca_file);
         }
         return why;
       }
@@ -664,6 +676,10 @@ RemoteSession::AttemptOutcome RemoteSession::RunAttempt(Clock::time_point connec
 }
 
 }  // namespace
+
+void DropGrpcLogLinesUnlessAsked() {
+  if (std::getenv("GRPC_VERBOSITY") == nullptr) gpr_set_log_function([](gpr_log_func_args*) {});
+}
 
 absl::StatusOr<std::unique_ptr<DepthClient>> DepthClient::Create(const ClientOptions& options) {
   auto targets = ChannelTargets(options.targets);

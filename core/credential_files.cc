@@ -11,7 +11,7 @@
 namespace sm4depth {
 namespace {
 
-absl::StatusOr<std::string> ReadSmallFile(const std::string& path, const char* flag) {
+absl::StatusOr<std::string> ReadSmallFile(const std::string& path, absl::string_view flag) {
   std::ifstream in(path, std::ios::binary);
   if (!in) return absl::InvalidArgumentError(absl::StrCat(flag, " ", path, ": cannot be read"));
   std::ostringstream s;
@@ -25,7 +25,8 @@ absl::StatusOr<std::string> ReadSmallFile(const std::string& path, const char* f
 
 }  // namespace
 
-absl::StatusOr<std::string> ReadPemFile(const std::string& path, const char* flag, PemKind kind) {
+absl::StatusOr<std::string> ReadPemFile(const std::string& path, absl::string_view flag,
+                                        PemKind kind) {
   auto text = ReadSmallFile(path, flag);
   if (!text.ok()) return text.status();
   const bool has_cert = absl::StrContains(*text, "-----BEGIN CERTIFICATE-----");
@@ -43,7 +44,7 @@ absl::StatusOr<std::string> ReadPemFile(const std::string& path, const char* fla
 }
 
 absl::StatusOr<std::vector<std::string>> ReadTokenFile(const std::string& path,
-                                                       const char* flag) {
+                                                       absl::string_view flag) {
   auto text = ReadSmallFile(path, flag);
   if (!text.ok()) return text.status();
   std::vector<std::string> tokens;

@@ -195,6 +195,69 @@ TEST(Frei0rMelt, RendersNFramesToAFile) {
   EXPECT_EQ(frames, 8) << "out=7: frames 0..7";
 }
 
+// A host passes no flags: TLS and the token come from the environment, and an error names the
+// variable to set, not the CLI's flag, on the plugin's one line per burst with no gRPC lines.
+TEST(Frei0rFFmpeg, TakesTlsFromTheEnvironmentAndNamesItsVariablesInErrors) {
+  REQUIRE_HOST("ffmpeg");
+  const std::string dir = testing::MakeTempDir("ffmpeg-tls");
+  const std::string certs = dir + "/certs";
+  ASSERT_EQ(testing::RunCommand("bash " + std::string(SM4DEPTH_SOURCE_DIR) +
+                                    "/scripts/make-dev-certs.sh " + certs + " >/dev/null 2>&1",
+                                nullptr),
+            0);
+  testing::ServerProcess server({"--random-weights", "tiny:11", "--tls-cert",
+                                 certs + "/server.pem", "--tls-key", certs + "/server.key"},
+                                "frei0r-tls");
+  ASSERT_TRUE(server.ok()) << server.log();
+  int run = 0;
+  // Three frames with ENV; their depth pixels (alpha > 0) and what FFmpeg printed.
+  auto render = [&](const std::string& env, std::string* log) {
+    const std::string out = dir + "/r" + std::to_string(++run);
+    EXPECT_EQ(testing::RunCommand("mkdir -p " + out, nullptr), 0);
+    log->clear();
+    EXPECT_EQ(testing::RunCommand("env SM4DEPTH_FREI0R_CONNECT_TIMEOUT_MS=1000 " + env + " " +
+                                      Ffmpeg("-i " + kVideo + " -frames:v 3 -vf '" +
+                                             FilterParams(server.address(), "") +
+                                             "' -fps_mode passthrough -pix_fmt rgba " + out +
+                                             "/f%03d.png 2>&1"),
+                                  log),
+              0)
+        << *log;
+    int depth = 0;
+    for (const std::string& png : Pngs(out)) {
+      std::vector<cv::Mat> ch;
+      cv::split(cv::imread(png, cv::IMREAD_UNCHANGED), ch);
+      if (ch.size() == 4) depth += cv::countNonZero(ch[3]);
+    }
+    EXPECT_EQ(Pngs(out).size(), 3u) << *log;
+    return depth;
+  };
+  std::string log;
+  EXPECT_GT(render("SM4DEPTH_TLS_CA=" + certs + "/ca.pem", &log), 0) << log;
+  EXPECT_EQ(log, "");
+  // Each failure: black frames, one line (no "E1217 ... ssl_transport_security.cc" lines), the
+  // variable named.
+  const std::vector<std::pair<std::string, std::string>> cases = {
+      {"", "a TLS server closes plain-text connections: give SM4DEPTH_TLS_CA (or "
+           "SM4DEPTH_TLS=1 for the system's roots)"},
+      {"SM4DEPTH_TLS=1", "not signed by the system's roots: give SM4DEPTH_TLS_CA"},
+      {"SM4DEPTH_TLS=maybe", "SM4DEPTH_TLS must be 1 (TLS with the system's roots) or 0, got "
+                             "'maybe'"},
+      {"SM4DEPTH_TLS_CA=" + certs + "/server.key",
+       "SM4DEPTH_TLS_CA " + certs + "/server.key: no PEM certificate in it"},
+      {"SM4DEPTH_TOKEN_FILE=" + certs + "/ca.pem", "SM4DEPTH_TOKEN_FILE " + certs + "/ca.pem"},
+  };
+  for (const auto& [env, says] : cases) {
+    EXPECT_EQ(render(env, &log), 0) << env << ": " << log;
+    EXPECT_EQ(std::count(log.begin(), log.end(), '\n'), 1) << env << ": " << log;
+    EXPECT_NE(log.find(says), std::string::npos) << env << ": " << log;
+    EXPECT_EQ(log.find("--tls"), std::string::npos) << env << ": " << log;
+  }
+  // SM4DEPTH_TLS takes the usual spellings of yes; the CA then still has to be given.
+  EXPECT_EQ(render("SM4DEPTH_TLS=true", &log), 0);
+  EXPECT_NE(log.find("not signed by the system's roots"), std::string::npos) << log;
+}
+
 TEST(Frei0rFFmpeg, ServerKilledMidRenderStillFinishesWithBlackFramesAndExitsZero) {
   REQUIRE_HOST("ffmpeg");
   testing::ServerProcess server({"--random-weights", "tiny:11"}, "frei0r-kill");

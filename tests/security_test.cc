@@ -213,6 +213,19 @@ TEST(Security, ATlsServerRefusesAPlainTextClientAndServesATlsOne) {
   EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << out;
   EXPECT_TRUE(absl::StrContains(out, "wrong version number; a plain-text server answers TLS"))
       << out;
+  // A certificate the client cannot check: it says which roots it tried.
+  out.clear();
+  EXPECT_EQ(RunCommand(cli + co.targets + " --tls 2>&1", &out), 1) << out;
+  EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << out;
+  EXPECT_TRUE(absl::StrContains(out, "certificate verify failed; the server's certificate is "
+                                     "not signed by the system's roots: give --tls-ca with the "
+                                     "CA that signed it"))
+      << out;
+  out.clear();
+  EXPECT_EQ(RunCommand(cli + co.targets + " --tls-ca " + other + "/ca.pem 2>&1", &out), 1) << out;
+  EXPECT_TRUE(absl::StrContains(
+      out, "the server's certificate is not signed by --tls-ca " + other + "/ca.pem"))
+      << out;
   EXPECT_TRUE(Released(*server));
 }
 

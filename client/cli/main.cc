@@ -2,7 +2,6 @@
 // network in process by default or go through sm4depth-server with --server; infer, convert
 // and info work on one image or one checkpoint.
 #include <CLI/CLI.hpp>
-#include <grpc/support/log.h>
 
 #include <cstdlib>
 
@@ -18,6 +17,7 @@
 #include "health_command.h"
 #include "offline_commands.h"
 #include "stream_commands.h"
+#include "sm4depth/client.h"
 #include "sm4depth/depth_model.h"
 
 int main(int argc, char** argv) {
@@ -29,10 +29,9 @@ int main(int argc, char** argv) {
   if (std::getenv("OPENCV_LOG_LEVEL") == nullptr) {
     cv::utils::logging::setLogLevel(cv::utils::logging::LOG_LEVEL_SILENT);
   }
-  // gRPC's own log lines ("E1217 ... ssl_transport_security.cc:1501] Handshake failed ...", once
-  // per reconnection attempt) would too: the command's error says why a server was not reached.
+  // gRPC's own log lines would too: the command's error says why a server was not reached.
   // GRPC_VERBOSITY still brings them back.
-  if (std::getenv("GRPC_VERBOSITY") == nullptr) gpr_set_log_function([](gpr_log_func_args*) {});
+  sm4depth::DropGrpcLogLinesUnlessAsked();
   CLI::App app{"sm4depth: monocular metric depth (SM4Depth) from images with intrinsics"};
   app.require_subcommand(1);
   app.set_version_flag("--version", "sm4depth 0.1.0");

@@ -124,12 +124,21 @@ class BackendCache {
         const char* v = std::getenv(name);
         return std::string(v != nullptr ? v : "");
       };
-      o.tls.enabled = env("SM4DEPTH_TLS") == "1";
+      const std::string tls = env("SM4DEPTH_TLS");
+      if (!tls.empty() && !absl::SimpleAtob(tls, &o.tls.enabled)) {
+        return absl::InvalidArgumentError(absl::StrCat(
+            "SM4DEPTH_TLS must be 1 (TLS with the system's roots) or 0, got '", tls, "'"));
+      }
       o.tls.ca_file = env("SM4DEPTH_TLS_CA");
       o.tls.cert_file = env("SM4DEPTH_TLS_CERT");
       o.tls.key_file = env("SM4DEPTH_TLS_KEY");
       o.tls.server_name = env("SM4DEPTH_TLS_SERVER_NAME");
       o.token_file = env("SM4DEPTH_TOKEN_FILE");
+      o.names.tls = "SM4DEPTH_TLS=1";
+      o.names.tls_ca = "SM4DEPTH_TLS_CA";
+      o.names.tls_cert = "SM4DEPTH_TLS_CERT";
+      o.names.tls_key = "SM4DEPTH_TLS_KEY";
+      o.names.token_file = "SM4DEPTH_TOKEN_FILE";
       auto client = DepthClient::Create(o);
       if (!client.ok()) return client.status();
       return std::unique_ptr<DepthBackend>(std::move(*client));
@@ -321,7 +330,12 @@ using sm4depth::frei0r_plugin::DepthFilter;
 using sm4depth::frei0r_plugin::kParamCount;
 using sm4depth::frei0r_plugin::kParams;
 
-SM4DEPTH_EXPORT int f0r_init() { return 1; }
+SM4DEPTH_EXPORT int f0r_init() {
+  // A failure is one line per burst (DepthFilter::Update); gRPC's own lines, one per reconnect,
+  // would bury it in the host's log. GRPC_VERBOSITY brings them back.
+  sm4depth::DropGrpcLogLinesUnlessAsked();
+  return 1;
+}
 
 SM4DEPTH_EXPORT void f0r_deinit() { sm4depth::frei0r_plugin::BackendCache::Clear(); }
 

@@ -215,11 +215,25 @@ struct ClientOptions {
   // A bearer token (the file's first line that is not empty or a '#' comment), sent as
   // "authorization: Bearer <token>" with every call. Needs TLS: gRPC sends none in plain text.
   std::string token_file;
+  // What the caller calls the settings above, for the errors and hints that name one: the
+  // CLI's flags by default; the frei0r plugin, which has no flags, names its environment.
+  struct SettingNames {
+    std::string tls = "--tls";  // said as "or <tls> for the system's roots"
+    std::string tls_ca = "--tls-ca";
+    std::string tls_cert = "--tls-cert";
+    std::string tls_key = "--tls-key";
+    std::string token_file = "--token-file";
+  } names;
   // Channel credentials, instead of `tls` and `token_file` (tests, custom authentication).
   std::function<std::shared_ptr<grpc::ChannelCredentials>()> credentials;
   // Metadata sent with every call (e.g. {"authorization", "Bearer ..."}).
   std::vector<std::pair<std::string, std::string>> metadata;
 };
+
+// Drops gRPC's own log lines ("E1217 ... ssl_transport_security.cc:1501] Handshake failed",
+// once per reconnection attempt) for the whole process unless GRPC_VERBOSITY is set: for
+// programs whose errors already say why a server was not reached (the CLI, the frei0r plugin).
+void DropGrpcLogLinesUnlessAsked();
 
 class DepthClient : public DepthBackend {
  public:

@@ -8,6 +8,7 @@
 #include <vector>
 
 #include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
 
 namespace sm4depth {
 
@@ -15,11 +16,13 @@ enum class PemKind { kCertificate, kPrivateKey };
 
 // The file's text when it holds PEM of that kind (a key where a certificate belongs is named:
 // swapped --tls-cert and --tls-key).
-absl::StatusOr<std::string> ReadPemFile(const std::string& path, const char* flag, PemKind kind);
+absl::StatusOr<std::string> ReadPemFile(const std::string& path, absl::string_view flag,
+                                        PemKind kind);
 
 // Every token of the file, in order: one per line, blank lines and '#' comments skipped, each
 // printable ASCII without spaces (what an HTTP/2 header carries after "Bearer "). At least one.
-absl::StatusOr<std::vector<std::string>> ReadTokenFile(const std::string& path, const char* flag);
+absl::StatusOr<std::vector<std::string>> ReadTokenFile(const std::string& path,
+                                                       absl::string_view flag);
 
 }  // namespace sm4depth
 
