@@ -262,6 +262,19 @@ TEST(Frei0rPlugin, NoServerGivesTransparentBlackFramesQuicklyAndOneLinePerBurst)
       [&] { p.update(inst, 0.3, frame.ptr<uint32_t>(), out.ptr<uint32_t>()); });
   EXPECT_EQ(cv::countNonZero(out.reshape(1)), 0);
   EXPECT_NE(bad.find("sepia"), std::string::npos) << bad;
+  // So is a deadline that is no number: not silently the default.
+  p.SetString(inst, 5, "grey");
+  CaptureStderr([&] { p.update(inst, 0.4, frame.ptr<uint32_t>(), out.ptr<uint32_t>()); });
+  ASSERT_GT(cv::countNonZero(out.reshape(1)), 0) << "depth again: a new burst may begin";
+  ::setenv("SM4DEPTH_FREI0R_TIMEOUT_MS", "2s", 1);
+  const std::string deadline = CaptureStderr(
+      [&] { p.update(inst, 0.5, frame.ptr<uint32_t>(), out.ptr<uint32_t>()); });
+  ::unsetenv("SM4DEPTH_FREI0R_TIMEOUT_MS");
+  EXPECT_EQ(cv::countNonZero(out.reshape(1)), 0);
+  EXPECT_NE(deadline.find("SM4DEPTH_FREI0R_TIMEOUT_MS must be a whole number of milliseconds "
+                          ">= 1, got '2s'"),
+            std::string::npos)
+      << deadline;
   p.destruct(inst);
   ::unsetenv("SM4DEPTH_FREI0R_CONNECT_TIMEOUT_MS");
 }

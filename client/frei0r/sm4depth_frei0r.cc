@@ -72,10 +72,17 @@ constexpr char kExplanation[] =
     "log line per failure burst; the next frame tries again. For metric work use "
     "`sm4depth video` (EXR, 16-bit PNG).";
 
-int64_t EnvMillis(const char* name, int64_t fallback) {
+// A deadline from the environment: FALLBACK when unset or empty; a value that is no whole
+// number of milliseconds >= 1 is an error (a frame failure like any other), not the default.
+absl::StatusOr<std::chrono::milliseconds> EnvMillis(const char* name, int64_t fallback) {
   const char* v = std::getenv(name);
+  if (v == nullptr || *v == '\0') return std::chrono::milliseconds(fallback);
   int64_t ms = 0;
-  return v && absl::SimpleAtoi(v, &ms) && ms > 0 ? ms : fallback;
+  if (!absl::SimpleAtoi(v, &ms) || ms < 1) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(name, " must be a whole number of milliseconds >= 1, got '", v, "'"));
+  }
+  return std::chrono::milliseconds(ms);
 }
 
 // Back ends shared by every instance with the same configuration, for as long as the plugin is
@@ -115,8 +122,9 @@ class BackendCache {
       ClientOptions o;
       o.targets = server;
       // A host waits for each frame: fail over quickly, or give the frame up.
-      o.connect_timeout =
-          std::chrono::milliseconds(EnvMillis("SM4DEPTH_FREI0R_CONNECT_TIMEOUT_MS", 2000));
+      auto connect_timeout = EnvMillis("SM4DEPTH_FREI0R_CONNECT_TIMEOUT_MS", 2000);
+      if (!connect_timeout.ok()) return connect_timeout.status();
+      o.connect_timeout = *connect_timeout;
       o.retry.max_attempts = 2;
       // Hosts pass no flags: TLS and the token come from the environment, named as the CLI's
       // flags (docs/EDITORS.md).
@@ -257,6 +265,8 @@ class DepthFilter {
   }
 
   absl::StatusOr<DepthResult> Estimate(double time, const cv::Mat& input) {
+    const auto timeout = EnvMillis("SM4DEPTH_FREI0R_TIMEOUT_MS", 30000);
+    if (!timeout.ok()) return timeout.status();
     if (!session_) {
       if (!backend_) {
         // Empty parameters fall back to the environment (hosts without a UI for them, e.g. a
@@ -287,12 +297,11 @@ class DepthFilter {
       DropSession();
       return sent.status();
     }
-    const auto timeout = std::chrono::milliseconds(EnvMillis("SM4DEPTH_FREI0R_TIMEOUT_MS", 30000));
-    std::optional<DepthResult> r = session_->Next(timeout);
+    std::optional<DepthResult> r = session_->Next(*timeout);
     if (!r) {
       DropSession();  // the next frame starts a new session rather than wait on this one
       return absl::DeadlineExceededError(
-          absl::StrFormat("no depth within %.1f s", timeout.count() / 1000.0));
+          absl::StrFormat("no depth within %.1f s", timeout->count() / 1000.0));
     }
     if (!r->ok()) {
       // A frame's own error keeps the session; a session that cannot go on is replaced.
