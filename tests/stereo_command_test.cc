@@ -194,6 +194,31 @@ TEST(StereoCommand, SideBySideVideoWithCalibrationFromTheChessboardPairs) {
   }
   EXPECT_EQ(frames, 4);
   EXPECT_EQ(size, cv::Size(1280, 480)) << "rectified left | depth";
+  // Two files, the right one a pair short: the pairs there are, and one warning that says so
+  // (the left's last frame has no partner).
+  for (const char* side : {"left", "right"}) {
+    cv::VideoWriter w(dir + "/" + side + ".avi", cv::CAP_FFMPEG,
+                      cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 2, cv::Size(640, 480));
+    ASSERT_TRUE(w.isOpened());
+    for (size_t i = 0; i < (side[0] == 'l' ? 4u : 3u); ++i) {
+      cv::Mat bgr;
+      cv::cvtColor(side[0] == 'l' ? pairs[i].first : pairs[i].second, bgr, cv::COLOR_GRAY2BGR);
+      w.write(bgr);
+    }
+  }
+  out.clear();
+  ASSERT_EQ(RunCli("stereo --left " + dir + "/left.avi --right " + dir + "/right.avi --calib " +
+                       kData + "/intrinsics.yml --extrinsics " + dir + "/extrinsics.yml "
+                       "--random-weights tiny --out " + dir + "/two --frames-csv " + dir +
+                       "/two/frames.csv",
+                   &out),
+            0)
+      << out;
+  EXPECT_EQ(Lines(dir + "/two/frames.csv").size(), 4u) << "a header and three pairs";
+  EXPECT_NE(out.find("sm4depth: warning: " + dir + "/right.avi ended after 3 pairs while " +
+                     dir + "/left.avi goes on\n"),
+            std::string::npos)
+      << out;
   // An odd-width side-by-side frame cannot be split.
   ASSERT_TRUE(cv::imwrite(dir + "/odd.png", cv::Mat(480, 1281, CV_8UC3, cv::Scalar(90, 90, 90))));
   std::string bad;

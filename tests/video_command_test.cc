@@ -245,6 +245,41 @@ TEST(VideoCommand, StartStrideAndMaxFramesNameFilesBySourceFrame) {
   EXPECT_LE(testing::CompareRelative(*a, Floats(*b)).mean, 1e-5);
 }
 
+// A video cut off part way (a copy interrupted, a recording that crashed): every frame that
+// decodes is processed and written, then one warning line says where it ended; FFmpeg's own
+// decoder errors ("[msmpeg4 @ 0x...] Error at MB: ...") are not printed. A whole video gets no
+// warning.
+TEST(VideoCommand, AVideoCutOffPartWayIsProcessedToItsEndWithOneWarning) {
+  REQUIRE_VTEST();
+  const std::string dir = testing::MakeTempDir("video-cut");
+  const std::string cut = dir + "/cut.avi";
+  ASSERT_EQ(RunCommand("head -c 300000 " + kVideo + " > " + cut, nullptr), 0);
+  int decodable = 0;
+  {
+    cv::VideoCapture cap(cut, cv::CAP_FFMPEG);
+    ASSERT_EQ(cap.get(cv::CAP_PROP_FRAME_COUNT), 795) << "the header still announces them all";
+    cv::Mat frame;
+    while (cap.read(frame)) ++decodable;
+  }
+  ASSERT_GT(decodable, 3);
+  ASSERT_LT(decodable, 100);
+  Result r = RunCli("video " + cut + " --fx 700 --fy 700 --random-weights tiny --out " + dir +
+                    "/o --frames-csv " + dir + "/o/f.csv");
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_EQ(ReadCsv(dir + "/o/f.csv").size(), static_cast<size_t>(decodable + 1));
+  const std::string warning = "sm4depth: warning: " + cut + " ended after " +
+                              std::to_string(decodable) +
+                              " of the 795 frames it announces: truncated or damaged from there "
+                              "on\n";
+  EXPECT_NE(r.output.find(warning), std::string::npos) << r.output;
+  EXPECT_EQ(r.output.find(" @ 0x"), std::string::npos) << "FFmpeg's own lines:\n" << r.output;
+  r = RunCli("video " + kVideo + " --fx 700 --fy 700 --start 790 --random-weights tiny --out " +
+             dir + "/whole --frames-csv " + dir + "/whole/f.csv");
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_EQ(ReadCsv(dir + "/whole/f.csv").size(), 6u);
+  EXPECT_EQ(r.output.find("warning"), std::string::npos) << r.output;
+}
+
 TEST(VideoCommand, JpegOnTheWireIsAnExplicitOptIn) {
   REQUIRE_VTEST();
   const std::string dir = testing::MakeTempDir("video-jpeg");

@@ -63,7 +63,10 @@ class VideoSource : public FrameSource {
   absl::StatusOr<std::optional<SourceFrame>> Read() override {
     SourceFrame f;
     // A fresh Mat per frame: results keep the frames they were computed from.
-    if (!cap_.read(f.image) || f.image.empty()) return std::optional<SourceFrame>();
+    if (!cap_.read(f.image) || f.image.empty()) {
+      ended_ = true;
+      return std::optional<SourceFrame>();
+    }
     if (f.image.type() != CV_8UC3) {
       return absl::InvalidArgumentError(
           absl::StrCat(name_, ": frame ", next_, " is not 8-bit colour"));
@@ -85,13 +88,27 @@ class VideoSource : public FrameSource {
   // grab() moves on without decoding: exact frame numbers, unlike seeking to a key frame.
   void Skip(int64_t n) override {
     for (int64_t i = 0; i < n; ++i) {
-      if (!cap_.grab()) return;
+      if (!cap_.grab()) {
+        ended_ = true;
+        return;
+      }
       ++next_;
     }
   }
   double fps() const override { return fps_; }
   int64_t frame_count() const override { return count_; }
   bool live() const override { return live_; }
+  // TRAP: the count is exact where the container stores it (AVI, MP4) but OpenCV estimates it
+  // from duration x frame rate elsewhere (Matroska, WebM; wrong for variable frame rates), so
+  // a few frames short is no sign of damage; and it is a warning, not an error: every frame
+  // that decoded was processed and written, and nothing more can be had from the file.
+  std::string EndedEarly() const override {
+    if (!ended_ || live_ || count_ <= 0) return "";
+    if (next_ + std::max<int64_t>(2, count_ / 50) >= count_) return "";
+    return absl::StrFormat(
+        "%s ended after %d of the %d frames it announces: truncated or damaged from there on",
+        name_, next_, count_);
+  }
 
  private:
   cv::VideoCapture cap_;
@@ -99,6 +116,7 @@ class VideoSource : public FrameSource {
   int64_t count_ = -1;
   int64_t next_ = 0;
   bool live_ = false;
+  bool ended_ = false;
   std::chrono::steady_clock::time_point start_;
 };
 

@@ -35,6 +35,9 @@ class FrameSource {
   virtual double fps() const = 0;            // 0 when unknown
   virtual int64_t frame_count() const = 0;   // -1 when unknown (cameras)
   virtual bool live() const { return false; }
+  // Once Read() has given the end: why it came before the length the file announces (a video
+  // truncated or damaged past some frame), or "" when it did not.
+  virtual std::string EndedEarly() const { return ""; }
   const std::string& name() const { return name_; }
 
  protected:

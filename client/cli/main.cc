@@ -29,6 +29,11 @@ int main(int argc, char** argv) {
   if (std::getenv("OPENCV_LOG_LEVEL") == nullptr) {
     cv::utils::logging::setLogLevel(cv::utils::logging::LOG_LEVEL_SILENT);
   }
+  // So would FFmpeg's, which OpenCV's FFmpeg backend lets through at error level ("[msmpeg4 @
+  // 0x...] Error at MB: 1004" from a damaged video); a video that ends early is said once, by
+  // the command (FrameSource::EndedEarly). OpenCV reads this variable when it first opens a
+  // video: -8 is AV_LOG_QUIET. OPENCV_FFMPEG_LOGLEVEL given by the user still applies.
+  ::setenv("OPENCV_FFMPEG_LOGLEVEL", "-8", /*overwrite=*/0);
   // gRPC's own log lines would too: the command's error says why a server was not reached.
   // GRPC_VERBOSITY still brings them back.
   sm4depth::DropGrpcLogLinesUnlessAsked();

@@ -235,6 +235,15 @@ RunOutcome RunSession(DepthBackend& backend, SessionOptions options, const Produ
   return out;
 }
 
+// Once a run has read to the end: one warning line for each way the input ended early (a video
+// truncated or damaged past some frame, a stereo side shorter than the other).
+void WarnIfEndedEarly(const std::vector<std::string>& notes, const RunOutcome& run) {
+  if (run.interrupted || !run.read_status.ok()) return;
+  for (const std::string& note : notes) {
+    if (!note.empty()) std::cerr << "sm4depth: warning: " << note << "\n";
+  }
+}
+
 // Closes the outputs, prints what was written, and turns the outcome into the exit code.
 int Conclude(const RunOutcome& run, FrameOutputs& outputs, const std::string& extra_summary,
              const std::string& dir, const std::string& backend) {
@@ -363,6 +372,7 @@ int RunVideo(const VideoFlags& f) {
   SessionOptions session = f.backend.Session();
   session.request.stabilize = f.stabilize.Options();
   RunOutcome run = RunSession(*backend->first, session, next, consume, progress);
+  WarnIfEndedEarly({(*source)->EndedEarly()}, run);
   return Conclude(run, out, "", f.outputs.out_dir, backend->second.where);
 }
 
@@ -492,7 +502,16 @@ class StereoPairs {
   absl::StatusOr<std::optional<std::pair<SourceFrame, cv::Mat>>> Next() {
     auto l = left_frames_->Next();
     if (!l.ok()) return l.status();
-    if (!l->has_value()) return std::optional<std::pair<SourceFrame, cv::Mat>>();
+    if (!l->has_value()) {
+      if (right_frames_) {
+        auto r = right_frames_->Next();
+        if (r.ok() && r->has_value()) {
+          shorter_ = absl::StrFormat("%s ended after %d pairs while %s goes on", left_->name(),
+                                     pairs_, right_->name());
+        }
+      }
+      return std::optional<std::pair<SourceFrame, cv::Mat>>();
+    }
     SourceFrame left = std::move(**l);
     cv::Mat right;
     if (sbs_) {
@@ -506,7 +525,11 @@ class StereoPairs {
     } else {
       auto r = right_frames_->Next();
       if (!r.ok()) return r.status();
-      if (!r->has_value()) return std::optional<std::pair<SourceFrame, cv::Mat>>();
+      if (!r->has_value()) {
+        shorter_ = absl::StrFormat("%s ended after %d pairs while %s goes on", right_->name(),
+                                   pairs_, left_->name());
+        return std::optional<std::pair<SourceFrame, cv::Mat>>();
+      }
       right = std::move((*r)->image);
       if (right.size() != left.image.size()) {
         return absl::InvalidArgumentError(absl::StrFormat(
@@ -514,16 +537,25 @@ class StereoPairs {
             left.image.rows, right.cols, right.rows));
       }
     }
+    ++pairs_;
     return std::optional<std::pair<SourceFrame, cv::Mat>>(
         std::make_pair(std::move(left), std::move(right)));
   }
 
   double fps() const { return (sbs_ ? sbs_ : left_)->fps(); }
   int64_t expected() const { return left_frames_->expected(); }
+  // After the end: each source that ended before its announced length, and a side that ended
+  // before the other (its extra frames have no partner and are not processed).
+  std::vector<std::string> EndedEarly() const {
+    if (sbs_) return {sbs_->EndedEarly()};
+    return {left_->EndedEarly(), right_->EndedEarly(), shorter_};
+  }
 
  private:
   std::unique_ptr<FrameSource> sbs_, left_, right_;
   std::optional<SelectedFrames> left_frames_, right_frames_;
+  int64_t pairs_ = 0;
+  std::string shorter_;
 };
 
 absl::StatusOr<StereoCalibration> LoadStereoCalibration(const StereoFlags& f, cv::Size eye) {
@@ -651,6 +683,7 @@ int RunStereo(const StereoFlags& f) {
   ProgressReporter progress("stereo", pairs->expected());
   RunOutcome run = RunSession(*backend->first, f.backend.Session(), next, consume, progress,
                               after_send);
+  WarnIfEndedEarly(pairs->EndedEarly(), run);
 
   std::string extra;
   if (reference) {
