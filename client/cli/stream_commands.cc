@@ -253,8 +253,8 @@ int Conclude(const RunOutcome& run, FrameOutputs& outputs, const std::string& ex
   // Frames written per second: failed frames are answered too, but write nothing.
   const int64_t written = run.done - run.failed;
   const double fps = run.seconds > 0 ? written / run.seconds : 0;
-  std::cout << absl::StrFormat("wrote %d frames to %s: %s; %.1f s, %.2f fps (%s)\n", written,
-                               dir, summary, run.seconds, fps, backend);
+  std::cout << absl::StrFormat("wrote %d frame%s to %s: %s; %.1f s, %.2f fps (%s)\n", written,
+                               written == 1 ? "" : "s", dir, summary, run.seconds, fps, backend);
   std::cout.flush();
   if (!run.write_status.ok()) return Fail(run.write_status);
   if (!close.ok()) return Fail(close);
