@@ -27,6 +27,11 @@ class VideoSource : public FrameSource {
  public:
   static absl::StatusOr<std::unique_ptr<FrameSource>> OpenFile(const std::string& path) {
     if (!Exists(path)) return absl::NotFoundError(absl::StrCat("video ", path, ": no such file"));
+    if (struct stat st; ::stat(path.c_str(), &st) == 0 && S_ISDIR(st.st_mode)) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "video ", path, ": is a directory (for its images give a pattern such as ", path,
+          "/%06d.png)"));
+    }
     auto s = std::unique_ptr<VideoSource>(new VideoSource());
     s->name_ = path;
     try {

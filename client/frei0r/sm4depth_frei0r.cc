@@ -341,7 +341,8 @@ using sm4depth::frei0r_plugin::kParams;
 
 SM4DEPTH_EXPORT int f0r_init() {
   // A failure is one line per burst (DepthFilter::Update); gRPC's own lines, one per reconnect,
-  // would bury it in the host's log. GRPC_VERBOSITY brings them back.
+  // would bury it in the host's log. The setting is the process's: the hosts this is for
+  // (FFmpeg, MLT, Kdenlive, Shotcut) use no gRPC of their own. GRPC_VERBOSITY brings them back.
   sm4depth::DropGrpcLogLinesUnlessAsked();
   return 1;
 }
