@@ -176,6 +176,13 @@ TEST(CliErrors, EveryBadArgumentOrInputIsOneLineAndExitCodeTwo) {
   ExpectBadInput("infer" + ok + " --max-frame-pixels 1000" + out, "pixel limit");
   ExpectBadInput("infer --random-weights tiny" + img + " --fx 1 --fy 1" + out,
                  "empty field-of-view window");
+  // Nowhere to write is said before the network loads (here: before the missing checkpoint).
+  ExpectBadInput("infer --checkpoint " + Tmp() + "/none.pth" + img +
+                     " --fx 1000 --fy 1000 --out /proc/sm4depth/e.pfm",
+                 "cannot write /proc/sm4depth/e.pfm: No such file or directory");
+  ExpectBadInput("infer --checkpoint " + Tmp() + "/none.pth" + img + " --fx 1000 --fy 1000" +
+                     out + " --json /proc/sm4depth/m.json",
+                 "cannot write /proc/sm4depth/m.json");
   ExpectBadInput("infer" + ok + out + " --no-such-flag", "no-such-flag");
   ExpectBadInput("", "subcommand");
   ExpectBadInput("frobnicate --fx 1", "'frobnicate' is not a command; the commands are video, ");

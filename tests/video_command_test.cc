@@ -388,11 +388,20 @@ TEST(StreamingCommands, BadArgumentsAndInputsGiveOneLineAndTheirExitCode) {
        "no such file"},
       {"video " + dir + "/not_a_video.avi --fx 500 --fy 500 --random-weights tiny" + out, 2,
        "cannot open video"},
+      {"video " + dir + " --fx 500 --fy 500 --random-weights tiny" + out, 2,
+       "is a directory (for its images give a pattern such as " + dir + "/%06d.png)"},
       {v + " --calib " + dir + "/nomatrix.yml --random-weights tiny" + out, 2, "no camera matrix"},
       {v + " --calib " + dir + "/absent.yml --random-weights tiny" + out, 2, "absent.yml"},
       {v + " --fx 500 --fy 500 --server 127.0.0.1:1 --connect-timeout 1" + out, 1,
        "no sm4depth-server at 127.0.0.1:1"},
       {v + " --fx 500 --fy 500 --random-weights tiny --out " + dir + "/o", 2, "nothing to write"},
+      // Where nothing can be written is said before a server is tried (or a network loaded).
+      {v + " --fx 500 --fy 500 --server 127.0.0.1:1 --connect-timeout 5 --out /proc/sm4depth "
+           "--depth-exr",
+       2, "cannot create directory /proc/sm4depth"},
+      {v + " --fx 500 --fy 500 --server 127.0.0.1:1 --connect-timeout 5 --out " + dir +
+           "/o --frames-csv /proc/sm4depth/f.csv",
+       2, "cannot write /proc/sm4depth/f.csv: No such file or directory"},
       {v + " --fx 500 --fy 500 --random-weights tiny --colorize-range 5:1" + out, 2,
        "--colorize-range"},
       {v + " --fx -5 --fy 500 --random-weights tiny" + out, 2, "focal lengths"},

@@ -80,6 +80,15 @@ absl::Status OutputFlags::Validate() const {
   return absl::OkStatus();
 }
 
+absl::Status OutputFlags::CreatePlaces() const {
+  if (absl::Status st = MakeDirectories(out_dir); !st.ok()) return st;
+  for (const std::string* file : {&frames_csv, &preview}) {
+    if (file->empty()) continue;
+    if (absl::Status st = CheckWritable(*file); !st.ok()) return st;
+  }
+  return absl::OkStatus();
+}
+
 absl::StatusOr<std::unique_ptr<FrameOutputs>> FrameOutputs::Open(const OutputFlags& flags,
                                                                  double preview_fps,
                                                                  std::vector<float> bounds) {

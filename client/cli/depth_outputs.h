@@ -35,6 +35,9 @@ struct OutputFlags {
   void Add(CLI::App* cmd, bool with_preview);
   // Bad values and "nothing to write" as InvalidArgument.
   absl::Status Validate() const;
+  // Creates --out and checks that the single files (--frames-csv, --preview) can be written
+  // there, before a network loads or a server is reached for nothing.
+  absl::Status CreatePlaces() const;
 };
 
 struct OutputCounts {

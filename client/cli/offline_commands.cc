@@ -96,6 +96,11 @@ int RunInfer(const InferFlags& f) {
   k.cx = f.cx;
   k.cy = f.cy;
   if (absl::Status st = ValidateIntrinsics(k); !st.ok()) return Fail(st);
+  // Every file asked for can be written, before the network loads and runs.
+  for (const std::string* path : {&f.out, &f.json, &f.colorize, &f.mask, &f.pointcloud}) {
+    if (path->empty()) continue;
+    if (absl::Status st = CheckWritable(*path); !st.ok()) return Fail(st);
+  }
 
   auto t0 = std::chrono::steady_clock::now();
   auto image = ReadImageFile(f.image, f.max_frame_pixels);

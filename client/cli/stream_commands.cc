@@ -335,6 +335,7 @@ int RunVideo(const VideoFlags& f) {
   auto camera = f.intrinsics.Resolve((*first)->image.size());
   if (!camera.ok()) return Fail(camera.status());
   if (!camera->note.empty()) std::cerr << "sm4depth: " << camera->note << "\n";
+  if (absl::Status st = f.outputs.CreatePlaces(); !st.ok()) return Fail(st);
 
   auto backend = StartBackend(f.backend);
   if (!backend.ok()) return Fail(backend.status());
@@ -406,6 +407,7 @@ int RunImage(const ImageFlags& f) {
           "two images are named ", names.back(), ": their outputs would collide")));
     }
   }
+  if (absl::Status st = f.outputs.CreatePlaces(); !st.ok()) return Fail(st);
   auto backend = StartBackend(f.backend);
   if (!backend.ok()) return Fail(backend.status());
   auto outputs = FrameOutputs::Open(f.outputs, 1.0, backend->second.range_domain_upper_bounds_m);
@@ -590,6 +592,7 @@ int RunStereo(const StereoFlags& f) {
   if (!rectifier.ok()) return Fail(rectifier.status());
   const Intrinsics rectified = rectifier->left_intrinsics();
   const bool reference = f.reference == "sgbm";
+  if (absl::Status st = f.outputs.CreatePlaces(); !st.ok()) return Fail(st);
 
   auto backend = StartBackend(f.backend);
   if (!backend.ok()) return Fail(backend.status());

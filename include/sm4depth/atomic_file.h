@@ -20,6 +20,10 @@ absl::Status WriteFileAtomically(const std::string& path, absl::string_view byte
 // Renames a finished temporary over the target (errors name both).
 absl::Status CommitTemporary(const std::string& temporary, const std::string& path);
 
+// Whether path could be written, tried by creating and removing its temporary: before a
+// long run whose result would have nowhere to go. The error is WriteFileAtomically's.
+absl::Status CheckWritable(const std::string& path);
+
 // Creates a directory and its parents (like mkdir -p); OK if it exists.
 absl::Status MakeDirectories(const std::string& path);
 
