@@ -110,10 +110,21 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
         kClientKeepaliveTimeMs, " ms)"));
   }
   // Addresses before anything listens: a bad --metrics-listen must not start gRPC first.
-  if (auto a = ParseListenAddress("--listen", options.listen); !a.ok()) return a.status();
+  auto listen = ParseListenAddress("--listen", options.listen);
+  if (!listen.ok()) return listen.status();
   if (!options.metrics_listen.empty()) {
-    auto a = ParseListenAddress("--metrics-listen", options.metrics_listen);
-    if (!a.ok()) return a.status();
+    auto metrics = ParseListenAddress("--metrics-listen", options.metrics_listen);
+    if (!metrics.ok()) return metrics.status();
+    auto wildcard = [](const std::string& host) {
+      return host.empty() || host == "0.0.0.0" || host == "::";
+    };
+    if (!listen->unix_socket && !metrics->unix_socket && listen->port != 0 &&
+        listen->port == metrics->port &&
+        (listen->host == metrics->host || wildcard(listen->host) || wildcard(metrics->host))) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "--metrics-listen ", options.metrics_listen, " and --listen ", options.listen,
+          " are the same port: give the metrics another one"));
+    }
   }
   auto credentials = MakeServerCredentials(options.security, options.listen);
   if (!credentials.ok()) return credentials.status();

@@ -3,8 +3,10 @@
 
 #include <grpc/support/log.h>
 #include <pthread.h>
+#include <unistd.h>
 
 #include <algorithm>
+#include <cerrno>
 #include <csignal>
 #include <cstring>
 #include <iostream>
@@ -201,6 +203,13 @@ int main(int argc, char** argv) {
   } catch (const CLI::CallForVersion&) {
     std::cout << app.version() << "\n";
     return 0;
+  } catch (const CLI::FileError& e) {
+    // CLI11 says "X was not readable (missing?)" for --config X, and adds "(see --help)" below.
+    const std::string file = config->results().empty() ? "" : config->results().front();
+    const int err = ::access(file.c_str(), R_OK) == 0 ? 0 : errno;
+    std::cerr << "sm4depth-server: --config " << file << ": cannot read it"
+              << (err != 0 ? absl::StrCat(" (", std::strerror(err), ")") : "") << "\n";
+    return 2;
   } catch (const CLI::ConfigError& e) {
     // CLI11 says "INI was not able to parse max_batch_size" for a key that is no flag, and
     // "... server.++" for a [server] section: say which key, and what the keys are.

@@ -802,6 +802,25 @@ TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
               2);
     EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << out;
     EXPECT_NE(out.find("'[server]' is not a flag"), std::string::npos) << out;
+    out.clear();
+    EXPECT_EQ(RunCommand(BinaryDir() + "/sm4depth-server --listen 127.0.0.1:0 --config " + dir +
+                             "/absent.toml",
+                         &out),
+              2);
+    EXPECT_EQ(out, "sm4depth-server: --config " + dir +
+                       "/absent.toml: cannot read it (No such file or directory)\n");
+  }
+  for (const std::string metrics : {"127.0.0.1:50123", "0.0.0.0:50123"}) {
+    // The same port twice: said before anything listens, not after gRPC has started.
+    std::string out;
+    EXPECT_EQ(RunCommand(BinaryDir() + "/sm4depth-server --random-weights tiny --listen "
+                         "127.0.0.1:50123 --metrics-listen " + metrics,
+                         &out),
+              2)
+        << out;
+    EXPECT_EQ(out, "sm4depth-server: --metrics-listen " + metrics +
+                       " and --listen 127.0.0.1:50123 are the same port: give the metrics "
+                       "another one\n");
   }
   for (const std::string listen : {"127.0.0.1:99999", "127.0.0.1", "[::1]:5x"}) {
     // gRPC itself would listen on 99999 - 65536 without a word.
