@@ -16,6 +16,7 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/videoio.hpp>
 
+#include "absl/strings/match.h"
 #include "server_process.h"
 #include "sm4depth/depth_encoding.h"
 #include "sm4depth/depth_model.h"
@@ -273,6 +274,13 @@ TEST(VideoCommand, AVideoCutOffPartWayIsProcessedToItsEndWithOneWarning) {
                               "on\n";
   EXPECT_NE(r.output.find(warning), std::string::npos) << r.output;
   EXPECT_EQ(r.output.find(" @ 0x"), std::string::npos) << "FFmpeg's own lines:\n" << r.output;
+  // The last progress line is the finished one: all there was, and no ETA.
+  const size_t last = r.output.rfind("video: ");
+  ASSERT_NE(last, std::string::npos) << r.output;
+  const std::string final_line = r.output.substr(last, r.output.find('\n', last) - last);
+  EXPECT_TRUE(absl::StartsWith(final_line, "video: " + std::to_string(decodable) + "/795 frames"))
+      << final_line;
+  EXPECT_EQ(final_line.find("ETA"), std::string::npos) << final_line;
   r = RunCli("video " + kVideo + " --fx 700 --fy 700 --start 790 --random-weights tiny --out " +
              dir + "/whole --frames-csv " + dir + "/whole/f.csv");
   EXPECT_EQ(r.code, 0) << r.output;

@@ -24,12 +24,13 @@ ProgressReporter::ProgressReporter(std::string what, int64_t total)
     : what_(std::move(what)), total_(total), tty_(::isatty(STDERR_FILENO) == 1),
       start_(std::chrono::steady_clock::now()), last_(start_) {}
 
-std::string ProgressReporter::Line(int64_t done, int64_t failed, double seconds) const {
+std::string ProgressReporter::Line(int64_t done, int64_t failed, double seconds,
+                                   bool finished) const {
   const double fps = seconds > 0 ? done / seconds : 0;
   std::string counts = total_ > 0 ? absl::StrCat(done, "/", total_) : absl::StrCat(done);
   std::string s = absl::StrFormat("%s: %s frames, %.2f fps", what_, counts, fps);
   if (failed > 0) absl::StrAppend(&s, ", ", failed, " failed");
-  if (total_ > 0 && fps > 0 && done < total_) {
+  if (!finished && total_ > 0 && fps > 0 && done < total_) {
     absl::StrAppend(&s, ", ETA ", Clock((total_ - done) / fps));
   }
   absl::StrAppend(&s, ", ", Clock(seconds), " elapsed");
@@ -61,9 +62,9 @@ void ProgressReporter::Finish(int64_t done, int64_t failed) {
   const double seconds =
       std::chrono::duration<double>(std::chrono::steady_clock::now() - start_).count();
   if (tty_) {
-    std::cerr << "\r\033[K" << Line(done, failed, seconds) << "\n";
+    std::cerr << "\r\033[K" << Line(done, failed, seconds, /*finished=*/true) << "\n";
   } else if (done > 0) {
-    std::cerr << Line(done, failed, seconds) << "\n";
+    std::cerr << Line(done, failed, seconds, /*finished=*/true) << "\n";
   }
 }
 

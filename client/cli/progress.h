@@ -19,7 +19,8 @@ class ProgressReporter {
   void Finish(int64_t done, int64_t failed);
 
  private:
-  std::string Line(int64_t done, int64_t failed, double seconds) const;
+  // No ETA once finished, also when fewer frames came than expected (a video cut off).
+  std::string Line(int64_t done, int64_t failed, double seconds, bool finished = false) const;
 
   const std::string what_;
   const int64_t total_;
