@@ -137,7 +137,7 @@ add_dependencies(stereo_command_test sm4depth)
 
 # The frei0r filter: loaded with dlopen, and run by FFmpeg and melt.
 sm4depth_test(frei0r_plugin_test frei0r_plugin_test.cc)
-target_link_libraries(frei0r_plugin_test PRIVATE sm4depth_depth_matte ${CMAKE_DL_LIBS})
+target_link_libraries(frei0r_plugin_test PRIVATE sm4depth_depth_matte opencv_videoio ${CMAKE_DL_LIBS})
 target_include_directories(frei0r_plugin_test PRIVATE ${FREI0R_INCLUDE_DIR})
 target_compile_definitions(frei0r_plugin_test PRIVATE
   SM4DEPTH_FREI0R_DIR="${PROJECT_BINARY_DIR}/lib/frei0r-1")

@@ -9,6 +9,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstdlib>
+#include <fstream>
 #include <thread>
 
 #include <opencv2/core.hpp>
@@ -19,6 +20,7 @@ extern "C" {
 }
 
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/videoio.hpp>
 
 #include "depth_matte.h"
 #include "sm4depth/depth_encoding.h"
@@ -207,6 +209,90 @@ TEST(Frei0rPlugin, TwoInstancesOnTwoThreadsGiveTheLibrarysDepthMatte) {
   cv::split(expected, channels);
   EXPECT_GT(cv::countNonZero(channels[3]), 240 * 320 / 4) << "depth where the camera sees";
   EXPECT_LT(cv::countNonZero(channels[3]), 240 * 320) << "transparent outside the field of view";
+}
+
+// stabilize: the plugin's mattes are those of `sm4depth video --stabilize` on the same frames
+// (the library's stable video depth, tested in video_stabilizer_test and stable_video_test),
+// the first frame is the plain network's, and later ones are not.
+TEST(Frei0rPlugin, StabilizeGivesTheMattesOfTheVideoCommandsStableDepth) {
+  const std::string video = "/usr/share/doc/opencv-doc/examples/data/vtest.avi";
+  if (!std::ifstream(video).good()) GTEST_SKIP() << video << " missing (opencv-doc)";
+  Plugin& p = ThePlugin();
+  ASSERT_NE(p.handle, nullptr);
+  const std::string dir = testing::MakeTempDir("frei0r-stable");
+  constexpr int kFrames = 6;
+  std::vector<cv::Mat> rgba;
+  {
+    cv::VideoCapture cap(video, cv::CAP_FFMPEG);
+    cv::Mat bgr;
+    for (int i = 0; i < kFrames && cap.read(bgr); ++i) {
+      char name[64];
+      std::snprintf(name, sizeof(name), "/f%02d.png", i);
+      ASSERT_TRUE(cv::imwrite(dir + name, bgr));
+      rgba.emplace_back();
+      cv::cvtColor(bgr, rgba.back(), cv::COLOR_BGR2RGBA);
+    }
+  }
+  ASSERT_EQ(rgba.size(), static_cast<size_t>(kFrames));
+  const int w = rgba[0].cols, h = rgba[0].rows;
+  // Both instances on this thread, one frame each in turn.
+  f0r_instance_t plain = p.construct(w, h), stable = p.construct(w, h);
+  for (f0r_instance_t inst : {plain, stable}) p.SetString(inst, 1, "random:tiny:11");
+  double on = 1.0;
+  p.set(stable, &on, 6);
+  std::vector<cv::Mat> plain_out, stable_out;
+  for (int i = 0; i < kFrames; ++i) {
+    plain_out.emplace_back(h, w, CV_8UC4);
+    stable_out.emplace_back(h, w, CV_8UC4);
+    p.update(plain, i / 10.0, rgba[i].ptr<uint32_t>(), plain_out.back().ptr<uint32_t>());
+    p.update(stable, i / 10.0, rgba[i].ptr<uint32_t>(), stable_out.back().ptr<uint32_t>());
+  }
+  p.destruct(plain);
+  p.destruct(stable);
+  const double f = w / 2.0 / std::tan(60.0 * M_PI / 360.0);
+  std::string out;
+  ASSERT_EQ(testing::RunCommand(testing::BinaryDir() + "/sm4depth video " + dir +
+                                    "/f%02d.png --random-weights tiny:11 --stabilize --fx " +
+                                    std::to_string(f) + " --fy " + std::to_string(f) +
+                                    " --out " + dir + "/o --depth-exr",
+                                &out),
+            0)
+      << out;
+  auto level_diff = [](const cv::Mat& a, const cv::Mat& b, double* max_level) {
+    cv::Mat diff;
+    cv::absdiff(a, b, diff);
+    cv::minMaxLoc(diff.reshape(1), nullptr, max_level);
+    return cv::mean(diff.reshape(1))[0];
+  };
+  double changed = 0;
+  for (int i = 0; i < kFrames; ++i) {
+    char name[64];
+    std::snprintf(name, sizeof(name), "/o/depth/%06d.exr", i);
+    auto depth = ReadDepthFile(dir + name);
+    ASSERT_TRUE(depth.ok()) << name << ": " << depth.status();
+    cv::Mat expected(h, w, CV_8UC4);
+    frei0r_plugin::RenderMatte(*depth, rgba[i], MatteStyle::kGrey, 0.5, 80, &expected);
+    double max_level = 0;
+    EXPECT_LE(level_diff(stable_out[i], expected, &max_level), 0.01) << "frame " << i;
+    EXPECT_LE(max_level, 1) << "frame " << i;
+    const double vs_plain = level_diff(stable_out[i], plain_out[i], &max_level);
+    if (i == 0) EXPECT_EQ(max_level, 0) << "the first frame is the network's own";
+    changed += vs_plain;
+  }
+  EXPECT_GT(changed, 0.5) << "later frames are stabilised";
+  // Turned off again: the plain network's matte, from a fresh session.
+  f0r_instance_t again = p.construct(w, h);
+  p.SetString(again, 1, "random:tiny:11");
+  p.set(again, &on, 6);
+  cv::Mat scratch(h, w, CV_8UC4), last(h, w, CV_8UC4);
+  p.update(again, 0.0, rgba[0].ptr<uint32_t>(), scratch.ptr<uint32_t>());
+  double off = 0.0;
+  p.set(again, &off, 6);
+  p.update(again, 0.1, rgba[1].ptr<uint32_t>(), last.ptr<uint32_t>());
+  p.destruct(again);
+  double max_level = 0;
+  level_diff(last, plain_out[1], &max_level);
+  EXPECT_EQ(max_level, 0);
 }
 
 // Captures what the plugin writes to stderr while fn runs.

@@ -60,7 +60,8 @@ constexpr ParamSpec kParams[] = {
      "grey (inverse depth, near white), colour (the same through turbo), or side-by-side "
      "(input | colour depth, for previews)"},
     {"stabilize", F0R_PARAM_BOOL,
-     "temporal stabilisation: accepted, not active yet (the stable-video work adds it)"},
+     "stable video depth (default off): the scene scale and static pixels smoothed over the "
+     "frames this instance renders, in order; reset at a cut or a jump of over 1 s"},
 };
 constexpr int kParamCount = sizeof(kParams) / sizeof(kParams[0]);
 
@@ -200,7 +201,13 @@ class DepthFilter {
       case 2: hfov_ = Clamp01(*static_cast<f0r_param_double*>(param)); return;
       case 3: near_ = Clamp01(*static_cast<f0r_param_double*>(param)); return;
       case 4: far_ = Clamp01(*static_cast<f0r_param_double*>(param)); return;
-      case 6: stabilize_ = *static_cast<f0r_param_bool*>(param) > 0.5; return;
+      case 6: {
+        const bool on = *static_cast<f0r_param_bool*>(param) > 0.5;
+        if (on == stabilize_) return;
+        stabilize_ = on;
+        DropSession();  // the stabiliser's state is the session's: a fresh one either way
+        return;
+      }
       default: return;
     }
   }
@@ -281,6 +288,10 @@ class DepthFilter {
       }
       SessionOptions so;
       so.window = 1;
+      // Both parts, with the library's defaults (what `sm4depth video --stabilize` does). The
+      // frames are this instance's, in the order the host renders them: a host that spreads a
+      // clip over several instances (threads) gives each its own history.
+      if (stabilize_) so.request.stabilize = StabilizerOptions{};
       auto session = backend_->OpenSession(so);
       if (!session.ok()) return session.status();
       session_ = std::move(*session);

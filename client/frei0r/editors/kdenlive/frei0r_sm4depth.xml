@@ -30,6 +30,6 @@
     <name>Output</name>
   </parameter>
   <parameter type="bool" name="stabilize" default="0">
-    <name>Stabilize (not active yet)</name>
+    <name>Stable video depth</name>
   </parameter>
 </effect>
