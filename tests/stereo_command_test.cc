@@ -5,6 +5,7 @@
 
 #include <dirent.h>
 
+#include <algorithm>
 #include <cmath>
 #include <fstream>
 
@@ -209,12 +210,27 @@ TEST(StereoCommand, SideBySideVideoWithCalibrationFromTheChessboardPairs) {
   out.clear();
   ASSERT_EQ(RunCli("stereo --left " + dir + "/left.avi --right " + dir + "/right.avi --calib " +
                        kData + "/intrinsics.yml --extrinsics " + dir + "/extrinsics.yml "
-                       "--random-weights tiny --out " + dir + "/two --frames-csv " + dir +
-                       "/two/frames.csv",
+                       "--random-weights tiny --stabilize --out " + dir +
+                       "/two --frames-csv " + dir + "/two/frames.csv",
                    &out),
             0)
       << out;
-  EXPECT_EQ(Lines(dir + "/two/frames.csv").size(), 4u) << "a header and three pairs";
+  const std::vector<std::string> rows = Lines(dir + "/two/frames.csv");
+  ASSERT_EQ(rows.size(), 4u) << "a header and three pairs";
+  // --stabilize: the left view's depth as a stable video stream (the CSV's stabiliser columns).
+  auto cells = [](const std::string& row) {
+    std::vector<std::string> c;
+    std::stringstream ss(row);
+    std::string cell;
+    while (std::getline(ss, cell, ',')) c.push_back(cell);
+    return c;
+  };
+  const std::vector<std::string> header = cells(rows[0]);
+  const size_t used = std::find(header.begin(), header.end(), "used_scale_m") - header.begin();
+  const size_t reason = std::find(header.begin(), header.end(), "reset_reason") - header.begin();
+  ASSERT_LT(reason, header.size());
+  EXPECT_EQ(cells(rows[1])[reason], "first frame") << rows[1];
+  for (size_t i = 1; i < rows.size(); ++i) EXPECT_NE(cells(rows[i])[used], "") << rows[i];
   EXPECT_NE(out.find("sm4depth: warning: " + dir + "/right.avi ended after 3 pairs while " +
                      dir + "/left.avi goes on\n"),
             std::string::npos)

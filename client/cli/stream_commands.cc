@@ -475,6 +475,7 @@ struct StereoFlags {
   SelectionFlags selection;
   BackendFlags backend;
   OutputFlags outputs;
+  StabilizeFlags stabilize;
 };
 
 // Left and right frames, from two sources or one side-by-side stream.
@@ -684,8 +685,9 @@ int RunStereo(const StereoFlags& f) {
     return absl::OkStatus();
   };
   ProgressReporter progress("stereo", pairs->expected());
-  RunOutcome run = RunSession(*backend->first, f.backend.Session(), next, consume, progress,
-                              after_send);
+  SessionOptions session = f.backend.Session();
+  session.request.stabilize = f.stabilize.Options();  // of the left view's depth
+  RunOutcome run = RunSession(*backend->first, session, next, consume, progress, after_send);
   WarnIfEndedEarly(pairs->EndedEarly(), run);
 
   std::string extra;
@@ -782,6 +784,7 @@ std::function<int()> AddStereoCommand(CLI::App& app) {
   f->selection.Add(cmd);
   f->outputs.Add(cmd, /*with_preview=*/true);
   f->backend.Add(cmd);
+  f->stabilize.Add(cmd);
   return [f] { return RunStereo(*f); };
 }
 
