@@ -288,6 +288,26 @@ TEST(VideoCommand, AVideoCutOffPartWayIsProcessedToItsEndWithOneWarning) {
   EXPECT_EQ(r.output.find("warning"), std::string::npos) << r.output;
 }
 
+// An image sequence stops at the first missing number, as FFmpeg's does; when files follow the
+// gap, a warning names the missing one and the next.
+TEST(VideoCommand, AnImageSequenceWithAGapStopsThereAndSaysSo) {
+  const std::string dir = testing::MakeTempDir("video-gap");
+  for (int i : {0, 1, 3}) {
+    cv::Mat frame(72, 96, CV_8UC3);
+    cv::randu(frame, 0, 255);
+    ASSERT_TRUE(cv::imwrite(dir + "/s0" + std::to_string(i) + ".png", frame));
+  }
+  Result r = RunCli("video " + dir + "/s%02d.png --fx 90 --fy 90 --random-weights tiny --out " +
+                    dir + "/o --frames-csv " + dir + "/o/f.csv");
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_EQ(ReadCsv(dir + "/o/f.csv").size(), 3u) << "a header and frames 0 and 1";
+  EXPECT_NE(r.output.find("sm4depth: warning: " + dir + "/s%02d.png stopped at " + dir +
+                          "/s02.png, which is missing, but " + dir +
+                          "/s03.png and maybe more come after it\n"),
+            std::string::npos)
+      << r.output;
+}
+
 TEST(VideoCommand, JpegOnTheWireIsAnExplicitOptIn) {
   REQUIRE_VTEST();
   const std::string dir = testing::MakeTempDir("video-jpeg");

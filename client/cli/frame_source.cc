@@ -173,6 +173,14 @@ class ImageSource : public FrameSource {
       return absl::NotFoundError(
           absl::StrCat("image sequence ", pattern, ": no file for number 0 or 1"));
     }
+    // As FFmpeg's image2 does, the sequence stops at a gap; files a little past it are named.
+    for (int j = i + 1; j <= i + 100; ++j) {
+      if (Exists(at(j))) {
+        s->gap_ = absl::StrCat(pattern, " stopped at ", at(i), ", which is missing, but ", at(j),
+                               " and maybe more come after it");
+        break;
+      }
+    }
     return std::unique_ptr<FrameSource>(std::move(s));
   }
 
@@ -191,10 +199,14 @@ class ImageSource : public FrameSource {
   void Skip(int64_t n) override { next_ += n; }
   double fps() const override { return 0; }
   int64_t frame_count() const override { return static_cast<int64_t>(paths_.size()); }
+  std::string EndedEarly() const override {
+    return next_ >= static_cast<int64_t>(paths_.size()) ? gap_ : "";
+  }
 
  private:
   std::vector<std::string> paths_;
   int64_t next_ = 0;
+  std::string gap_;  // a numbered file after the one that is missing
 };
 
 }  // namespace
