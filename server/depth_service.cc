@@ -575,8 +575,9 @@ grpc::ServerBidiReactor<v1::DepthRequest, v1::DepthResponse>* DepthServiceImpl::
     core_->metrics().streams_refused.Add();
     return new RefusedStream(grpc::Status(
         grpc::StatusCode::RESOURCE_EXHAUSTED,
-        absl::StrCat("this server has ", core_->limits().max_streams,
-                     " streams open (--max-streams); try another server or later")));
+        absl::StrCat("this server already has ", core_->limits().max_streams,
+                     core_->limits().max_streams == 1 ? " stream" : " streams",
+                     " open, its --max-streams; try another server or later")));
   }
   return new StreamReactor(core_, context);
 }

@@ -360,7 +360,9 @@ TEST(Limits, AStreamOverMaxStreamsIsRefusedAndItsPlaceComesBack) {
   ASSERT_TRUE(first->Read(&resp));  // open and served
   grpc::Status second = StreamOneFrame(Channel(server->port()));
   EXPECT_EQ(second.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
-  EXPECT_TRUE(absl::StrContains(second.error_message(), "--max-streams")) << second.error_message();
+  EXPECT_EQ(second.error_message(),
+            "this server already has 1 stream open, its --max-streams; try another server or "
+            "later");
   first->WritesDone();
   EXPECT_TRUE(first->Finish().ok());
   bool answered = false;
