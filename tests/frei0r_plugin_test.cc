@@ -211,6 +211,76 @@ TEST(Frei0rPlugin, TwoInstancesOnTwoThreadsGiveTheLibrarysDepthMatte) {
   EXPECT_LT(cv::countNonZero(channels[3]), 240 * 320) << "transparent outside the field of view";
 }
 
+// Captures what the plugin writes to stderr while fn runs.
+std::string CaptureStderr(const std::function<void()>& fn) {
+  const std::string path = testing::MakeTempDir("stderr") + "/err.txt";
+  fflush(stderr);
+  const int saved = ::dup(2);
+  FILE* f = std::fopen(path.c_str(), "w");
+  ::dup2(::fileno(f), 2);
+  fn();
+  fflush(stderr);
+  std::cerr.flush();
+  ::dup2(saved, 2);
+  ::close(saved);
+  std::fclose(f);
+  return testing::ReadFileBytes(path);
+}
+
+int Count(const std::string& text, const std::string& what) {
+  int n = 0;
+  for (size_t at = text.find(what); at != std::string::npos; at = text.find(what, at + 1)) ++n;
+  return n;
+}
+
+TEST(Frei0rPlugin, NoServerGivesTransparentBlackFramesQuicklyAndOneLinePerBurst) {
+  Plugin& p = ThePlugin();
+  ASSERT_NE(p.handle, nullptr);
+  ::setenv("SM4DEPTH_FREI0R_CONNECT_TIMEOUT_MS", "500", 1);
+  const cv::Mat frame = TestFrameRgba(160, 120);
+  f0r_instance_t inst = p.construct(160, 120);
+  p.SetString(inst, 0, "127.0.0.1:1");
+  cv::Mat out(120, 160, CV_8UC4);
+  const auto t0 = std::chrono::steady_clock::now();
+  const std::string log = CaptureStderr([&] {
+    for (int i = 0; i < 3; ++i) {
+      out.setTo(cv::Scalar(7, 7, 7, 7));
+      p.update(inst, i / 25.0, frame.ptr<uint32_t>(), out.ptr<uint32_t>());
+      EXPECT_EQ(cv::countNonZero(out.reshape(1)), 0) << "frame " << i;
+    }
+    // Back in process: depth again, and a line saying so.
+    p.SetString(inst, 0, "");
+    p.SetString(inst, 1, "random:tiny:11");
+    p.update(inst, 0.2, frame.ptr<uint32_t>(), out.ptr<uint32_t>());
+  });
+  EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(30));
+  EXPECT_GT(cv::countNonZero(out.reshape(1)), 0);
+  EXPECT_EQ(Count(log, "no depth from"), 1) << log;
+  EXPECT_NE(log.find("127.0.0.1:1"), std::string::npos) << log;
+  EXPECT_EQ(Count(log, "depth again"), 1) << log;
+  // A bad parameter is a failure like any other: transparent black and a line.
+  p.SetString(inst, 5, "sepia");
+  const std::string bad = CaptureStderr(
+      [&] { p.update(inst, 0.3, frame.ptr<uint32_t>(), out.ptr<uint32_t>()); });
+  EXPECT_EQ(cv::countNonZero(out.reshape(1)), 0);
+  EXPECT_NE(bad.find("sepia"), std::string::npos) << bad;
+  // So is a deadline that is no number: not silently the default.
+  p.SetString(inst, 5, "grey");
+  CaptureStderr([&] { p.update(inst, 0.4, frame.ptr<uint32_t>(), out.ptr<uint32_t>()); });
+  ASSERT_GT(cv::countNonZero(out.reshape(1)), 0) << "depth again: a new burst may begin";
+  ::setenv("SM4DEPTH_FREI0R_TIMEOUT_MS", "2s", 1);
+  const std::string deadline = CaptureStderr(
+      [&] { p.update(inst, 0.5, frame.ptr<uint32_t>(), out.ptr<uint32_t>()); });
+  ::unsetenv("SM4DEPTH_FREI0R_TIMEOUT_MS");
+  EXPECT_EQ(cv::countNonZero(out.reshape(1)), 0);
+  EXPECT_NE(deadline.find("SM4DEPTH_FREI0R_TIMEOUT_MS must be a whole number of milliseconds "
+                          ">= 1, got '2s'"),
+            std::string::npos)
+      << deadline;
+  p.destruct(inst);
+  ::unsetenv("SM4DEPTH_FREI0R_CONNECT_TIMEOUT_MS");
+}
+
 // stabilize: the plugin's mattes are those of `sm4depth video --stabilize` on the same frames
 // (the library's stable video depth, tested in video_stabilizer_test and stable_video_test),
 // the first frame is the plain network's, and later ones are not.
@@ -293,76 +363,36 @@ TEST(Frei0rPlugin, StabilizeGivesTheMattesOfTheVideoCommandsStableDepth) {
   double max_level = 0;
   level_diff(last, plain_out[1], &max_level);
   EXPECT_EQ(max_level, 0);
-}
-
-// Captures what the plugin writes to stderr while fn runs.
-std::string CaptureStderr(const std::function<void()>& fn) {
-  const std::string path = testing::MakeTempDir("stderr") + "/err.txt";
-  fflush(stderr);
-  const int saved = ::dup(2);
-  FILE* f = std::fopen(path.c_str(), "w");
-  ::dup2(::fileno(f), 2);
-  fn();
-  fflush(stderr);
-  std::cerr.flush();
-  ::dup2(saved, 2);
-  ::close(saved);
-  std::fclose(f);
-  return testing::ReadFileBytes(path);
-}
-
-int Count(const std::string& text, const std::string& what) {
-  int n = 0;
-  for (size_t at = text.find(what); at != std::string::npos; at = text.find(what, at + 1)) ++n;
-  return n;
-}
-
-TEST(Frei0rPlugin, NoServerGivesTransparentBlackFramesQuicklyAndOneLinePerBurst) {
-  Plugin& p = ThePlugin();
-  ASSERT_NE(p.handle, nullptr);
-  ::setenv("SM4DEPTH_FREI0R_CONNECT_TIMEOUT_MS", "500", 1);
-  const cv::Mat frame = TestFrameRgba(160, 120);
-  f0r_instance_t inst = p.construct(160, 120);
-  p.SetString(inst, 0, "127.0.0.1:1");
-  cv::Mat out(120, 160, CV_8UC4);
-  const auto t0 = std::chrono::steady_clock::now();
-  const std::string log = CaptureStderr([&] {
-    for (int i = 0; i < 3; ++i) {
-      out.setTo(cv::Scalar(7, 7, 7, 7));
-      p.update(inst, i / 25.0, frame.ptr<uint32_t>(), out.ptr<uint32_t>());
-      EXPECT_EQ(cv::countNonZero(out.reshape(1)), 0) << "frame " << i;
-    }
-    // Back in process: depth again, and a line saying so.
-    p.SetString(inst, 0, "");
-    p.SetString(inst, 1, "random:tiny:11");
-    p.update(inst, 0.2, frame.ptr<uint32_t>(), out.ptr<uint32_t>());
-  });
-  EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(30));
-  EXPECT_GT(cv::countNonZero(out.reshape(1)), 0);
-  EXPECT_EQ(Count(log, "no depth from"), 1) << log;
-  EXPECT_NE(log.find("127.0.0.1:1"), std::string::npos) << log;
-  EXPECT_EQ(Count(log, "depth again"), 1) << log;
-  // A bad parameter is a failure like any other: transparent black and a line.
-  p.SetString(inst, 5, "sepia");
-  const std::string bad = CaptureStderr(
-      [&] { p.update(inst, 0.3, frame.ptr<uint32_t>(), out.ptr<uint32_t>()); });
-  EXPECT_EQ(cv::countNonZero(out.reshape(1)), 0);
-  EXPECT_NE(bad.find("sepia"), std::string::npos) << bad;
-  // So is a deadline that is no number: not silently the default.
-  p.SetString(inst, 5, "grey");
-  CaptureStderr([&] { p.update(inst, 0.4, frame.ptr<uint32_t>(), out.ptr<uint32_t>()); });
-  ASSERT_GT(cv::countNonZero(out.reshape(1)), 0) << "depth again: a new burst may begin";
-  ::setenv("SM4DEPTH_FREI0R_TIMEOUT_MS", "2s", 1);
-  const std::string deadline = CaptureStderr(
-      [&] { p.update(inst, 0.5, frame.ptr<uint32_t>(), out.ptr<uint32_t>()); });
-  ::unsetenv("SM4DEPTH_FREI0R_TIMEOUT_MS");
-  EXPECT_EQ(cv::countNonZero(out.reshape(1)), 0);
-  EXPECT_NE(deadline.find("SM4DEPTH_FREI0R_TIMEOUT_MS must be a whole number of milliseconds "
-                          ">= 1, got '2s'"),
+  // Hosts without a panel (Shotcut's entry): the default is SM4DEPTH_FREI0R_STABILIZE's.
+  ::setenv("SM4DEPTH_FREI0R_STABILIZE", "1", 1);
+  f0r_instance_t from_env = p.construct(w, h);
+  ::unsetenv("SM4DEPTH_FREI0R_STABILIZE");
+  double got = 0;
+  p.get(from_env, &got, 6);
+  EXPECT_EQ(got, 1.0);
+  p.SetString(from_env, 1, "random:tiny:11");
+  for (int i = 0; i < 2; ++i) {
+    p.update(from_env, i / 10.0, rgba[i].ptr<uint32_t>(), last.ptr<uint32_t>());
+    level_diff(last, stable_out[i], &max_level);
+    EXPECT_EQ(max_level, 0) << "frame " << i;
+  }
+  p.destruct(from_env);
+  ::setenv("SM4DEPTH_FREI0R_STABILIZE", "maybe", 1);
+  f0r_instance_t bad = p.construct(w, h);
+  ::unsetenv("SM4DEPTH_FREI0R_STABILIZE");
+  p.SetString(bad, 1, "random:tiny:11");
+  const std::string log = CaptureStderr(
+      [&] { p.update(bad, 0.0, rgba[0].ptr<uint32_t>(), last.ptr<uint32_t>()); });
+  EXPECT_EQ(cv::countNonZero(last.reshape(1)), 0);
+  EXPECT_NE(log.find("SM4DEPTH_FREI0R_STABILIZE must be 1 (stable video depth) or 0, got "
+                     "'maybe'"),
             std::string::npos)
-      << deadline;
-  p.destruct(inst);
-  ::unsetenv("SM4DEPTH_FREI0R_CONNECT_TIMEOUT_MS");
+      << log;
+  p.set(bad, &off, 6);  // the host's value wins
+  p.update(bad, 0.1, rgba[1].ptr<uint32_t>(), last.ptr<uint32_t>());
+  level_diff(last, plain_out[1], &max_level);
+  EXPECT_EQ(max_level, 0);
+  p.destruct(bad);
 }
 
 }  // namespace

@@ -60,8 +60,9 @@ constexpr ParamSpec kParams[] = {
      "grey (inverse depth, near white), colour (the same through turbo), or side-by-side "
      "(input | colour depth, for previews)"},
     {"stabilize", F0R_PARAM_BOOL,
-     "stable video depth (default off): the scene scale and static pixels smoothed over the "
-     "frames this instance renders, in order; reset at a cut or a jump of over 1 s"},
+     "stable video depth (default off, or $SM4DEPTH_FREI0R_STABILIZE): the scene scale and "
+     "static pixels smoothed over the frames this instance renders, in order; reset at a cut "
+     "or a jump of over 1 s"},
 };
 constexpr int kParamCount = sizeof(kParams) / sizeof(kParams[0]);
 
@@ -178,7 +179,15 @@ class BackendCache {
 
 class DepthFilter {
  public:
-  DepthFilter(unsigned width, unsigned height) : width_(width), height_(height) {}
+  // stabilize's default is SM4DEPTH_FREI0R_STABILIZE (unset: off), for hosts without a panel
+  // (Shotcut's entry); a host that sets the parameter overrides it.
+  DepthFilter(unsigned width, unsigned height) : width_(width), height_(height) {
+    const char* v = std::getenv("SM4DEPTH_FREI0R_STABILIZE");
+    if (v != nullptr && *v != '\0' && !absl::SimpleAtob(v, &stabilize_)) {
+      env_error_ = absl::InvalidArgumentError(absl::StrCat(
+          "SM4DEPTH_FREI0R_STABILIZE must be 1 (stable video depth) or 0, got '", v, "'"));
+    }
+  }
   ~DepthFilter() { DropSession(); }
 
   void SetParam(int index, f0r_param_t param) {
@@ -203,6 +212,7 @@ class DepthFilter {
       case 4: far_ = Clamp01(*static_cast<f0r_param_double*>(param)); return;
       case 6: {
         const bool on = *static_cast<f0r_param_bool*>(param) > 0.5;
+        env_error_ = absl::OkStatus();  // the host's value, not the environment's
         if (on == stabilize_) return;
         stabilize_ = on;
         DropSession();  // the stabiliser's state is the session's: a fresh one either way
@@ -258,6 +268,7 @@ class DepthFilter {
 
   absl::Status Render(double time, const cv::Mat& input, cv::Mat* output) {
     if (width_ == 0 || height_ == 0) return absl::InvalidArgumentError("empty frame");
+    if (!env_error_.ok()) return env_error_;
     auto style = ParseMatteStyle(output_);
     if (!style.ok()) return style.status();
     const double near_m = 10.0 * near_, far_m = 200.0 * far_;
@@ -337,6 +348,7 @@ class DepthFilter {
   double far_ = 80.0 / 200.0;
   std::string output_ = "grey";
   bool stabilize_ = false;
+  absl::Status env_error_;  // a bad SM4DEPTH_FREI0R_STABILIZE, until the host sets stabilize
   std::shared_ptr<DepthBackend> backend_;
   std::unique_ptr<DepthSession> session_;
   int64_t frames_ = 0;

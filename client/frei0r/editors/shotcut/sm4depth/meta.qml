@@ -1,6 +1,7 @@
 // Shotcut's entry for the sm4depth frei0r filter: a filter without a panel (like Shotcut's own
 // Scan Lines), configured from the environment Shotcut is started with: SM4DEPTH_SERVER
-// (host:port) or SM4DEPTH_CHECKPOINT (in process). Copy this folder into Shotcut's
+// (host:port) or SM4DEPTH_CHECKPOINT (in process), and SM4DEPTH_FREI0R_STABILIZE=1 for stable
+// video depth. Copy this folder into Shotcut's
 // share/shotcut/qml/filters/ (see docs/EDITORS.md).
 import QtQuick 2.0
 import org.shotcut.qml 1.0
