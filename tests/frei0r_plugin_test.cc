@@ -346,7 +346,9 @@ TEST(Frei0rPlugin, StabilizeGivesTheMattesOfTheVideoCommandsStableDepth) {
     EXPECT_LE(level_diff(stable_out[i], expected, &max_level), 0.01) << "frame " << i;
     EXPECT_LE(max_level, 1) << "frame " << i;
     const double vs_plain = level_diff(stable_out[i], plain_out[i], &max_level);
-    if (i == 0) EXPECT_EQ(max_level, 0) << "the first frame is the network's own";
+    if (i == 0) {
+      EXPECT_EQ(max_level, 0) << "the first frame is the network's own";
+    }
     changed += vs_plain;
   }
   EXPECT_GT(changed, 0.5) << "later frames are stabilised";

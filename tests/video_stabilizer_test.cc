@@ -231,8 +231,12 @@ TEST(VideoStabilizer, TheNetworksInputAndItsRgbImageAreTheSameToTheStabiliser) {
     EXPECT_EQ(r1.reset_reason, r2.reset_reason) << t;
     EXPECT_EQ(r1.pixels_applied, r2.pixels_applied) << t;
     EXPECT_LE(cv::norm(d1, d2, cv::NORM_INF), 1e-5) << t;
-    if (t == 20) EXPECT_EQ(r2.reset_reason, "image");
-    if (t != 0 && t != 20 && t != 21) EXPECT_TRUE(r2.pixels_applied) << t;  // 21: cut back
+    if (t == 20) {
+      EXPECT_EQ(r2.reset_reason, "image");
+    }
+    if (t != 0 && t != 20 && t != 21) {
+      EXPECT_TRUE(r2.pixels_applied) << t;  // 21: cut back
+    }
   }
 }
 
