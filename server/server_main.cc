@@ -195,6 +195,9 @@ int main(int argc, char** argv) {
   app.add_option("--shutdown-grace-ms", o.shutdown_grace_ms,
                  "how long SIGTERM waits for frames in flight")
       ->capture_default_str();
+  auto config_file = [config] {
+    return config->results().empty() ? std::string() : config->results().front();
+  };
   try {
     app.parse(argc, argv);
   } catch (const CLI::CallForHelp&) {
@@ -203,9 +206,9 @@ int main(int argc, char** argv) {
   } catch (const CLI::CallForVersion&) {
     std::cout << app.version() << "\n";
     return 0;
-  } catch (const CLI::FileError& e) {
+  } catch (const CLI::FileError&) {
     // CLI11 says "X was not readable (missing?)" for --config X, and adds "(see --help)" below.
-    const std::string file = config->results().empty() ? "" : config->results().front();
+    const std::string file = config_file();
     const int err = ::access(file.c_str(), R_OK) == 0 ? 0 : errno;
     std::cerr << "sm4depth-server: --config " << file << ": cannot read it"
               << (err != 0 ? absl::StrCat(" (", std::strerror(err), ")") : "") << "\n";
@@ -215,7 +218,7 @@ int main(int argc, char** argv) {
     // "... server.++" for a [server] section: say which key, and what the keys are.
     const std::string what = e.what();
     const std::string prefix = "INI was not able to parse ";
-    const std::string file = config->results().empty() ? "" : config->results().front();
+    const std::string file = config_file();
     if (!absl::StartsWith(what, prefix)) {
       std::cerr << "sm4depth-server: --config " << file << ": " << what << "\n";
       return 2;

@@ -87,6 +87,19 @@ absl::StatusOr<std::chrono::milliseconds> EnvMillis(const char* name, int64_t fa
   return std::chrono::milliseconds(ms);
 }
 
+// A switch from the environment: FALLBACK when unset or empty; 1/0 (true/false, yes/no), or
+// an error saying what 1 means.
+absl::StatusOr<bool> EnvBool(const char* name, const char* one_means, bool fallback) {
+  const char* v = std::getenv(name);
+  if (v == nullptr || *v == '\0') return fallback;
+  bool on = false;
+  if (!absl::SimpleAtob(v, &on)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(name, " must be 1 (", one_means, ") or 0, got '", v, "'"));
+  }
+  return on;
+}
+
 // Back ends shared by every instance with the same configuration, for as long as the plugin is
 // loaded: hosts create and destroy instances freely (MLT makes a new one when the frame size or
 // thread changes), and the network should load once. Released by f0r_deinit.
@@ -134,11 +147,9 @@ class BackendCache {
         const char* v = std::getenv(name);
         return std::string(v != nullptr ? v : "");
       };
-      const std::string tls = env("SM4DEPTH_TLS");
-      if (!tls.empty() && !absl::SimpleAtob(tls, &o.tls.enabled)) {
-        return absl::InvalidArgumentError(absl::StrCat(
-            "SM4DEPTH_TLS must be 1 (TLS with the system's roots) or 0, got '", tls, "'"));
-      }
+      auto tls = EnvBool("SM4DEPTH_TLS", "TLS with the system's roots", false);
+      if (!tls.ok()) return tls.status();
+      o.tls.enabled = *tls;
       o.tls.ca_file = env("SM4DEPTH_TLS_CA");
       o.tls.cert_file = env("SM4DEPTH_TLS_CERT");
       o.tls.key_file = env("SM4DEPTH_TLS_KEY");
@@ -182,10 +193,11 @@ class DepthFilter {
   // stabilize's default is SM4DEPTH_FREI0R_STABILIZE (unset: off), for hosts without a panel
   // (Shotcut's entry); a host that sets the parameter overrides it.
   DepthFilter(unsigned width, unsigned height) : width_(width), height_(height) {
-    const char* v = std::getenv("SM4DEPTH_FREI0R_STABILIZE");
-    if (v != nullptr && *v != '\0' && !absl::SimpleAtob(v, &stabilize_)) {
-      env_error_ = absl::InvalidArgumentError(absl::StrCat(
-          "SM4DEPTH_FREI0R_STABILIZE must be 1 (stable video depth) or 0, got '", v, "'"));
+    auto on = EnvBool("SM4DEPTH_FREI0R_STABILIZE", "stable video depth", false);
+    if (on.ok()) {
+      stabilize_ = *on;
+    } else {
+      env_error_ = on.status();
     }
   }
   ~DepthFilter() { DropSession(); }
