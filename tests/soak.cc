@@ -1,18 +1,21 @@
 // Soak: streams open, send, cancel and close at random against an in-process server for a
 // while, with oversized, corrupt and truncated frames among good ones, while the process's
-// resident memory is sampled. It fails when memory grows after the warm-up by more than the
-// threshold, when any frame is answered out of order, twice, or with the wrong status, or when
+// memory is sampled. It fails when memory that is not given back grows after the warm-up by
+// more than the threshold (the heap's bytes in use, or resident memory outside the heap: see
+// Run), when any frame is answered out of order, twice, or with the wrong status, or when
 // frame and stream states are not all released at the end. It is linked with the server's heap
 // allocator (jemalloc, include/sm4depth/process_allocator.h): the memory it measures is the
 // server's. TRAP: on glibc's one untrimmed arena the heap's high-water mark stepped up by 10-60
-// MiB at a time under this load while the bytes in use stayed flat, and the fitted growth
-// ranged from 3.6 to 103 MiB over runs of the same code.
+// MiB at a time under this load while the bytes in use stayed flat, and the fitted growth of
+// the resident size ranged from 3.6 to 103 MiB over runs of the same code.
 //   soak [--seconds 120] [--clients 4] [--threshold-mib 24] [--seed N]
 //   soak --leak-bytes-per-frame 1048576 --expect-leak ...    the positive control: a deliberate
-//        leak at the decode point (the fault-injection build's hook) must be caught.
+//        leak at the decode point (the fault-injection build's hook), that many bytes from the
+//        heap and as many pages outside it per frame, must be caught by both checks.
 // CTest runs both (soak, soak_positive_control); docs/SECURITY.md gives the longer run.
 #include <grpcpp/grpcpp.h>
 #include <malloc.h>
+#include <sys/mman.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -45,6 +48,75 @@ int64_t ResidentBytes() {
     if (line.rfind("VmRSS:", 0) == 0) return std::atoll(line.c_str() + 6) * 1024;
   }
   return 0;
+}
+
+constexpr double kMiB = 1 << 20;
+
+// One second's sample: the kernel's resident size and the allocator's own view.
+struct Sample {
+  double t = 0;          // seconds since the clients started
+  double resident = 0;   // VmRSS
+  double heap_held = 0;  // the pages the allocator holds (its metadata included)
+  double heap_used = 0;  // the bytes in use by the program
+};
+
+Sample TakeSample(double t) {
+  Sample s;
+  s.t = t;
+  s.resident = static_cast<double>(ResidentBytes());
+  const HeapState heap = ProcessHeapState();
+  if (heap.jemalloc) {
+    s.heap_held = static_cast<double>(heap.resident_bytes);
+    s.heap_used = static_cast<double>(heap.allocated_bytes);
+  } else {
+    const struct mallinfo2 mi = mallinfo2();
+    s.heap_held = static_cast<double>(mi.arena + mi.hblkhd);
+    s.heap_used = static_cast<double>(mi.uordblks + mi.hblkhd);
+  }
+  return s;
+}
+
+struct Growth {
+  double first = 0, last = 0;  // the first and last windows' floors, bytes
+  double mib = 0;              // the fitted growth over the span after the warm-up
+};
+
+// The floor of a series (the minimum of each of six windows after the first quarter), fitted
+// by least squares, times the span. A floor, not the samples: a batch's workspace comes and
+// goes by about 100 MiB (seen here: 817 <-> 923 MiB within seconds, the floor flat), and a fit
+// through those spikes reported 48 MiB of "growth" on a run that leaked nothing. A leak raises
+// the floor with it.
+template <typename Of>
+Growth FloorGrowth(const std::vector<Sample>& samples, Of of) {
+  const size_t n = samples.size();
+  const size_t warm = n / 4;
+  constexpr size_t kWindows = 6;
+  std::vector<std::pair<double, double>> floors;  // (window's mid time, its minimum)
+  const size_t per = (n - warm) / kWindows;
+  for (size_t w = 0; per > 0 && w < kWindows; ++w) {
+    const size_t from = warm + w * per, to = w + 1 == kWindows ? n : from + per;
+    double lo = 1e300;
+    for (size_t i = from; i < to; ++i) lo = std::min(lo, of(samples[i]));
+    floors.emplace_back(0.5 * (samples[from].t + samples[to - 1].t), lo);
+  }
+  double sx = 0, sy = 0, sxx = 0, sxy = 0;
+  for (const auto& [x, y] : floors) {
+    sx += x;
+    sy += y;
+    sxx += x * x;
+    sxy += x * y;
+  }
+  const double m = static_cast<double>(floors.size());
+  const double denom = m * sxx - sx * sx;
+  const double slope = m >= 2 && denom > 0 ? (m * sxy - sx * sy) / denom : 0;  // bytes per s
+  const double span = n > warm ? samples[n - 1].t - samples[warm].t : 0;
+  Growth g;
+  g.mib = slope * span / kMiB;
+  if (!floors.empty()) {
+    g.first = floors.front().second;
+    g.last = floors.back().second;
+  }
+  return g;
 }
 
 enum class Kind { kGood, kOversized, kCorrupt, kTruncated };
@@ -204,12 +276,18 @@ int Run(int argc, char** argv) {
     // that is never freed, so they stay allocated and resident.
     static std::mutex leak_mu;
     static auto* leaked = new std::vector<char*>();
+    // Both kinds the soak judges: a block from the heap (malloc) and pages outside it (mmap),
+    // each of the given size, so that the control shows each check bites.
     server::fault::SetHook([leak_bytes](server::fault::Point p, uint64_t) {
       if (p != server::fault::Point::kDecode) return;
-      char* leak = static_cast<char*>(std::malloc(static_cast<size_t>(leak_bytes)));
-      std::memset(leak, 1, static_cast<size_t>(leak_bytes));
+      const size_t bytes = static_cast<size_t>(leak_bytes);
+      char* leak = static_cast<char*>(std::malloc(bytes));
+      std::memset(leak, 1, bytes);
+      void* pages = mmap(nullptr, bytes, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+      if (pages != MAP_FAILED) std::memset(pages, 1, bytes);
       std::lock_guard<std::mutex> lock(leak_mu);
       leaked->push_back(leak);
+      if (pages != MAP_FAILED) leaked->push_back(static_cast<char*>(pages));
     });
   }
   server::ServerOptions o = TestServerOptions();
@@ -237,25 +315,15 @@ int Run(int argc, char** argv) {
     });
   }
   // One sample a second; the first quarter is the warm-up (allocator pools, OpenCV, gRPC).
-  std::vector<std::pair<double, int64_t>> samples;
+  std::vector<Sample> samples;
   while (Clock::now() < end) {
     std::this_thread::sleep_for(std::chrono::seconds(1));
-    samples.emplace_back(std::chrono::duration<double>(Clock::now() - start).count(),
-                         ResidentBytes());
+    samples.push_back(TakeSample(std::chrono::duration<double>(Clock::now() - start).count()));
     if (verbose) {
-      // The allocator's view beside the kernel's: the heap it holds and the part of it in use.
-      // A leak raises both; fragmentation raises the heap alone.
-      const HeapState heap = ProcessHeapState();
-      double held = heap.resident_bytes, used = heap.allocated_bytes;
-      if (!heap.jemalloc) {
-        const struct mallinfo2 mi = mallinfo2();
-        held = static_cast<double>(mi.arena + mi.hblkhd);
-        used = static_cast<double>(mi.uordblks + mi.hblkhd);
-      }
-      std::printf("soak: %.0f s %.1f MiB %lld answered; heap %.1f MiB, %.1f MiB in use\n",
-                  samples.back().first, samples.back().second / 1048576.0,
-                  static_cast<long long>(totals.answered.load()), held / 1048576.0,
-                  used / 1048576.0);
+      const Sample& s = samples.back();
+      std::printf("soak: %.0f s %.1f MiB %lld answered; heap %.1f MiB, %.1f MiB in use\n", s.t,
+                  s.resident / kMiB, static_cast<long long>(totals.answered.load()),
+                  s.heap_held / kMiB, s.heap_used / kMiB);
       std::fflush(stdout);
     }
   }
@@ -263,51 +331,53 @@ int Run(int argc, char** argv) {
   const bool released = WaitFor([&] { return NothingLeaked(**server); }, std::chrono::seconds(20));
   (*server)->Shutdown();
 
-  // Growth: the floor of resident memory (the minimum of each of six windows after the
-  // warm-up), fitted by least squares, times the span. A floor, not the samples: a batch's
-  // workspace comes and goes by about 100 MiB (seen here: 817 <-> 923 MiB within seconds, the
-  // floor flat), and a fit through those spikes reported 48 MiB of "growth" on a run that
-  // leaked nothing. A leak raises the floor with it.
-  const size_t n = samples.size();
-  const size_t warm = n / 4;
-  constexpr size_t kWindows = 6;
-  std::vector<std::pair<double, double>> floors;  // (window's mid time, its minimum)
-  const size_t per = (n - warm) / kWindows;
-  for (size_t w = 0; per > 0 && w < kWindows; ++w) {
-    const size_t from = warm + w * per, to = w + 1 == kWindows ? n : from + per;
-    double lo = 1e300;
-    for (size_t i = from; i < to; ++i) lo = std::min(lo, static_cast<double>(samples[i].second));
-    floors.emplace_back(0.5 * (samples[from].first + samples[to - 1].first), lo);
-  }
-  double sx = 0, sy = 0, sxx = 0, sxy = 0;
-  for (const auto& [x, y] : floors) {
-    sx += x;
-    sy += y;
-    sxx += x * x;
-    sxy += x * y;
-  }
-  const double m = static_cast<double>(floors.size());
-  const double denom = m * sxx - sx * sx;
-  const double slope = m >= 2 && denom > 0 ? (m * sxy - sx * sy) / denom : 0;  // bytes per s
-  const double span = n > warm ? samples[n - 1].first - samples[warm].first : 0;
-  const double growth_mib = slope * span / (1 << 20);
-  const double after_warmup = floors.empty() ? 0 : floors.front().second;
-  const double final_rss = floors.empty() ? 0 : floors.back().second;
+  // What is measured: memory the process does not give back. Two parts, each the fitted
+  // growth of its floor after the warm-up (FloorGrowth), each under the threshold:
+  //  - the heap's bytes in use (the allocator's own count): a leak through malloc or new
+  //    raises it, and nothing else does;
+  //  - resident memory outside the heap (resident size minus the pages the allocator holds):
+  //    thread stacks, mmap, anything not allocated through malloc.
+  // TRAP: the resident size itself is not the measure. The allocator keeps freed pages
+  // (process_allocator.h), so the heap it holds is the high-water mark of the bytes in use
+  // plus fragmentation: it steps up by 5-7 MiB whenever four clients' frames happen to peak
+  // together (seen: in use 155 -> 289 MiB for a second, the heap 467 -> 474 MiB for good), and
+  // a 120 s CI run failed at 25.5 MiB of resident growth while the bytes in use stayed flat.
+  // Those steps are reported (the heap held) but are not a leak; the long run in
+  // docs/SECURITY.md is where the heap is seen to level off.
+  const Growth used = FloorGrowth(samples, [](const Sample& s) { return s.heap_used; });
+  const Growth outside =
+      FloorGrowth(samples, [](const Sample& s) { return s.resident - s.heap_held; });
+  const Growth held = FloorGrowth(samples, [](const Sample& s) { return s.heap_held; });
+  const Growth resident = FloorGrowth(samples, [](const Sample& s) { return s.resident; });
   std::printf(
       "soak: %.0f s, %d clients: %lld streams (%lld cancelled), %lld frames sent, %lld "
-      "answered; resident floor %.1f MiB after warm-up, %.1f MiB at the end; its fitted growth "
-      "%.1f MiB (threshold %.1f)%s\n",
+      "answered%s\n",
       seconds, clients, static_cast<long long>(totals.streams.load()),
       static_cast<long long>(totals.cancelled_streams.load()),
       static_cast<long long>(totals.frames.load()), static_cast<long long>(totals.answered.load()),
-      after_warmup / (1 << 20), final_rss / (1 << 20), growth_mib, threshold_mib,
       leak_bytes > 0 ? ", with a deliberate leak" : "");
+  auto report = [&](const char* what, const Growth& g, bool judged) {
+    std::printf("soak: %s: floor %.1f MiB after warm-up, %.1f MiB at the end, fitted growth "
+                "%.1f MiB%s\n",
+                what, g.first / kMiB, g.last / kMiB, g.mib,
+                judged ? (g.mib > threshold_mib ? " (OVER the threshold)" : " (under the threshold)")
+                       : " (reported, not judged)");
+  };
+  std::printf("soak: threshold %.1f MiB\n", threshold_mib);
+  report("heap in use", used, true);
+  report("resident outside the heap", outside, true);
+  report("heap held (high-water mark and fragmentation)", held, false);
+  report("resident size", resident, false);
   for (const std::string& p : totals.problems) std::printf("soak: PROBLEM: %s\n", p.c_str());
   if (!released) std::printf("soak: PROBLEM: frame or stream states not all released\n");
-  const bool grew = growth_mib > threshold_mib;
+  const bool grew = used.mib > threshold_mib || outside.mib > threshold_mib;
   if (expect_leak) {
-    std::printf("soak: positive control: the leak was %s\n", grew ? "caught" : "NOT caught");
-    return grew ? 0 : 1;
+    // The control leaks both kinds: each check must catch its own.
+    const bool caught = used.mib > threshold_mib && outside.mib > threshold_mib;
+    std::printf("soak: positive control: the leak was %s (in the heap: %s, outside it: %s)\n",
+                caught ? "caught" : "NOT caught", used.mib > threshold_mib ? "caught" : "NOT caught",
+                outside.mib > threshold_mib ? "caught" : "NOT caught");
+    return caught ? 0 : 1;
   }
   const bool ok = !grew && totals.errors.load() == 0 && released && totals.answered.load() > 0;
   std::printf("soak: %s\n", ok ? "PASSED" : "FAILED");
