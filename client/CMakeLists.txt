@@ -15,6 +15,11 @@ target_link_libraries(sm4depth_client
 add_library(sm4depth_embedded STATIC embedded_backend.cc)
 target_link_libraries(sm4depth_embedded PUBLIC sm4depth_client sm4depth_service)
 
+# The flag checks and parse-error sentences every binary's CLI11 parser shares (header only).
+add_library(sm4depth_flag_checks INTERFACE)
+target_include_directories(sm4depth_flag_checks INTERFACE ${CMAKE_CURRENT_SOURCE_DIR}/cli)
+target_link_libraries(sm4depth_flag_checks INTERFACE CLI11::CLI11 absl::str_format)
+
 # The sm4depth CLI: offline commands and the streaming commands (in process or --server).
 add_executable(sm4depth
   cli/backend_flags.cc
@@ -29,7 +34,7 @@ add_executable(sm4depth
   cli/stream_commands.cc
   cli/weights_flags.cc)
 target_link_libraries(sm4depth PRIVATE sm4depth_embedded sm4depth_core opencv_videoio sm4depth_process_allocator
-                      CLI11::CLI11 absl::strings absl::str_format nlohmann_json::nlohmann_json)
+                      sm4depth_flag_checks absl::strings nlohmann_json::nlohmann_json)
 
 # The frei0r filter (FFmpeg -vf frei0r, MLT frei0r.sm4depth): build/lib/frei0r-1/sm4depth.so.
 # Only the f0r_* entry points are exported; everything else stays inside the module.

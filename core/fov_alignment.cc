@@ -66,7 +66,12 @@ absl::StatusOr<FovAlignment> ComputeFovAlignment(int image_width, int image_heig
   const double win_h_real = k.fy * 2.0 * std::tan(kCanonicalFovY / 2.0);
   // Bound before converting to integers: a window beyond the pixel limit is refused anyway.
   const double limit = std::sqrt(static_cast<double>(max_pixels)) * 64.0 + 1e6;
-  if (win_w_real > limit || win_h_real > limit || std::abs(cx) > limit || std::abs(cy) > limit) {
+  if (std::abs(cx) > limit || std::abs(cy) > limit) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "principal point (", cx, ", ", cy, ") lies far outside the ", image_width, "x",
+        image_height, " image (are cx/cy in pixels of the sent image?)"));
+  }
+  if (win_w_real > limit || win_h_real > limit) {
     return absl::InvalidArgumentError(absl::StrCat(
         "intrinsics fx=", k.fx, " fy=", k.fy, " give a field-of-view window far beyond the ",
         max_pixels, "-pixel limit (are fx/fy in pixels of the sent image?)"));

@@ -33,4 +33,5 @@ if(SM4DEPTH_BUILD_TESTS)
 endif()
 
 add_executable(sm4depth-server server_main.cc)
-target_link_libraries(sm4depth-server PRIVATE sm4depth_service CLI11::CLI11 sm4depth_process_allocator)
+target_link_libraries(sm4depth-server
+  PRIVATE sm4depth_service sm4depth_flag_checks sm4depth_process_allocator)

@@ -14,6 +14,7 @@
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "depth_server.h"
+#include "flag_checks.h"
 #include "spdlog/pattern_formatter.h"
 #include "spdlog/sinks/stdout_sinks.h"
 #include "spdlog/spdlog.h"
@@ -233,7 +234,8 @@ int main(int argc, char** argv) {
               << "; the keys are the flags without '--' (max-batch-size = 4), no [sections]\n";
     return 2;
   } catch (const CLI::ParseError& e) {
-    std::cerr << "sm4depth-server: " << e.what() << " (see --help)\n";
+    std::cerr << "sm4depth-server: " << sm4depth::cli::FlagErrorMessage(app, e)
+              << " (see --help)\n";
     return 2;
   }
   ConfigureLogging(log_format);

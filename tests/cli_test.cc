@@ -210,6 +210,11 @@ TEST(CliErrors, NumericFlagsSayWhatTheyTakeAndWhatTheyGot) {
                  "--connect-timeout: must be a number > 0, got '-3'");
   ExpectBadInput("stereo --sbs 0 --sgbm-block x", "--sgbm-block: must be a whole number >= 1");
   ExpectBadInput("health 127.0.0.1:1 --timeout 0", "--timeout: must be a number > 0, got '0'");
+  // CLI11's own sentences, said plainly: a flag given twice, a value of the wrong type.
+  ExpectBadInput(video + " --fx 10",
+                 "--fx is given 2 times; give it once (see sm4depth video --help)");
+  ExpectBadInput("infer --image a.png --image b.png", "--image is given 2 times; give it once");
+  ExpectBadInput(video + " --cx abc --cy 3", "--cx: must be a number, got 'abc'");
   for (const char* flag : {"--stride 0", "--max-frames abc", "--threads -2"}) {
     Result r = RunCli(video + " " + flag);
     EXPECT_EQ(r.output.find("0.000000"), std::string::npos) << r.output;

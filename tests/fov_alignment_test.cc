@@ -156,6 +156,12 @@ TEST(FovAlignment, RefusesBadIntrinsicsBeforeAllocating) {
   // Principal point far outside the image.
   auto outside = ComputeFovAlignment(640, 480, Intrinsics(500, 500, 1e5, 240.0));
   EXPECT_EQ(outside.status().code(), absl::StatusCode::kInvalidArgument);
+  // So far outside that the window's arithmetic is bounded: the principal point is named, not
+  // the focal lengths.
+  auto far = ComputeFovAlignment(640, 480, Intrinsics(500, 500, 1e9, 240.0));
+  EXPECT_EQ(far.status().message(),
+            "principal point (1e+09, 240) lies far outside the 640x480 image (are cx/cy in "
+            "pixels of the sent image?)");
   EXPECT_EQ(ComputeFovAlignment(0, 480, Intrinsics(500, 500)).status().code(),
             absl::StatusCode::kInvalidArgument);
 }

@@ -810,6 +810,22 @@ TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
     EXPECT_EQ(out, "sm4depth-server: --config " + dir +
                        "/absent.toml: cannot read it (No such file or directory)\n");
   }
+  {
+    // CLI11's own sentences, said plainly: a flag given twice, a value of the wrong type.
+    std::string out;
+    EXPECT_EQ(RunCommand(BinaryDir() + "/sm4depth-server --random-weights tiny --listen "
+                         "127.0.0.1:0 --listen 127.0.0.1:1",
+                         &out),
+              2);
+    EXPECT_EQ(out, "sm4depth-server: --listen is given 2 times; give it once (see --help)\n");
+    out.clear();
+    EXPECT_EQ(RunCommand(BinaryDir() + "/sm4depth-server --random-weights tiny --listen "
+                         "127.0.0.1:0 --max-batch-size abc",
+                         &out),
+              2);
+    EXPECT_EQ(out, "sm4depth-server: --max-batch-size: must be a whole number, got 'abc' (see "
+                   "--help)\n");
+  }
   for (const std::string metrics : {"127.0.0.1:50123", "0.0.0.0:50123"}) {
     // The same port twice: said before anything listens, not after gRPC has started.
     std::string out;

@@ -437,7 +437,11 @@ TEST(StreamingCommands, BadArgumentsAndInputsGiveOneLineAndTheirExitCode) {
       {v + " --fx 500 --fy 500 --server 127.0.0.1:1 --random-weights tiny" + out, 2, "excludes"},
       {v + " --fx 500 --fy 500 --server nonsense --connect-timeout 1" + out, 2, "HOST:PORT"},
       {v + " --fx 500 --fy 500 --random-weights huge07" + out, 2, "huge07"},
-      {v + " --fx 500 --fy 500 --start 100000 --random-weights tiny" + out, 2, "no frames"},
+      {v + " --fx 500 --fy 500 --start 100000 --random-weights tiny" + out, 2,
+       kVideo + ": --start 100000 is past its end (it has 795 frames, numbered from 0)"},
+      {"stereo --sbs " + kVideo + " --calib " + kData + "/stereo_calib.xml --start 900 "
+           "--random-weights tiny" + out,
+       2, kVideo + ": --start 900 is past its end (it has 795 frames, numbered from 0)"},
       {"image /nonexistent.png --fx 5 --fy 5 --random-weights tiny" + out, 2, "cannot read"},
       {"video 7 --fx 500 --fy 500 --random-weights tiny" + out, 2, "cannot open camera 7"},
       {"stereo --left " + dir + "/x%s.png --right " + dir + "/y%d.png --calib " + kData +

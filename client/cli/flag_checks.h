@@ -19,6 +19,7 @@
 #include <cstdlib>
 #include <limits>
 #include <string>
+#include <vector>
 
 #include "absl/strings/str_format.h"
 
@@ -83,6 +84,40 @@ inline CLI::Validator NumberIn(double min, double max) {
         double v = 0;
         return flag_checks_internal::ParseNumber(s, &v) && v >= min && v <= max;
       });
+}
+
+// CLI11's own parse errors, said plainly where it has a poor sentence for them (the rest are
+// kept as they are):
+//   "--fx: At Most 1 required but received 2"      -> "--fx is given 2 times; give it once"
+//   "Could not convert: --max-batch-size = abc"    -> "--max-batch-size: must be a whole
+//                                                      number, got 'abc'"
+// `app` is the parsed program: an option is looked up in it and its subcommands for its type.
+inline std::string FlagErrorMessage(const CLI::App& app, const CLI::ParseError& e) {
+  const std::string what = e.what();
+  const std::string at_most = ": At Most 1 required but received ";
+  if (const size_t at = what.find(at_most); at != std::string::npos) {
+    return absl::StrFormat("%s is given %s times; give it once", what.substr(0, at),
+                           what.substr(at + at_most.size()));
+  }
+  const std::string convert = "Could not convert: ";
+  if (const size_t eq = what.find(" = "); what.rfind(convert, 0) == 0 && eq != std::string::npos) {
+    const std::string name = what.substr(convert.size(), eq - convert.size());
+    const std::string value = what.substr(eq + 3);
+    const CLI::Option* option = nullptr;
+    std::vector<const CLI::App*> apps = {&app};
+    for (size_t i = 0; i < apps.size() && option == nullptr; ++i) {
+      option = apps[i]->get_option_no_throw(name);
+      for (const CLI::App* sub : apps[i]->get_subcommands()) apps.push_back(sub);
+    }
+    const std::string type = option != nullptr ? option->get_type_name() : "";
+    const std::string want = type == "INT" || type == "UINT" ? "a whole number"
+                             : type == "FLOAT"               ? "a number"
+                             : type == "BOOLEAN"             ? "true or false"
+                                                             : "";
+    if (!want.empty()) return absl::StrFormat("%s: must be %s, got '%s'", name, want, value);
+    return absl::StrFormat("%s: cannot take '%s'", name, value);
+  }
+  return what;
 }
 
 }  // namespace sm4depth::cli

@@ -14,6 +14,7 @@
 
 #include "bench_command.h"
 #include "exit_codes.h"
+#include "flag_checks.h"
 #include "health_command.h"
 #include "offline_commands.h"
 #include "stream_commands.h"
@@ -82,7 +83,8 @@ int main(int argc, char** argv) {
     // Point at the help of the command whose flags were wrong.
     std::string help = "sm4depth";
     for (const CLI::App* sub : app.get_subcommands()) help += " " + sub->get_name();
-    std::cerr << "sm4depth: " << e.what() << " (see " << help << " --help)\n";
+    std::cerr << "sm4depth: " << sm4depth::cli::FlagErrorMessage(app, e) << " (see " << help
+              << " --help)\n";
     return sm4depth::cli::kExitBadInput;
   }
   for (CLI::App* sub : app.get_subcommands()) {

@@ -45,6 +45,19 @@ double SecondsSince(SteadyClock::time_point t0) {
 
 std::string FrameName(int64_t index) { return absl::StrFormat("%06d", index); }
 
+// A source that gave no frame at all: past its end with --start (saying how many it has), or
+// empty.
+absl::Status NoFrames(const FrameSource& source, int64_t start) {
+  const int64_t count = source.frame_count();
+  if (start > 0 && count >= 0 && start >= count) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        source.name(), ": --start ", start, " is past its end (it has ", count,
+        count == 1 ? " frame" : " frames", ", numbered from 0)"));
+  }
+  return absl::InvalidArgumentError(
+      absl::StrCat(source.name(), ": no frames", start > 0 ? " from --start on" : ""));
+}
+
 // ---- Intrinsics ------------------------------------------------------------------------------
 
 // A mono camera as the frames need it: intrinsics of the frames as sent and, when the
@@ -329,8 +342,7 @@ int RunVideo(const VideoFlags& f) {
   auto first = frames.Next();
   if (!first.ok()) return Fail(first.status());
   if (!first->has_value()) {
-    return Fail(absl::InvalidArgumentError(absl::StrCat(
-        f.input, ": no frames", f.selection.selection.start > 0 ? " from --start on" : "")));
+    return Fail(NoFrames(**source, f.selection.selection.start));
   }
   auto camera = f.intrinsics.Resolve((*first)->image.size());
   if (!camera.ok()) return Fail(camera.status());
@@ -546,6 +558,15 @@ class StereoPairs {
   }
 
   double fps() const { return (sbs_ ? sbs_ : left_)->fps(); }
+  // Why the first Next() gave no pair: the source with the fewer frames says.
+  absl::Status NoFrames(int64_t start) const {
+    const FrameSource* s = sbs_ ? sbs_.get() : left_.get();
+    if (!sbs_ && right_->frame_count() >= 0 &&
+        (left_->frame_count() < 0 || right_->frame_count() < left_->frame_count())) {
+      s = right_.get();
+    }
+    return ::sm4depth::cli::NoFrames(*s, start);
+  }
   int64_t expected() const { return left_frames_->expected(); }
   // After the end: each source that ended before its announced length, and a side that ended
   // before the other (its extra frames have no partner and are not processed).
@@ -585,7 +606,7 @@ int RunStereo(const StereoFlags& f) {
   if (!pairs.ok()) return Fail(pairs.status());
   auto first = pairs->Next();
   if (!first.ok()) return Fail(first.status());
-  if (!first->has_value()) return Fail(absl::InvalidArgumentError("no stereo frames to read"));
+  if (!first->has_value()) return Fail(pairs->NoFrames(f.selection.selection.start));
   const cv::Size eye = (*first)->first.image.size();
   auto calibration = LoadStereoCalibration(f, eye);
   if (!calibration.ok()) return Fail(calibration.status());
