@@ -3,7 +3,6 @@
 #include <CLI/CLI.hpp>
 
 #include <cmath>
-#include <fstream>
 #include <map>
 #include <optional>
 
@@ -15,6 +14,7 @@
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
+#include "sm4depth/readable_file.h"
 
 namespace sm4depth {
 namespace {
@@ -25,10 +25,9 @@ absl::Status Bad(const std::string& path, const std::string& why) {
 
 // Opens an OpenCV FileStorage file; FileStorage throws on malformed text.
 absl::StatusOr<cv::FileStorage> OpenStorage(const std::string& path) {
-  // Checked here: FileStorage would also print its own error line for a missing file.
-  if (!std::ifstream(path).good()) {
-    return absl::NotFoundError(absl::StrCat("cannot read calibration ", path, ": no such file"));
-  }
+  // Checked here: FileStorage would also print its own error line for a missing file, and
+  // says only "(buf)" for a directory.
+  if (absl::Status st = CheckReadableFile(path, "calibration"); !st.ok()) return st;
   try {
     cv::FileStorage fs(path, cv::FileStorage::READ);
     if (!fs.isOpened()) {
@@ -210,6 +209,7 @@ absl::StatusOr<StereoCalibration> ReadStereoCalibration(const std::string& intri
 }
 
 absl::StatusOr<StereoCalibration> ReadZedCalibration(const std::string& path, cv::Size eye) {
+  if (absl::Status st = CheckReadableFile(path, "ZED calibration"); !st.ok()) return st;
   std::vector<CLI::ConfigItem> items;
   try {
     items = CLI::ConfigINI().from_file(path);

@@ -8,6 +8,7 @@ add_library(sm4depth_imaging STATIC
   image_decode.cc
   model_input.cc
   point_cloud.cc
+  readable_file.cc
   video_stabilizer.cc
 )
 target_include_directories(sm4depth_imaging PUBLIC ${PROJECT_SOURCE_DIR}/include)

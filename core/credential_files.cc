@@ -1,26 +1,20 @@
 #include "sm4depth/credential_files.h"
 
-#include <fstream>
-#include <sstream>
 
 #include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
+#include "sm4depth/readable_file.h"
 
 namespace sm4depth {
 namespace {
 
 absl::StatusOr<std::string> ReadSmallFile(const std::string& path, absl::string_view flag) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) return absl::InvalidArgumentError(absl::StrCat(flag, " ", path, ": cannot be read"));
-  std::ostringstream s;
-  s << in.rdbuf();
-  std::string text = s.str();
-  if (text.size() > (1 << 20)) {
-    return absl::InvalidArgumentError(absl::StrCat(flag, " ", path, ": larger than 1 MiB"));
-  }
-  return text;
+  // "cannot read --tls-ca PATH: Is a directory"
+  auto text = ReadWholeFile(path, 1 << 20, flag);
+  if (!text.ok()) return absl::InvalidArgumentError(text.status().message());
+  return *text;
 }
 
 }  // namespace

@@ -3,7 +3,6 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
-#include <fstream>
 #include <vector>
 
 #include <opencv2/core.hpp>
@@ -24,6 +23,7 @@
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_replace.h"
 #include "sm4depth/atomic_file.h"
+#include "sm4depth/readable_file.h"
 
 namespace sm4depth {
 
@@ -347,10 +347,9 @@ absl::Status WriteDepthFile(const std::string& path, const cv::Mat& depth_m) {
 absl::StatusOr<cv::Mat> ReadDepthFile(const std::string& path) {
   const std::string ext = Extension(path);
   if (ext == ".exr") {
-    std::ifstream f(path, std::ios::binary);
-    if (!f) return absl::NotFoundError(absl::StrCat("cannot read ", path));
-    std::string bytes((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
-    return DecodeExr(path, bytes);
+    auto bytes = ReadWholeFile(path, kMaxImageFileBytes, "depth file");
+    if (!bytes.ok()) return bytes.status();
+    return DecodeExr(path, *bytes);
   }
   cv::Mat m = cv::imread(path, cv::IMREAD_UNCHANGED);
   if (m.empty()) return absl::NotFoundError(absl::StrCat("cannot read ", path));

@@ -2,13 +2,13 @@
 
 #include <cerrno>
 #include <cstring>
-#include <fstream>
 #include <vector>
 
 #include <opencv2/imgcodecs.hpp>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/escaping.h"
+#include "sm4depth/readable_file.h"
 
 namespace sm4depth {
 namespace {
@@ -208,13 +208,9 @@ absl::StatusOr<cv::Mat> DecodeImage(absl::string_view bytes, int64_t max_pixels,
 }
 
 absl::StatusOr<cv::Mat> ReadImageFile(const std::string& path, int64_t max_pixels) {
-  std::ifstream f(path, std::ios::binary);
-  if (!f) {
-    std::string msg = absl::StrCat("cannot read image ", path, ": ", std::strerror(errno));
-    return errno == ENOENT ? absl::NotFoundError(msg) : absl::InvalidArgumentError(msg);
-  }
-  std::string bytes((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
-  auto image = DecodeImage(bytes, max_pixels);
+  auto bytes = ReadWholeFile(path, kMaxImageFileBytes, "image");
+  if (!bytes.ok()) return bytes.status();
+  auto image = DecodeImage(*bytes, max_pixels);
   if (!image.ok()) {
     return absl::Status(image.status().code(), absl::StrCat(path, ": ", image.status().message()));
   }

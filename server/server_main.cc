@@ -6,7 +6,6 @@
 #include <unistd.h>
 
 #include <algorithm>
-#include <cerrno>
 #include <csignal>
 #include <cstring>
 #include <iostream>
@@ -20,6 +19,7 @@
 #include "spdlog/spdlog.h"
 #include "sm4depth/depth_model.h"
 #include "sm4depth/process_allocator.h"
+#include "sm4depth/readable_file.h"
 
 namespace {
 
@@ -208,11 +208,12 @@ int main(int argc, char** argv) {
     std::cout << app.version() << "\n";
     return 0;
   } catch (const CLI::FileError&) {
-    // CLI11 says "X was not readable (missing?)" for --config X, and adds "(see --help)" below.
+    // CLI11 says "X was not readable (missing?)" for --config X (also for a directory).
     const std::string file = config_file();
-    const int err = ::access(file.c_str(), R_OK) == 0 ? 0 : errno;
-    std::cerr << "sm4depth-server: --config " << file << ": cannot read it"
-              << (err != 0 ? absl::StrCat(" (", std::strerror(err), ")") : "") << "\n";
+    const absl::Status readable = sm4depth::CheckReadableFile(file, "--config");
+    std::cerr << "sm4depth-server: "
+              << (readable.ok() ? absl::StrCat("cannot read --config ", file) : readable.message())
+              << "\n";
     return 2;
   } catch (const CLI::ConfigError& e) {
     // CLI11 says "INI was not able to parse max_batch_size" for a key that is no flag, and

@@ -160,6 +160,8 @@ TEST(CliErrors, EveryBadArgumentOrInputIsOneLineAndExitCodeTwo) {
                  "neither JPEG nor PNG");
   ExpectBadInput("infer --random-weights tiny --image " + Tmp() + "/none.png --fx 9 --fy 9" + out,
                  "cannot read image");
+  ExpectBadInput("infer --random-weights tiny --image " + Tmp() + " --fx 9 --fy 9" + out,
+                 "cannot read image " + Tmp() + ": Is a directory");
   ExpectBadInput("infer --random-weights tiny" + img + " --fx 0 --fy 1000" + out,
                  "focal lengths must be positive");
   ExpectBadInput("infer --random-weights tiny" + img + " --fx nan --fy 1000" + out,

@@ -153,8 +153,12 @@ TEST(Security, PlainTextOnlyOnLoopbackOrWithInsecureAndTokensOnlyWithTls) {
   EXPECT_TRUE(absl::StrContains(server::DepthServer::Start(t).status().message(), "swapped"));
   t = TlsOptions(certs);
   t.security.tls_cert = certs + "/missing.pem";
-  EXPECT_TRUE(
-      absl::StrContains(server::DepthServer::Start(t).status().message(), "cannot be read"));
+  EXPECT_EQ(server::DepthServer::Start(t).status().message(),
+            "cannot read --tls-cert " + certs + "/missing.pem: No such file or directory");
+  t = TlsOptions(certs);
+  t.security.tls_cert = certs;  // a directory
+  EXPECT_EQ(server::DepthServer::Start(t).status().message(),
+            "cannot read --tls-cert " + certs + ": Is a directory");
 
   EXPECT_TRUE(server::IsLoopbackListenAddress("127.0.0.1:50051"));
   EXPECT_TRUE(server::IsLoopbackListenAddress("[::1]:50051"));

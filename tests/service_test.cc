@@ -807,8 +807,13 @@ TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
                              "/absent.toml",
                          &out),
               2);
-    EXPECT_EQ(out, "sm4depth-server: --config " + dir +
-                       "/absent.toml: cannot read it (No such file or directory)\n");
+    EXPECT_EQ(out, "sm4depth-server: cannot read --config " + dir +
+                       "/absent.toml: No such file or directory\n");
+    out.clear();
+    EXPECT_EQ(RunCommand(BinaryDir() + "/sm4depth-server --listen 127.0.0.1:0 --config " + dir,
+                         &out),
+              2);
+    EXPECT_EQ(out, "sm4depth-server: cannot read --config " + dir + ": Is a directory\n");
   }
   {
     // CLI11's own sentences, said plainly: a flag given twice, a value of the wrong type.

@@ -443,6 +443,11 @@ TEST(StreamingCommands, BadArgumentsAndInputsGiveOneLineAndTheirExitCode) {
            "--random-weights tiny" + out,
        2, kVideo + ": --start 900 is past its end (it has 795 frames, numbered from 0)"},
       {"image /nonexistent.png --fx 5 --fy 5 --random-weights tiny" + out, 2, "cannot read"},
+      // A directory given for a file is one line, not an abort (std::ifstream opens it).
+      {"image " + dir + " --fx 5 --fy 5 --random-weights tiny" + out, 2,
+       "cannot read image " + dir + ": Is a directory"},
+      {v + " --calib " + dir + " --random-weights tiny" + out, 2,
+       "cannot read calibration " + dir + ": Is a directory"},
       {"video 7 --fx 500 --fy 500 --random-weights tiny" + out, 2, "cannot open camera 7"},
       {"stereo --left " + dir + "/x%s.png --right " + dir + "/y%d.png --calib " + kData +
            "/intrinsics.yml --random-weights tiny" + out,

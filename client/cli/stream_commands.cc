@@ -4,7 +4,6 @@
 #include <chrono>
 #include <cmath>
 #include <condition_variable>
-#include <fstream>
 #include <iostream>
 #include <map>
 #include <mutex>
@@ -32,6 +31,7 @@
 #include "sm4depth/calibration.h"
 #include "sm4depth/depth_encoding.h"
 #include "sm4depth/image_decode.h"
+#include "sm4depth/readable_file.h"
 #include "sm4depth/stereo.h"
 
 namespace sm4depth::cli {
@@ -411,8 +411,7 @@ int RunImage(const ImageFlags& f) {
   std::vector<std::string> names;
   std::set<std::string> seen;
   for (const std::string& path : f.images) {
-    std::ifstream probe(path, std::ios::binary);
-    if (!probe) return Fail(absl::NotFoundError(absl::StrCat("image ", path, ": cannot read it")));
+    if (absl::Status st = CheckReadableFile(path, "image"); !st.ok()) return Fail(st);
     names.push_back(Stem(path));
     if (!seen.insert(names.back()).second) {
       return Fail(absl::InvalidArgumentError(absl::StrCat(

@@ -9,6 +9,10 @@ namespace sm4depth {
 // Default limit on decoded and aligned pixels per frame (an 8K frame has 33 M).
 inline constexpr int64_t kDefaultMaxFramePixels = 40'000'000;
 
+// Image and depth files larger than this are refused before they are read (40 M pixels of
+// uncompressed 16-bit RGBA PNG are 320 MB).
+inline constexpr int64_t kMaxImageFileBytes = int64_t{1} << 30;
+
 // Default gRPC message limit, both ways, for the server and the client library alike. A 4K
 // float32 depth map is 33.2 MB; 64 MiB leaves room for it and for a 4K raw frame.
 inline constexpr int64_t kDefaultMaxMessageBytes = 64 << 20;
