@@ -7,9 +7,12 @@
 
 #include <dirent.h>
 #include <fcntl.h>
+#include <netinet/in.h>
 #include <signal.h>
 #include <spawn.h>
+#include <sys/socket.h>
 #include <sys/wait.h>
+#include <unistd.h>
 
 #include <regex>
 
@@ -286,6 +289,69 @@ TEST(VideoCommand, AVideoCutOffPartWayIsProcessedToItsEndWithOneWarning) {
   EXPECT_EQ(r.code, 0) << r.output;
   EXPECT_EQ(ReadCsv(dir + "/whole/f.csv").size(), 6u);
   EXPECT_EQ(r.output.find("warning"), std::string::npos) << r.output;
+}
+
+// A free TCP port on loopback (bound and released: the one who binds it next is the test).
+int FreeLoopbackPort() {
+  const int fd = ::socket(AF_INET, SOCK_STREAM, 0);
+  sockaddr_in a{};
+  a.sin_family = AF_INET;
+  a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  socklen_t len = sizeof(a);
+  int port = 0;
+  if (::bind(fd, reinterpret_cast<sockaddr*>(&a), sizeof(a)) == 0 &&
+      ::getsockname(fd, reinterpret_cast<sockaddr*>(&a), &len) == 0) {
+    port = ntohs(a.sin_port);
+  }
+  ::close(fd);
+  return port;
+}
+
+// A network stream (here FFmpeg pushing vtest.avi over TCP, as a camera or encoder would):
+// its frames give the depth the file's frames give, in order; one that cannot be opened is one
+// line and exit 1 within the stream timeout, and a URL's password is never shown.
+TEST(VideoCommand, ReadsANetworkStreamAsItReadsTheFile) {
+  REQUIRE_VTEST();
+  if (RunCommand("command -v ffmpeg", nullptr) != 0) GTEST_SKIP() << "ffmpeg is not installed";
+  const std::string dir = testing::MakeTempDir("video-stream");
+  const int port = FreeLoopbackPort();
+  ASSERT_GT(port, 0);
+  const std::string url = "tcp://127.0.0.1:" + std::to_string(port);
+  const std::string outputs = " --fx 700 --fy 700 --random-weights tiny --max-frames 6 --depth-exr";
+  // sm4depth listens (FFmpeg's tcp ?listen=1); the sender retries until it is there (and stops
+  // when it has sent it all, or sm4depth has finished: it closes after its 6 frames).
+  std::string out;
+  const int rc = RunCommand(
+      "(" + Cli() + " video '" + url + "?listen=1'" + outputs + " --out " + dir +
+          "/stream --frames-csv " + dir + "/stream/f.csv > " + dir + "/stream.log 2>&1; echo $? > " +
+          dir + "/stream.rc) & for i in $(seq 100); do [ -e " + dir + "/stream.rc ] && break; "
+          "ffmpeg -nostdin -hide_banner -loglevel error -i " + kVideo + " -t 2 -c copy -f "
+          "matroska " + url + " 2>/dev/null && break; sleep 0.1; done; wait",
+      &out);
+  ASSERT_EQ(rc, 0) << out;
+  EXPECT_EQ(testing::ReadFileBytes(dir + "/stream.rc"), "0\n")
+      << testing::ReadFileBytes(dir + "/stream.log");
+  Result r = RunCli("video " + kVideo + outputs + " --out " + dir + "/file");
+  ASSERT_EQ(r.code, 0) << r.output;
+  auto csv = ReadCsv(dir + "/stream/f.csv");
+  ASSERT_EQ(csv.size(), 7u) << testing::ReadFileBytes(dir + "/stream.log");
+  for (int i = 0; i < 6; ++i) {
+    EXPECT_EQ(csv[i + 1][0], std::to_string(i)) << "in order";
+    EXPECT_EQ(csv[i + 1][3], "ok");
+    char name[32];
+    std::snprintf(name, sizeof(name), "/depth/%06d.exr", i);
+    auto a = ReadDepthFile(dir + "/stream" + name), b = ReadDepthFile(dir + "/file" + name);
+    ASSERT_TRUE(a.ok() && b.ok()) << name;
+    EXPECT_LE(testing::CompareRelative(*a, Floats(*b)).mean, 1e-5) << name;
+  }
+  // Nothing there: refused at once, one line, exit 1 (as for a server that cannot be reached).
+  r = RunCli("video 'rtsp://viewer:s3cret@127.0.0.1:" + std::to_string(FreeLoopbackPort()) +
+             "/live'" + outputs + " --out " + dir + "/none");
+  EXPECT_EQ(r.code, 1) << r.output;
+  EXPECT_NE(r.output.find("cannot open stream rtsp://viewer:***@127.0.0.1:"), std::string::npos)
+      << r.output;
+  EXPECT_EQ(r.output.find("s3cret"), std::string::npos) << r.output;
+  EXPECT_EQ(std::count(r.output.begin(), r.output.end(), '\n'), 1) << r.output;
 }
 
 // An image sequence stops at the first missing number, as FFmpeg's does; when files follow the

@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <vector>
 
 #include <opencv2/videoio.hpp>
 
@@ -17,6 +18,30 @@
 
 namespace sm4depth::cli {
 namespace {
+
+// "rtsp://user:secret@camera/stream" -> "rtsp://user:***@camera/stream": messages, progress
+// lines and CSV files never show a stream's password.
+std::string WithoutPassword(const std::string& url) {
+  const size_t scheme = url.find("://");
+  if (scheme == std::string::npos) return url;
+  const size_t host = scheme + 3;
+  const size_t at = url.find('@', host);
+  const size_t slash = url.find('/', host);
+  if (at == std::string::npos || (slash != std::string::npos && slash < at)) return url;
+  const size_t colon = url.find(':', host);
+  if (colon == std::string::npos || colon > at) return url;
+  return url.substr(0, colon + 1) + "***" + url.substr(at);
+}
+
+// SCHEME://... with a scheme of letters, digits, '+', '-', '.' (RFC 3986), starting with a
+// letter.
+bool IsUrl(const std::string& spec) {
+  const size_t scheme = spec.find("://");
+  if (scheme == std::string::npos || scheme == 0 || !absl::ascii_isalpha(spec[0])) return false;
+  return std::all_of(spec.begin(), spec.begin() + static_cast<std::ptrdiff_t>(scheme), [](char c) {
+    return absl::ascii_isalnum(c) || c == '+' || c == '-' || c == '.';
+  });
+}
 
 bool Exists(const std::string& path) {
   struct stat st;
@@ -45,6 +70,35 @@ class VideoSource : public FrameSource {
     s->fps_ = s->cap_.get(cv::CAP_PROP_FPS);
     const double n = s->cap_.get(cv::CAP_PROP_FRAME_COUNT);
     s->count_ = n > 0 ? static_cast<int64_t>(n) : -1;
+    return std::unique_ptr<FrameSource>(std::move(s));
+  }
+
+  // A network stream: live (its own clock, no announced length) unless it announces a frame
+  // count, as a video file served over HTTP does.
+  // TRAP: FFmpeg's default for a stream that does not answer is to wait without end (an RTSP
+  // camera that is off, a TCP port nobody sends to); OpenCV's open and read timeouts bound it.
+  static absl::StatusOr<std::unique_ptr<FrameSource>> OpenStream(const std::string& url) {
+    auto s = std::unique_ptr<VideoSource>(new VideoSource());
+    s->name_ = WithoutPassword(url);
+    const std::vector<int> params = {cv::CAP_PROP_OPEN_TIMEOUT_MSEC, kStreamTimeoutMs,
+                                     cv::CAP_PROP_READ_TIMEOUT_MSEC, kStreamTimeoutMs};
+    try {
+      s->cap_.open(url, cv::CAP_FFMPEG, params);
+    } catch (const cv::Exception&) {
+    }
+    if (!s->cap_.isOpened()) {
+      // Unavailable (exit 1, as for a server that cannot be reached): OpenCV does not say
+      // why, and a camera that is off now may answer later.
+      return absl::UnavailableError(absl::StrFormat(
+          "cannot open stream %s: FFmpeg could not read it within %d s (unreachable, refused, "
+          "or not a stream it knows)",
+          s->name_, kStreamTimeoutMs / 1000));
+    }
+    s->fps_ = s->cap_.get(cv::CAP_PROP_FPS);
+    const double n = s->cap_.get(cv::CAP_PROP_FRAME_COUNT);
+    s->count_ = n > 0 ? static_cast<int64_t>(n) : -1;
+    s->live_ = s->count_ < 0;
+    s->start_ = std::chrono::steady_clock::now();
     return std::unique_ptr<FrameSource>(std::move(s));
   }
 
@@ -218,6 +272,7 @@ absl::StatusOr<std::unique_ptr<FrameSource>> FrameSource::Open(const std::string
       absl::SimpleAtoi(spec, &camera)) {
     return VideoSource::OpenCamera(camera);
   }
+  if (IsUrl(spec)) return VideoSource::OpenStream(spec);
   if (absl::StrContains(spec, '%')) return ImageSource::OpenSequence(spec);
   const std::string lower = absl::AsciiStrToLower(spec);
   if (absl::EndsWith(lower, ".jpg") || absl::EndsWith(lower, ".jpeg") ||

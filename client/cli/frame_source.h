@@ -1,6 +1,7 @@
 // Where the streaming commands read frames: video files (anything OpenCV's FFmpeg backend
-// opens), cameras (a device index), still images (JPEG/PNG, through the project's one decode
-// path) and image sequences (a printf pattern such as left%02d.jpg).
+// opens), network streams (a URL FFmpeg opens: rtsp://, http://, tcp://, udp://, srt://...),
+// cameras (a device index), still images (JPEG/PNG, through the project's one decode path) and
+// image sequences (a printf pattern such as left%02d.jpg).
 #ifndef SM4DEPTH_CLIENT_CLI_FRAME_SOURCE_H_
 #define SM4DEPTH_CLIENT_CLI_FRAME_SOURCE_H_
 
@@ -23,9 +24,13 @@ struct SourceFrame {
 
 class FrameSource {
  public:
-  // By the spec's form: all digits, a camera; with '%', an image sequence; .jpg/.jpeg/.png, one
-  // still; anything else, a video file. Errors (exit 2): missing, unreadable, not a video.
+  // By the spec's form: all digits, a camera; SCHEME://..., a network stream; with '%', an
+  // image sequence; .jpg/.jpeg/.png, one still; anything else, a video file. Errors (exit 2):
+  // missing, unreadable, not a video; a stream that does not open within kStreamTimeoutMs.
   static absl::StatusOr<std::unique_ptr<FrameSource>> Open(const std::string& spec);
+  // How long a network stream may take to open, and to deliver its next frame before it is
+  // taken as ended.
+  static constexpr int kStreamTimeoutMs = 10'000;
   virtual ~FrameSource() = default;
 
   // The next frame, or nullopt at the end.
@@ -33,11 +38,12 @@ class FrameSource {
   // Passes over n frames (without decoding where the source allows).
   virtual void Skip(int64_t n) = 0;
   virtual double fps() const = 0;            // 0 when unknown
-  virtual int64_t frame_count() const = 0;   // -1 when unknown (cameras)
+  virtual int64_t frame_count() const = 0;   // -1 when unknown (cameras, live streams)
   virtual bool live() const { return false; }
   // Once Read() has given the end: why it came before the length the file announces (a video
   // truncated or damaged past some frame), or "" when it did not.
   virtual std::string EndedEarly() const { return ""; }
+  // The spec as messages show it (a URL's password replaced by ***).
   const std::string& name() const { return name_; }
 
  protected:

@@ -369,7 +369,7 @@ int RunVideo(const VideoFlags& f) {
     }
     if (!frame) return std::optional<FrameToSend>();
     if (frame->image.size() != camera->map_x.size() && !camera->map_x.empty()) {
-      return absl::InvalidArgumentError(absl::StrCat(f.input, ": frame ", frame->index,
+      return absl::InvalidArgumentError(absl::StrCat((*source)->name(), ": frame ", frame->index,
                                                      " changes size"));
     }
     FrameToSend s;
