@@ -65,6 +65,7 @@ add_library(fuzz_imaging STATIC
   ${SM4DEPTH_ROOT}/core/fov_alignment.cc
   ${SM4DEPTH_ROOT}/core/image_decode.cc
   ${SM4DEPTH_ROOT}/core/model_input.cc
+  ${SM4DEPTH_ROOT}/core/readable_file.cc
   ${SM4DEPTH_ROOT}/core/video_stabilizer.cc
 )
 target_include_directories(fuzz_imaging PUBLIC ${SM4DEPTH_ROOT}/include)
