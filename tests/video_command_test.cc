@@ -307,10 +307,10 @@ int FreeLoopbackPort() {
   return port;
 }
 
-// A network stream (here FFmpeg pushing vtest.avi over TCP, as a camera or encoder would):
-// its frames give the depth the file's frames give, in order; one that cannot be opened is one
+// A network stream (here FFmpeg pushing vtest.avi over TCP, as a camera or encoder would) and
+// a video piped to standard input: their frames give the depth the file's frames give, in order; one that cannot be opened is one
 // line and exit 1 within the stream timeout, and a URL's password is never shown.
-TEST(VideoCommand, ReadsANetworkStreamAsItReadsTheFile) {
+TEST(VideoCommand, ReadsANetworkStreamOrStandardInputAsItReadsTheFile) {
   REQUIRE_VTEST();
   if (RunCommand("command -v ffmpeg", nullptr) != 0) GTEST_SKIP() << "ffmpeg is not installed";
   const std::string dir = testing::MakeTempDir("video-stream");
@@ -344,6 +344,28 @@ TEST(VideoCommand, ReadsANetworkStreamAsItReadsTheFile) {
     ASSERT_TRUE(a.ok() && b.ok()) << name;
     EXPECT_LE(testing::CompareRelative(*a, Floats(*b)).mean, 1e-5) << name;
   }
+  // "-": a video piped in (ffmpeg ... -f matroska - | sm4depth video - ...), the same frames.
+  out.clear();
+  ASSERT_EQ(RunCommand("ffmpeg -nostdin -hide_banner -loglevel error -i " + kVideo +
+                           " -t 2 -c copy -f matroska - 2>/dev/null | " + Cli() + " video -" +
+                           outputs + " --out " + dir + "/piped",
+                       &out),
+            0)
+      << out;
+  for (int i = 0; i < 6; ++i) {
+    char name[32];
+    std::snprintf(name, sizeof(name), "/depth/%06d.exr", i);
+    auto a = ReadDepthFile(dir + "/piped" + name), b = ReadDepthFile(dir + "/file" + name);
+    ASSERT_TRUE(a.ok() && b.ok()) << name;
+    EXPECT_LE(testing::CompareRelative(*a, Floats(*b)).mean, 1e-5) << name;
+  }
+  out.clear();
+  EXPECT_EQ(RunCommand("echo 'not a video' | " + Cli() + " video -" + outputs + " --out " + dir +
+                           "/text",
+                       &out),
+            2);
+  EXPECT_NE(out.find("sm4depth: cannot open video from standard input: "), std::string::npos)
+      << out;
   // Nothing there: refused at once, one line, exit 1 (as for a server that cannot be reached).
   r = RunCli("video 'rtsp://viewer:s3cret@127.0.0.1:" + std::to_string(FreeLoopbackPort()) +
              "/live'" + outputs + " --out " + dir + "/none");

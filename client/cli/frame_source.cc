@@ -74,17 +74,24 @@ class VideoSource : public FrameSource {
   }
 
   // A network stream: live (its own clock, no announced length) unless it announces a frame
-  // count, as a video file served over HTTP does.
+  // count, as a video file served over HTTP does. Standard input ("-", FFmpeg's pipe:0) is a
+  // video piped in: its own timestamps, never live.
   // TRAP: FFmpeg's default for a stream that does not answer is to wait without end (an RTSP
   // camera that is off, a TCP port nobody sends to); OpenCV's open and read timeouts bound it.
   static absl::StatusOr<std::unique_ptr<FrameSource>> OpenStream(const std::string& url) {
     auto s = std::unique_ptr<VideoSource>(new VideoSource());
-    s->name_ = WithoutPassword(url);
+    const bool piped = url == "pipe:0";
+    s->name_ = piped ? "standard input" : WithoutPassword(url);
     const std::vector<int> params = {cv::CAP_PROP_OPEN_TIMEOUT_MSEC, kStreamTimeoutMs,
                                      cv::CAP_PROP_READ_TIMEOUT_MSEC, kStreamTimeoutMs};
     try {
       s->cap_.open(url, cv::CAP_FFMPEG, params);
     } catch (const cv::Exception&) {
+    }
+    if (!s->cap_.isOpened() && piped) {
+      return absl::InvalidArgumentError(
+          "cannot open video from standard input: nothing came within 10 s, or not a video "
+          "FFmpeg can read from a pipe (give a streamable container: matroska, mpegts, nut)");
     }
     if (!s->cap_.isOpened()) {
       // Unavailable (exit 1, as for a server that cannot be reached): OpenCV does not say
@@ -97,7 +104,7 @@ class VideoSource : public FrameSource {
     s->fps_ = s->cap_.get(cv::CAP_PROP_FPS);
     const double n = s->cap_.get(cv::CAP_PROP_FRAME_COUNT);
     s->count_ = n > 0 ? static_cast<int64_t>(n) : -1;
-    s->live_ = s->count_ < 0;
+    s->live_ = s->count_ < 0 && !piped;
     s->start_ = std::chrono::steady_clock::now();
     return std::unique_ptr<FrameSource>(std::move(s));
   }
@@ -273,6 +280,7 @@ absl::StatusOr<std::unique_ptr<FrameSource>> FrameSource::Open(const std::string
     return VideoSource::OpenCamera(camera);
   }
   if (IsUrl(spec)) return VideoSource::OpenStream(spec);
+  if (spec == "-") return VideoSource::OpenStream("pipe:0");
   if (absl::StrContains(spec, '%')) return ImageSource::OpenSequence(spec);
   const std::string lower = absl::AsciiStrToLower(spec);
   if (absl::EndsWith(lower, ".jpg") || absl::EndsWith(lower, ".jpeg") ||

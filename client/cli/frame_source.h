@@ -24,7 +24,8 @@ struct SourceFrame {
 
 class FrameSource {
  public:
-  // By the spec's form: all digits, a camera; SCHEME://..., a network stream; with '%', an
+  // By the spec's form: all digits, a camera; SCHEME://..., a network stream; "-", a video on
+  // standard input; with '%', an
   // image sequence; .jpg/.jpeg/.png, one still; anything else, a video file. Errors (exit 2):
   // missing, unreadable, not a video; a stream that does not open within kStreamTimeoutMs.
   static absl::StatusOr<std::unique_ptr<FrameSource>> Open(const std::string& spec);
