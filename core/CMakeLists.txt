@@ -1,5 +1,7 @@
 # libsm4depth_imaging: FOV alignment, image decoding, depth encodings and files, point clouds.
 # No LibTorch: the client library and the CLI's file outputs use it without the network.
+# TRAP: fuzz/CMakeLists.txt compiles a subset of these sources again (clang, libFuzzer); a new
+# file that those sources call must be listed there too, or only CI's fuzz build fails to link.
 add_library(sm4depth_imaging STATIC
   atomic_file.cc
   credential_files.cc
