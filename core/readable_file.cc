@@ -12,9 +12,14 @@
 namespace sm4depth {
 namespace {
 
+// "cannot read WHAT PATH: WHY" (WHAT left out when empty).
+std::string CannotReadMessage(const std::string& path, absl::string_view what,
+                              absl::string_view why) {
+  return absl::StrCat("cannot read ", what, what.empty() ? "" : " ", path, ": ", why);
+}
+
 absl::Status CannotRead(const std::string& path, absl::string_view what, int err) {
-  const std::string message = absl::StrCat("cannot read ", what, what.empty() ? "" : " ", path,
-                                           ": ", std::strerror(err));
+  const std::string message = CannotReadMessage(path, what, std::strerror(err));
   return err == ENOENT ? absl::NotFoundError(message) : absl::InvalidArgumentError(message);
 }
 
@@ -51,8 +56,7 @@ absl::StatusOr<std::string> ReadWholeFile(const std::string& path, int64_t max_b
     if (static_cast<int64_t>(bytes.size()) + n > max_bytes) {
       ::close(fd);
       return absl::InvalidArgumentError(
-          absl::StrCat("cannot read ", what, what.empty() ? "" : " ", path, ": larger than ",
-                       max_bytes, " bytes"));
+          CannotReadMessage(path, what, absl::StrCat("larger than ", max_bytes, " bytes")));
     }
     bytes.append(buffer, static_cast<size_t>(n));
   }

@@ -307,6 +307,17 @@ int FreeLoopbackPort() {
   return port;
 }
 
+// The first `frames` depth EXRs of two output directories agree (mean relative difference).
+void ExpectSameDepth(const std::string& a_dir, const std::string& b_dir, int frames) {
+  for (int i = 0; i < frames; ++i) {
+    char name[32];
+    std::snprintf(name, sizeof(name), "/depth/%06d.exr", i);
+    auto a = ReadDepthFile(a_dir + name), b = ReadDepthFile(b_dir + name);
+    ASSERT_TRUE(a.ok() && b.ok()) << a_dir << name;
+    EXPECT_LE(testing::CompareRelative(*a, Floats(*b)).mean, 1e-5) << a_dir << name;
+  }
+}
+
 // A network stream (here FFmpeg pushing vtest.avi over TCP, as a camera or encoder would) and
 // a video piped to standard input: their frames give the depth the file's frames give, in order; one that cannot be opened is one
 // line and exit 1 within the stream timeout, and a URL's password is never shown.
@@ -338,12 +349,8 @@ TEST(VideoCommand, ReadsANetworkStreamOrStandardInputAsItReadsTheFile) {
   for (int i = 0; i < 6; ++i) {
     EXPECT_EQ(csv[i + 1][0], std::to_string(i)) << "in order";
     EXPECT_EQ(csv[i + 1][3], "ok");
-    char name[32];
-    std::snprintf(name, sizeof(name), "/depth/%06d.exr", i);
-    auto a = ReadDepthFile(dir + "/stream" + name), b = ReadDepthFile(dir + "/file" + name);
-    ASSERT_TRUE(a.ok() && b.ok()) << name;
-    EXPECT_LE(testing::CompareRelative(*a, Floats(*b)).mean, 1e-5) << name;
   }
+  ExpectSameDepth(dir + "/stream", dir + "/file", 6);
   // "-": a video piped in (ffmpeg ... -f matroska - | sm4depth video - ...), the same frames.
   out.clear();
   ASSERT_EQ(RunCommand("ffmpeg -nostdin -hide_banner -loglevel error -i " + kVideo +
@@ -352,13 +359,7 @@ TEST(VideoCommand, ReadsANetworkStreamOrStandardInputAsItReadsTheFile) {
                        &out),
             0)
       << out;
-  for (int i = 0; i < 6; ++i) {
-    char name[32];
-    std::snprintf(name, sizeof(name), "/depth/%06d.exr", i);
-    auto a = ReadDepthFile(dir + "/piped" + name), b = ReadDepthFile(dir + "/file" + name);
-    ASSERT_TRUE(a.ok() && b.ok()) << name;
-    EXPECT_LE(testing::CompareRelative(*a, Floats(*b)).mean, 1e-5) << name;
-  }
+  ExpectSameDepth(dir + "/piped", dir + "/file", 6);
   out.clear();
   EXPECT_EQ(RunCommand("echo 'not a video' | " + Cli() + " video -" + outputs + " --out " + dir +
                            "/text",

@@ -19,8 +19,8 @@
 namespace sm4depth::cli {
 namespace {
 
-// "rtsp://user:secret@camera/stream" -> "rtsp://user:***@camera/stream": messages, progress
-// lines and CSV files never show a stream's password.
+// "rtsp://user:secret@camera/stream" -> "rtsp://user:***@camera/stream": messages never show
+// a stream's password.
 std::string WithoutPassword(const std::string& url) {
   const size_t scheme = url.find("://");
   if (scheme == std::string::npos) return url;
