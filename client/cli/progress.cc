@@ -20,9 +20,10 @@ std::string Clock(double s) {
 
 }  // namespace
 
-ProgressReporter::ProgressReporter(std::string what, int64_t total)
+ProgressReporter::ProgressReporter(std::string what, int64_t total,
+                                   std::chrono::milliseconds log_period)
     : what_(std::move(what)), total_(total), tty_(::isatty(STDERR_FILENO) == 1),
-      start_(std::chrono::steady_clock::now()), last_(start_) {}
+      log_period_(log_period), start_(std::chrono::steady_clock::now()), last_(start_) {}
 
 std::string ProgressReporter::Line(int64_t done, int64_t failed, double seconds,
                                    bool finished) const {
@@ -45,7 +46,7 @@ std::string ProgressReporter::Line(int64_t done, int64_t failed, double seconds,
 void ProgressReporter::Update(int64_t done, int64_t failed) {
   std::lock_guard<std::mutex> lock(mu_);
   const auto now = std::chrono::steady_clock::now();
-  const auto period = tty_ ? std::chrono::milliseconds(200) : std::chrono::milliseconds(5000);
+  const auto period = tty_ ? std::chrono::milliseconds(200) : log_period_;
   if (now - last_ < period) return;
   last_ = now;
   const double seconds = std::chrono::duration<double>(now - start_).count();
@@ -54,6 +55,8 @@ void ProgressReporter::Update(int64_t done, int64_t failed) {
     drawn_ = true;
   } else {
     std::cerr << Line(done, failed, seconds) << "\n";
+    logged_done_ = done;
+    logged_failed_ = failed;
   }
 }
 
@@ -63,7 +66,7 @@ void ProgressReporter::Finish(int64_t done, int64_t failed) {
       std::chrono::duration<double>(std::chrono::steady_clock::now() - start_).count();
   if (tty_) {
     std::cerr << "\r\033[K" << Line(done, failed, seconds, /*finished=*/true) << "\n";
-  } else if (done > 0) {
+  } else if (done > 0 && (done != logged_done_ || failed != logged_failed_)) {
     std::cerr << Line(done, failed, seconds, /*finished=*/true) << "\n";
   }
 }

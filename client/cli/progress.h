@@ -12,8 +12,10 @@ namespace sm4depth::cli {
 
 class ProgressReporter {
  public:
-  // total: frames expected, or -1 when unknown (cameras).
-  ProgressReporter(std::string what, int64_t total);
+  // total: frames expected, or -1 when unknown (cameras). log_period: how often a plain line is
+  // written when stderr is not a terminal.
+  ProgressReporter(std::string what, int64_t total,
+                   std::chrono::milliseconds log_period = std::chrono::milliseconds(5000));
   void Update(int64_t done, int64_t failed);
   // The final state (a newline after the bar).
   void Finish(int64_t done, int64_t failed);
@@ -25,10 +27,15 @@ class ProgressReporter {
   const std::string what_;
   const int64_t total_;
   const bool tty_;
+  const std::chrono::milliseconds log_period_;
   const std::chrono::steady_clock::time_point start_;
   std::chrono::steady_clock::time_point last_;
   std::mutex mu_;
   bool drawn_ = false;
+  // The counts of the last plain line written: Finish does not repeat it (a log would show the
+  // final line twice when the last update came with the last frame).
+  int64_t logged_done_ = -1;
+  int64_t logged_failed_ = -1;
 };
 
 }  // namespace sm4depth::cli
