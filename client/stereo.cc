@@ -69,6 +69,11 @@ absl::StatusOr<cv::Mat> SgbmDepth(const cv::Mat& left, const cv::Mat& right, dou
     return absl::InvalidArgumentError(
         absl::StrCat("SGBM disparities must be a positive multiple of 16, got ", disparities));
   }
+  if (disparities >= left.cols) {
+    return absl::InvalidArgumentError(absl::StrCat("SGBM disparities (", disparities,
+                                                   ") must be below the image width (",
+                                                   left.cols, ")"));
+  }
   if (o.block_size < 1 || o.block_size % 2 == 0) {
     return absl::InvalidArgumentError(
         absl::StrCat("SGBM block size must be odd, got ", o.block_size));

@@ -6,6 +6,7 @@
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
+#include "sm4depth/atomic_file.h"
 #include "zip_archive.h"
 
 #include <nlohmann/json.hpp>
@@ -424,10 +425,11 @@ absl::Status WriteSafetensors(const StateDict& dict, const std::string& path,
   }
   // The data section starts 8-byte aligned, as the reference implementation writes it.
   while ((8 + text.size()) % 8 != 0) text.push_back(' ');
-  std::string tmp = path + ".partial";
+  if (absl::Status st = CheckWritable(path); !st.ok()) return st;
+  const std::string tmp = TemporaryPathFor(path);
   {
     std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
-    if (!f) return absl::InvalidArgumentError(absl::StrCat("cannot write ", tmp));
+    if (!f) return absl::InvalidArgumentError(absl::StrCat("cannot write ", path));
     uint8_t len[8];
     for (int k = 0; k < 8; ++k) len[k] = static_cast<uint8_t>(text.size() >> (8 * k));
     f.write(reinterpret_cast<const char*>(len), 8);
@@ -439,12 +441,12 @@ absl::Status WriteSafetensors(const StateDict& dict, const std::string& path,
       f.write(reinterpret_cast<const char*>(buf.data()), static_cast<std::streamsize>(buf.size()));
     }
     f.flush();
-    if (!f) return absl::InternalError(absl::StrCat("write to ", tmp, " failed (disk full?)"));
+    if (!f) {
+      std::remove(tmp.c_str());
+      return absl::InternalError(absl::StrCat("write to ", path, " failed (disk full?)"));
+    }
   }
-  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
-    return absl::InternalError(absl::StrCat("cannot rename ", tmp, " to ", path));
-  }
-  return absl::OkStatus();
+  return CommitTemporary(tmp, path);
 }
 
 }  // namespace sm4depth

@@ -31,6 +31,7 @@ target_include_directories(checkpoint_loader_test PRIVATE ${PROJECT_SOURCE_DIR}/
 add_dependencies(checkpoint_loader_test sm4depth)
 sm4depth_test(fov_alignment_test fov_alignment_test.cc)
 sm4depth_test(readable_file_test readable_file_test.cc)
+sm4depth_test(atomic_file_test atomic_file_test.cc)
 sm4depth_test(network_test network_test.cc)
 sm4depth_test(precision_test precision_test.cc)
 # White-box: the AVX-512 row kernels (attention softmax, LayerNorm to bf16) against ATen.

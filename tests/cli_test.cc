@@ -2,7 +2,11 @@
 // and a one-line error with exit code 2 for every kind of bad argument or input.
 #include <gtest/gtest.h>
 
+#include <sys/stat.h>
+#include <unistd.h>
+
 #include <algorithm>
+#include <chrono>
 
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
@@ -210,7 +214,12 @@ TEST(CliErrors, NumericFlagsSayWhatTheyTakeAndWhatTheyGot) {
   ExpectBadInput("bench --server 127.0.0.1:1 --fps nan", "--fps: must be a number > 0, got 'nan'");
   ExpectBadInput("video /x.avi --server 127.0.0.1:1 --connect-timeout -3 --fx 9 --fy 9",
                  "--connect-timeout: must be a number > 0, got '-3'");
-  ExpectBadInput("stereo --sbs 0 --sgbm-block x", "--sgbm-block: must be a whole number >= 1");
+  ExpectBadInput("stereo --sbs 0 --sgbm-block x",
+                 "--sgbm-block: must be an odd whole number in 1..255, got 'x'");
+  ExpectBadInput("stereo --sbs 0 --sgbm-block 4",
+                 "--sgbm-block: must be an odd whole number in 1..255, got '4'");
+  ExpectBadInput("stereo --sbs 0 --sgbm-disparities 100",
+                 "--sgbm-disparities: must be 0 or a multiple of 16 up to 4096, got '100'");
   ExpectBadInput("health 127.0.0.1:1 --timeout 0", "--timeout: must be a number > 0, got '0'");
   // CLI11's own sentences, said plainly: a flag given twice, a value of the wrong type.
   ExpectBadInput(video + " --fx 10",
@@ -222,6 +231,73 @@ TEST(CliErrors, NumericFlagsSayWhatTheyTakeAndWhatTheyGot) {
     EXPECT_EQ(r.output.find("0.000000"), std::string::npos) << r.output;
     EXPECT_NE(r.output.find("(see sm4depth video --help)"), std::string::npos) << r.output;
   }
+}
+
+// No output is written over an input or over another output: the check comes before anything
+// runs, and the input is left as it was. (`--frames-csv clip.avi` wrote the CSV over the video;
+// `--mask depth.pfm --out depth.pfm` kept only the mask.)
+TEST(CliErrors, NoOutputOverwritesAnInputOrAnotherOutput) {
+  SM4DEPTH_REQUIRE_FIXTURE(dir);
+  const std::string d = testing::MakeTempDir("cli-distinct");
+  const std::string image = d + "/frame.png";
+  const std::string video = d + "/clip.avi";
+  const std::string bytes = testing::ReadFileBytes(dir + "/aloe_left.png");
+  testing::WriteFileBytes(image, bytes);
+  testing::WriteFileBytes(video, "stands for a video");
+  const std::string infer = "infer --random-weights tiny --image " + image + " --fx 900 --fy 900";
+  ExpectBadInput(infer + " --out " + image,
+                 "--out " + image + " is the input image (--image): writing it would destroy "
+                 "the input");
+  ExpectBadInput(infer + " --out " + d + "/../" + d.substr(d.rfind('/') + 1) + "/frame.png",
+                 "is the input image (--image)");
+  ExpectBadInput(infer + " --out " + d + "/depth.pfm --mask " + d + "/./depth.pfm",
+                 "--mask " + d + "/./depth.pfm is also --out; give each output a file of its own");
+  ExpectBadInput(infer + " --out " + d + "/depth.png --json " + d + "/depth.png",
+                 "--json " + d + "/depth.png is also --out");
+  const std::string stream = " --random-weights tiny --fx 900 --fy 900 --out " + d + "/o";
+  ExpectBadInput("video " + video + stream + " --frames-csv " + video,
+                 "--frames-csv " + video + " is the input video: writing it would destroy");
+  ExpectBadInput("video " + video + stream + " --preview " + d + "/p.mp4 --frames-csv " + d +
+                     "/p.mp4",
+                 "--preview " + d + "/p.mp4 is also --frames-csv");
+  ExpectBadInput("image " + image + stream + " --frames-csv " + image, "is an input image");
+  ExpectBadInput("stereo --sbs " + video + " --calib " + d + "/calib.yml --out " + d +
+                     "/o --frames-csv " + d + "/calib.yml",
+                 "is the calibration (--calib)");
+  ExpectBadInput("bench --server 127.0.0.1:1 --video " + video + " --json " + video,
+                 "--json " + video + " is the input video");
+  EXPECT_EQ(testing::ReadFileBytes(image), bytes);
+  EXPECT_EQ(testing::ReadFileBytes(video), "stands for a video");
+  // A hard link is the same file too.
+  ASSERT_EQ(::link(image.c_str(), (d + "/linked.png").c_str()), 0);
+  ExpectBadInput(infer + " --out " + d + "/linked.png", "is the input image");
+  // Devices may be named by several outputs.
+  Result r = RunCli(infer + " --out " + d + "/depth.pfm --json /dev/null --mask /dev/null");
+  EXPECT_EQ(r.code, 0) << r.output;
+}
+
+// Outputs that are not regular files are written through, not replaced: a link to standard
+// output prints, /dev/null stays a device, and a bench result nobody can write is said before
+// the run waits for a server.
+TEST(CliOutputs, LinksAndDevicesAreWrittenThroughNotReplaced) {
+  SM4DEPTH_REQUIRE_FIXTURE(dir);
+  const std::string d = testing::MakeTempDir("cli-through");
+  const std::string link = d + "/stdout.json";
+  ASSERT_EQ(::symlink("/proc/self/fd/1", link.c_str()), 0);
+  Result r = RunCli("infer --random-weights tiny --image " + dir +
+                    "/aloe_left.png --fx 900 --fy 900 --out " + d + "/depth.pfm --json " + link);
+  ASSERT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find("\"range_domain_probabilities\""), std::string::npos) << r.output;
+  struct stat st;
+  ASSERT_EQ(::lstat(link.c_str(), &st), 0);
+  EXPECT_TRUE(S_ISLNK(st.st_mode)) << "the link was replaced by a file";
+  const auto t0 = std::chrono::steady_clock::now();
+  ExpectBadInput("bench --server 127.0.0.1:1 --connect-timeout 30 --json /proc/sm4depth/b.json",
+                 "cannot write /proc/sm4depth/b.json");
+  EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(20));
+  ExpectBadInput("video /nonexistent.avi --random-weights tiny --fx 9 --fy 9 --out " + d +
+                     "/o --frames-csv " + d,
+                 "cannot write " + d + ": Is a directory");
 }
 
 TEST(CliCheckpoint, ConvertThenInfo) {

@@ -247,5 +247,58 @@ TEST(StereoCommand, SideBySideVideoWithCalibrationFromTheChessboardPairs) {
   EXPECT_NE(bad.find("even width"), std::string::npos) << bad;
 }
 
+// A pair where one side gives no frame names that side (it named the one announcing fewer
+// frames, the good file when the empty one announced none); SGBM settings that cannot work are
+// refused before anything runs; a frame with nothing to compare has empty metrics, not zeros.
+TEST(StereoCommand, AnEmptySideIsNamedAndSgbmSettingsAreCheckedFirst) {
+  const std::string dir = testing::MakeTempDir("stereo-checks");
+  {
+    cv::FileStorage fs(dir + "/calib.yml", cv::FileStorage::WRITE);
+    cv::Mat k = (cv::Mat_<double>(3, 3) << 80, 0, 48, 0, 80, 32, 0, 0, 1);
+    fs << "M1" << k << "D1" << cv::Mat::zeros(1, 5, CV_64F) << "M2" << k << "D2"
+       << cv::Mat::zeros(1, 5, CV_64F) << "R" << cv::Mat::eye(3, 3, CV_64F) << "T"
+       << (cv::Mat_<double>(3, 1) << -0.1, 0, 0);
+  }
+  const std::string grey = dir + "/grey.avi", empty = dir + "/empty.avi";
+  {
+    cv::VideoWriter w(grey, cv::CAP_FFMPEG, cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 2,
+                      cv::Size(96, 64));
+    ASSERT_TRUE(w.isOpened());
+    for (int i = 0; i < 2; ++i) w.write(cv::Mat(64, 96, CV_8UC3, cv::Scalar(128, 128, 128)));
+    cv::VideoWriter e(empty, cv::CAP_FFMPEG, cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 2,
+                      cv::Size(96, 64));
+    ASSERT_TRUE(e.isOpened());
+  }
+  const std::string common = " --calib " + dir + "/calib.yml --random-weights tiny --out " + dir;
+  for (const std::string& pair : {"--left " + grey + " --right " + empty,
+                                  "--left " + empty + " --right " + grey}) {
+    std::string out;
+    EXPECT_EQ(RunCli("stereo " + pair + common + "/e --depth-exr", &out), 2) << out;
+    EXPECT_NE(out.find("sm4depth: " + empty + ": no frames\n"), std::string::npos)
+        << pair << "\n" << out;
+  }
+  std::string out;
+  EXPECT_EQ(RunCli("stereo --left " + grey + " --right " + grey + common +
+                       "/wide --depth-exr --reference sgbm --sgbm-disparities 96",
+                   &out),
+            2)
+      << out;
+  EXPECT_NE(out.find("--sgbm-disparities 96 is not below the frames' width (96)"),
+            std::string::npos)
+      << out;
+  EXPECT_FALSE(std::ifstream(dir + "/wide/depth/000000.exr").good()) << "nothing ran";
+  // Grey on grey: SGBM finds no disparity anywhere.
+  out.clear();
+  ASSERT_EQ(RunCli("stereo --left " + grey + " --right " + grey + common +
+                       "/flat --depth-exr --reference sgbm",
+                   &out),
+            0)
+      << out;
+  const std::vector<std::string> rows = Lines(dir + "/flat/metrics.csv");
+  ASSERT_EQ(rows.size(), 3u);
+  EXPECT_EQ(rows[1], "0,,,,,0.000000");
+  EXPECT_EQ(rows[2], "1,,,,,0.000000");
+}
+
 }  // namespace
 }  // namespace sm4depth

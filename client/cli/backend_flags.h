@@ -11,6 +11,7 @@
 
 #include "absl/status/statusor.h"
 #include "sm4depth/client.h"
+#include "flag_checks.h"
 #include "weights_flags.h"
 
 namespace sm4depth::cli {
@@ -42,6 +43,12 @@ struct BackendFlags {
   void Add(CLI::App* cmd);
   // Checks the values (InvalidArgument) without building anything.
   absl::Status Validate() const;
+  // The files it reads (checkpoint, TLS and token files), for DistinctFiles.
+  std::vector<FileFlag> InputFiles() const {
+    return {{"the checkpoint", weights.checkpoint}, {"--tls-ca", security.tls_ca},
+            {"--tls-cert", security.tls_cert},      {"--tls-key", security.tls_key},
+            {"--token-file", security.token_file}};
+  }
   // The server client, or the network loaded in this process.
   absl::StatusOr<std::unique_ptr<DepthBackend>> Build() const;
   SessionOptions Session() const;

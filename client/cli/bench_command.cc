@@ -216,6 +216,14 @@ int RunBench(const BenchFlags& f) {
   }
   Intrinsics k(f.fx, f.fy);
   if (absl::Status st = ValidateIntrinsics(k); !st.ok()) return Fail(st);
+  if (!f.json.empty() && f.json != "-") {
+    // Before the frames are read and a server is waited for: a result with nowhere to go.
+    if (absl::Status st = DistinctFiles({{"--json", f.json}}, {{"the input video", f.video}});
+        !st.ok()) {
+      return Fail(st);
+    }
+    if (absl::Status st = CheckWritable(f.json); !st.ok()) return Fail(st);
+  }
   // Real frames, decoded once up front so the client's decoding never limits the load.
   auto source = FrameSource::Open(f.video);
   if (!source.ok()) return Fail(source.status());

@@ -1,5 +1,7 @@
 #include "depth_outputs.h"
 
+#include <sys/stat.h>
+
 #include <cmath>
 #include <cstdio>
 
@@ -64,7 +66,7 @@ void OutputFlags::Add(CLI::App* cmd, bool with_preview) {
                 "a coloured point cloud per frame (binary PLY, metres) in DIR/pointcloud/");
 }
 
-absl::Status OutputFlags::Validate() const {
+absl::Status OutputFlags::Validate(const std::vector<FileFlag>& inputs) const {
   if (auto r = ParseDepthRange(colorize_range); !r.ok()) return r.status();
   if (!preview.empty() && !absl::EndsWith(absl::AsciiStrToLower(preview), ".mp4") &&
       !absl::EndsWith(absl::AsciiStrToLower(preview), ".avi")) {
@@ -77,7 +79,13 @@ absl::Status OutputFlags::Validate() const {
         "nothing to write: give any of --depth-png16 mm|x256, --depth-exr, --preview, "
         "--frames-csv, --mask, --pointcloud");
   }
-  return absl::OkStatus();
+  for (const std::string* file : {&frames_csv, &preview}) {
+    struct stat st;
+    if (!file->empty() && ::stat(file->c_str(), &st) == 0 && S_ISDIR(st.st_mode)) {
+      return absl::InvalidArgumentError(absl::StrCat("cannot write ", *file, ": Is a directory"));
+    }
+  }
+  return DistinctFiles({{"--frames-csv", frames_csv}, {"--preview", preview}}, inputs);
 }
 
 absl::Status OutputFlags::CreatePlaces() const {

@@ -18,6 +18,7 @@
 #include <opencv2/videoio.hpp>
 
 #include "absl/status/statusor.h"
+#include "flag_checks.h"
 #include "sm4depth/client.h"
 
 namespace sm4depth::cli {
@@ -33,8 +34,9 @@ struct OutputFlags {
   bool pointcloud = false;
 
   void Add(CLI::App* cmd, bool with_preview);
-  // Bad values and "nothing to write" as InvalidArgument.
-  absl::Status Validate() const;
+  // Bad values, "nothing to write", and --frames-csv or --preview on the same file as each
+  // other or as one of the command's inputs, as InvalidArgument.
+  absl::Status Validate(const std::vector<FileFlag>& inputs = {}) const;
   // Creates --out and checks that the single files (--frames-csv, --preview) can be written
   // there, before a network loads or a server is reached for nothing.
   absl::Status CreatePlaces() const;

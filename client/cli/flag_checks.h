@@ -1,4 +1,5 @@
-// Checks for the CLI's numeric flags, with messages a user can act on.
+// Checks for the CLI's flags (numbers, and the files they name), with messages a user can act
+// on.
 //
 // Trap: CLI11 2.1's own PositiveNumber and NonNegativeNumber are double ranges whose message
 // prints the bounds with std::to_string ("--stride: Value 0 not in range 0.000000 to
@@ -17,10 +18,12 @@
 #include <cmath>
 #include <cstdint>
 #include <cstdlib>
+#include <filesystem>
 #include <limits>
 #include <string>
 #include <vector>
 
+#include "absl/status/status.h"
 #include "absl/strings/str_format.h"
 
 namespace sm4depth::cli {
@@ -64,6 +67,16 @@ inline CLI::Validator WholeNumber(int64_t min,
         int64_t v = 0;
         return flag_checks_internal::ParseWhole(s, &v) && v >= min && v <= max;
       });
+}
+
+// A whole number for which ok(v) holds, said as `want`: "a multiple of 16", "an odd whole
+// number >= 1".
+template <typename Ok>
+CLI::Validator WholeNumberThat(const std::string& want, const std::string& desc, Ok ok) {
+  return flag_checks_internal::Checked(want, desc, [ok](const std::string& s) {
+    int64_t v = 0;
+    return flag_checks_internal::ParseWhole(s, &v) && ok(v);
+  });
 }
 
 // A finite number above `above` (exclusive): durations, rates, distances.
@@ -118,6 +131,52 @@ inline std::string FlagErrorMessage(const CLI::App& app, const CLI::ParseError& 
     return absl::StrFormat("%s: cannot take '%s'", name, value);
   }
   return what;
+}
+
+// A file a flag names: an output to write or an input the command reads.
+struct FileFlag {
+  std::string flag;  // "--frames-csv", or what the input is: "the input video", "--calib"
+  std::string path;
+};
+
+// Every output its own file, and none of them an input. Trap: `--frames-csv clip.avi` wrote the
+// CSV over the video it had just read, `--mask depth.pfm --out depth.pfm` kept only the mask,
+// and two streaming outputs on one path ran the whole video before failing at the end.
+// The same file is the same path once made absolute and normal (links followed where they
+// exist) or the same inode. Streams (URLs, "-") and paths under /dev/ are not files that could
+// be lost, and are left out.
+inline absl::Status DistinctFiles(const std::vector<FileFlag>& outputs,
+                                  const std::vector<FileFlag>& inputs) {
+  namespace fs = std::filesystem;
+  auto counted = [](const std::string& p) {
+    return !p.empty() && p != "-" && p.find("://") == std::string::npos &&
+           p.rfind("/dev/", 0) != 0 && p.rfind("/proc/", 0) != 0;
+  };
+  auto same = [](const std::string& a, const std::string& b) {
+    std::error_code ea, eb;
+    if (fs::exists(a, ea) && fs::exists(b, eb)) return fs::equivalent(a, b, ea) && !ea;
+    const fs::path ca = fs::weakly_canonical(fs::absolute(a, ea), ea);
+    const fs::path cb = fs::weakly_canonical(fs::absolute(b, eb), eb);
+    return !ea && !eb && ca == cb;
+  };
+  for (size_t i = 0; i < outputs.size(); ++i) {
+    const FileFlag& out = outputs[i];
+    if (!counted(out.path)) continue;
+    for (const FileFlag& in : inputs) {
+      if (counted(in.path) && same(out.path, in.path)) {
+        return absl::InvalidArgumentError(absl::StrFormat(
+            "%s %s is %s: writing it would destroy the input", out.flag, out.path, in.flag));
+      }
+    }
+    for (size_t j = 0; j < i; ++j) {
+      if (counted(outputs[j].path) && same(out.path, outputs[j].path)) {
+        return absl::InvalidArgumentError(
+            absl::StrFormat("%s %s is also %s; give each output a file of its own", out.flag,
+                            out.path, outputs[j].flag));
+      }
+    }
+  }
+  return absl::OkStatus();
 }
 
 }  // namespace sm4depth::cli

@@ -86,11 +86,17 @@ int RunInfer(const InferFlags& f) {
     return Fail(absl::InvalidArgumentError(
         absl::StrCat("--pointcloud ", f.pointcloud, ": use a .ply file")));
   }
-  std::pair<double, double> range;
-  if (!f.colorize.empty()) {
-    auto r = ParseDepthRange(f.colorize_range);
-    if (!r.ok()) return Fail(r.status());
-    range = *r;
+  auto range = ParseDepthRange(f.colorize_range);
+  if (!range.ok()) return Fail(range.status());
+  if (absl::Status st = DistinctFiles({{"--out", f.out},
+                                       {"--json", f.json},
+                                       {"--colorize", f.colorize},
+                                       {"--mask", f.mask},
+                                       {"--pointcloud", f.pointcloud}},
+                                      {{"the input image (--image)", f.image},
+                                       {"the checkpoint", f.weights.checkpoint}});
+      !st.ok()) {
+    return Fail(st);
   }
   Intrinsics k(f.fx, f.fy);
   k.cx = f.cx;
@@ -132,7 +138,7 @@ int RunInfer(const InferFlags& f) {
   cv::Mat depth = original ? MapToOriginal(p.depth, *alignment) : p.depth;
   if (absl::Status st = WriteDepthFile(f.out, depth); !st.ok()) return Fail(st);
   if (!f.colorize.empty()) {
-    cv::Mat preview = ColorizeDepth(depth, range.first, range.second);
+    cv::Mat preview = ColorizeDepth(depth, range->first, range->second);
     auto bytes = std::vector<uchar>();
     if (!cv::imencode(".png", preview, bytes)) {
       return Fail(absl::InternalError("PNG encoding of the preview failed"));

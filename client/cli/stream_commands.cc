@@ -332,8 +332,19 @@ struct VideoFlags {
   StabilizeFlags stabilize;
 };
 
+// The files a streaming command reads: its own inputs and the backend's.
+std::vector<FileFlag> InputFiles(std::vector<FileFlag> inputs, const BackendFlags& backend) {
+  for (FileFlag& file : backend.InputFiles()) inputs.push_back(std::move(file));
+  return inputs;
+}
+
 int RunVideo(const VideoFlags& f) {
-  if (absl::Status st = f.outputs.Validate(); !st.ok()) return Fail(st);
+  if (absl::Status st = f.outputs.Validate(InputFiles(
+          {{"the input video", f.input}, {"the calibration (--calib)", f.intrinsics.calib}},
+          f.backend));
+      !st.ok()) {
+    return Fail(st);
+  }
   if (absl::Status st = f.backend.Validate(); !st.ok()) return Fail(st);
   if (absl::Status st = f.intrinsics.Validate(); !st.ok()) return Fail(st);
   auto source = FrameSource::Open(f.input);
@@ -405,7 +416,11 @@ std::string Stem(const std::string& path) {
 }
 
 int RunImage(const ImageFlags& f) {
-  if (absl::Status st = f.outputs.Validate(); !st.ok()) return Fail(st);
+  std::vector<FileFlag> inputs = {{"the calibration (--calib)", f.intrinsics.calib}};
+  for (const std::string& image : f.images) inputs.push_back({"an input image", image});
+  if (absl::Status st = f.outputs.Validate(InputFiles(std::move(inputs), f.backend)); !st.ok()) {
+    return Fail(st);
+  }
   if (absl::Status st = f.backend.Validate(); !st.ok()) return Fail(st);
   if (absl::Status st = f.intrinsics.Validate(); !st.ok()) return Fail(st);
   std::vector<std::string> names;
@@ -517,6 +532,7 @@ class StereoPairs {
     auto l = left_frames_->Next();
     if (!l.ok()) return l.status();
     if (!l->has_value()) {
+      if (pairs_ == 0) empty_ = sbs_ ? sbs_.get() : left_.get();
       if (right_frames_) {
         auto r = right_frames_->Next();
         if (r.ok() && r->has_value()) {
@@ -540,6 +556,7 @@ class StereoPairs {
       auto r = right_frames_->Next();
       if (!r.ok()) return r.status();
       if (!r->has_value()) {
+        if (pairs_ == 0) empty_ = right_.get();
         shorter_ = absl::StrFormat("%s ended after %d pairs while %s goes on", right_->name(),
                                    pairs_, left_->name());
         return std::optional<std::pair<SourceFrame, cv::Mat>>();
@@ -557,14 +574,10 @@ class StereoPairs {
   }
 
   double fps() const { return (sbs_ ? sbs_ : left_)->fps(); }
-  // Why the first Next() gave no pair: the source with the fewer frames says.
+  // Why the first Next() gave no pair: the side that gave no frame says. (It used to be the
+  // side announcing fewer frames, which named the wrong file when the empty one announced none.)
   absl::Status NoFrames(int64_t start) const {
-    const FrameSource* s = sbs_ ? sbs_.get() : left_.get();
-    if (!sbs_ && right_->frame_count() >= 0 &&
-        (left_->frame_count() < 0 || right_->frame_count() < left_->frame_count())) {
-      s = right_.get();
-    }
-    return ::sm4depth::cli::NoFrames(*s, start);
+    return ::sm4depth::cli::NoFrames(*empty_, start);
   }
   int64_t expected() const { return left_frames_->expected(); }
   // After the end: each source that ended before its announced length, and a side that ended
@@ -578,6 +591,7 @@ class StereoPairs {
   std::unique_ptr<FrameSource> sbs_, left_, right_;
   std::optional<SelectedFrames> left_frames_, right_frames_;
   int64_t pairs_ = 0;
+  const FrameSource* empty_ = nullptr;  // the side that ended before the first pair
   std::string shorter_;
 };
 
@@ -590,7 +604,15 @@ absl::StatusOr<StereoCalibration> LoadStereoCalibration(const StereoFlags& f, cv
 }
 
 int RunStereo(const StereoFlags& f) {
-  if (absl::Status st = f.outputs.Validate(); !st.ok()) return Fail(st);
+  if (absl::Status st = f.outputs.Validate(InputFiles({{"the left input (--left)", f.left},
+                                                       {"the right input (--right)", f.right},
+                                                       {"the input (--sbs)", f.sbs},
+                                                       {"the calibration (--calib)", f.calib},
+                                                       {"--extrinsics", f.extrinsics}},
+                                                      f.backend));
+      !st.ok()) {
+    return Fail(st);
+  }
   if (absl::Status st = f.backend.Validate(); !st.ok()) return Fail(st);
   if (f.sbs.empty() == (f.left.empty() || f.right.empty())) {
     return Fail(absl::InvalidArgumentError(
@@ -613,6 +635,11 @@ int RunStereo(const StereoFlags& f) {
   if (!rectifier.ok()) return Fail(rectifier.status());
   const Intrinsics rectified = rectifier->left_intrinsics();
   const bool reference = f.reference == "sgbm";
+  if (reference && f.sgbm.num_disparities >= eye.width) {
+    return Fail(absl::InvalidArgumentError(absl::StrFormat(
+        "--sgbm-disparities %d is not below the frames' width (%d): no disparity could be found",
+        f.sgbm.num_disparities, eye.width)));
+  }
   if (absl::Status st = f.outputs.CreatePlaces(); !st.ok()) return Fail(st);
 
   auto backend = StartBackend(f.backend);
@@ -716,8 +743,14 @@ int RunStereo(const StereoFlags& f) {
     std::vector<int64_t> xs;
     std::vector<double> ys;
     for (const MetricsRow& m : rows) {
-      absl::StrAppendFormat(&csv, "%d,%.6f,%.6f,%.6f,%.6f,%.6f\n", m.index, m.a.delta1,
-                            m.a.abs_rel, m.a.rmse, m.a.scale_ratio, m.a.valid_fraction);
+      // No pixel to compare (no stereo depth, or none of the network's): the metrics are empty,
+      // not 0 (a delta1 of 0 would read as a total disagreement).
+      if (m.a.valid_pixels == 0) {
+        absl::StrAppendFormat(&csv, "%d,,,,,%.6f\n", m.index, m.a.valid_fraction);
+      } else {
+        absl::StrAppendFormat(&csv, "%d,%.6f,%.6f,%.6f,%.6f,%.6f\n", m.index, m.a.delta1,
+                              m.a.abs_rel, m.a.rmse, m.a.scale_ratio, m.a.valid_fraction);
+      }
       xs.push_back(m.index);
       ys.push_back(m.a.valid_pixels > 0 ? m.a.rmse : NAN);
     }
@@ -792,10 +825,12 @@ std::function<int()> AddStereoCommand(CLI::App& app) {
       ->capture_default_str();
   cmd->add_option("--sgbm-disparities", f->sgbm.num_disparities,
                   "SGBM disparity range, a multiple of 16 (0: a quarter of the width)")
-      ->check(WholeNumber(0))
+      ->check(WholeNumberThat("0 or a multiple of 16 up to 4096", "0|16k",
+                              [](int64_t v) { return v >= 0 && v <= 4096 && v % 16 == 0; }))
       ->capture_default_str();
   cmd->add_option("--sgbm-block", f->sgbm.block_size, "SGBM block size (odd)")
-      ->check(WholeNumber(1))
+      ->check(WholeNumberThat("an odd whole number in 1..255", "odd 1..255",
+                              [](int64_t v) { return v >= 1 && v <= 255 && v % 2 == 1; }))
       ->capture_default_str();
   cmd->add_option("--max-depth", f->sgbm.max_depth_m,
                   "stereo depth beyond this (metres) is left out of the comparison")

@@ -1,0 +1,122 @@
+// Output files: whole or not at all for regular files; devices, pipes and links kept as they are.
+#include "sm4depth/atomic_file.h"
+
+#include <gtest/gtest.h>
+#include <sys/stat.h>
+#include <sys/sysmacros.h>
+#include <unistd.h>
+
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <string>
+#include <thread>
+
+#include "absl/strings/match.h"
+#include "test_support.h"
+
+namespace sm4depth {
+namespace {
+
+namespace fs = std::filesystem;
+
+std::string Read(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  return std::string((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+}
+
+TEST(AtomicFile, ReplacesARegularFileWholeAndLeavesNoTemporary) {
+  const std::string dir = testing::MakeTempDir("atomic-regular");
+  const std::string path = dir + "/out.json";
+  ASSERT_TRUE(WriteFileAtomically(path, "old").ok());
+  ASSERT_TRUE(WriteFileAtomically(path, "new bytes").ok());
+  EXPECT_EQ(Read(path), "new bytes");
+  int entries = 0;
+  for (const auto& e : fs::directory_iterator(dir)) entries += e.exists();
+  EXPECT_EQ(entries, 1);
+}
+
+TEST(AtomicFile, ASymbolicLinkStaysALinkAndTheFileItNamesIsReplaced) {
+  const std::string dir = testing::MakeTempDir("atomic-link");
+  fs::create_directory(dir + "/real");
+  ASSERT_TRUE(WriteFileAtomically(dir + "/real/depth.csv", "old").ok());
+  fs::create_symlink("real/depth.csv", dir + "/link.csv");
+  ASSERT_TRUE(CheckWritable(dir + "/link.csv").ok());
+  ASSERT_TRUE(WriteFileAtomically(dir + "/link.csv", "through the link").ok());
+  EXPECT_TRUE(fs::is_symlink(dir + "/link.csv"));
+  EXPECT_EQ(Read(dir + "/real/depth.csv"), "through the link");
+  // The streaming outputs' way: a temporary, then committed.
+  const std::string tmp = TemporaryPathFor(dir + "/link.csv");
+  EXPECT_EQ(fs::path(tmp).parent_path(), fs::path(dir + "/real")) << tmp;
+  { std::ofstream(tmp) << "committed"; }
+  ASSERT_TRUE(CommitTemporary(tmp, dir + "/link.csv").ok());
+  EXPECT_TRUE(fs::is_symlink(dir + "/link.csv"));
+  EXPECT_EQ(Read(dir + "/real/depth.csv"), "committed");
+  // A dangling link: the file it names is created.
+  fs::create_symlink("real/new.csv", dir + "/dangling.csv");
+  ASSERT_TRUE(WriteFileAtomically(dir + "/dangling.csv", "created").ok());
+  EXPECT_TRUE(fs::is_symlink(dir + "/dangling.csv"));
+  EXPECT_EQ(Read(dir + "/real/new.csv"), "created");
+}
+
+TEST(AtomicFile, APipeIsWrittenInPlaceNotReplacedByAFile) {
+  const std::string dir = testing::MakeTempDir("atomic-fifo");
+  const std::string fifo = dir + "/fifo";
+  ASSERT_EQ(::mkfifo(fifo.c_str(), 0644), 0);
+  std::string got;
+  std::thread reader([&] { got = Read(fifo); });
+  ASSERT_TRUE(CheckWritable(fifo).ok());
+  EXPECT_TRUE(WriteFileAtomically(fifo, "through the pipe").ok());
+  reader.join();
+  EXPECT_EQ(got, "through the pipe");
+  EXPECT_EQ(fs::status(fifo).type(), fs::file_type::fifo);
+  // Committed from a temporary (the preview and CSV): the temporary is not in /dev's place.
+  const std::string tmp = TemporaryPathFor(fifo);
+  EXPECT_NE(fs::path(tmp).parent_path(), fs::path(dir)) << tmp;
+  { std::ofstream(tmp) << "committed"; }
+  std::thread reader2([&] { got = Read(fifo); });
+  EXPECT_TRUE(CommitTemporary(tmp, fifo).ok());
+  reader2.join();
+  EXPECT_EQ(got, "committed");
+  EXPECT_FALSE(fs::exists(tmp));
+  EXPECT_EQ(fs::status(fifo).type(), fs::file_type::fifo);
+}
+
+TEST(AtomicFile, DevicesAreWrittenInPlace) {
+  // A null device of the test's own (mknod: root only), so that a regression cannot turn the
+  // machine's /dev/null into a file; as root it used to become a regular file with the output.
+  const std::string dir = testing::MakeTempDir("atomic-device");
+  const std::string null = dir + "/null";
+  if (::mknod(null.c_str(), S_IFCHR | 0666, makedev(1, 3)) != 0) {
+    GTEST_SKIP() << "cannot make a device node here (not root)";
+  }
+  ASSERT_TRUE(CheckWritable(null).ok());
+  EXPECT_TRUE(WriteFileAtomically(null, "discarded").ok());
+  EXPECT_EQ(fs::status(null).type(), fs::file_type::character);
+  std::string tmp = TemporaryPathFor(null);
+  EXPECT_NE(fs::path(tmp).parent_path(), fs::path(dir)) << tmp;
+  { std::ofstream(tmp) << "discarded"; }
+  EXPECT_TRUE(CommitTemporary(tmp, null).ok());
+  EXPECT_EQ(fs::status(null).type(), fs::file_type::character);
+  EXPECT_FALSE(fs::exists(tmp));
+  // Paths under /dev/ (/dev/stdout, /dev/fd/N) never get a temporary beside them.
+  tmp = TemporaryPathFor("/dev/stdout");
+  EXPECT_NE(tmp.rfind("/dev/", 0), 0u) << tmp;
+  EXPECT_TRUE(absl::EndsWith(TemporaryPathFor("/dev/fd/1.csv"), ".csv"));
+}
+
+TEST(AtomicFile, ADirectoryIsRefusedBeforeAndAfter) {
+  const std::string dir = testing::MakeTempDir("atomic-dir");
+  absl::Status st = CheckWritable(dir);
+  EXPECT_EQ(st.message(), "cannot write " + dir + ": Is a directory");
+  EXPECT_EQ(WriteFileAtomically(dir, "x").message(), st.message());
+  const std::string tmp = TemporaryPathFor(dir + "/x.csv");
+  { std::ofstream(tmp) << "x"; }
+  fs::create_directory(dir + "/x.csv");
+  EXPECT_EQ(CommitTemporary(tmp, dir + "/x.csv").message(),
+            "cannot write " + dir + "/x.csv: Is a directory");
+  EXPECT_FALSE(fs::exists(tmp));
+}
+
+}  // namespace
+}  // namespace sm4depth
