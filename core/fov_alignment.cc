@@ -94,7 +94,9 @@ absl::StatusOr<FovAlignment> ComputeFovAlignment(int image_width, int image_heig
         a.source.width, "x", a.source.height, " pixels)"));
   }
   if (a.source.area() > max_pixels) {
-    return absl::InvalidArgumentError(absl::StrCat(
+    // A resource limit, as docs/API.md says (a narrow lens on a large sensor reaches it; the
+    // server's --max-frame-pixels raises it), not a bad input like the absurd windows above.
+    return absl::ResourceExhaustedError(absl::StrCat(
         "intrinsics fx=", k.fx, " fy=", k.fy, " give a ", a.source.width, "x", a.source.height,
         " field-of-view window, over the ", max_pixels, "-pixel limit"));
   }

@@ -32,7 +32,11 @@ std::optional<SteadyTime> CallDeadline(const grpc::CallbackServerContext* contex
 std::optional<SteadyTime> FrameDeadline(std::optional<SteadyTime> call_deadline,
                                         SteadyTime arrival, int64_t timeout_us) {
   std::optional<SteadyTime> d = call_deadline;
-  if (timeout_us > 0) {
+  // Over a year is no limit. Trap: arrival + microseconds(INT64_MAX) overflowed the clock's
+  // nanoseconds and came out in the past, so "no limit" sent as the largest value expired the
+  // frame at once.
+  constexpr int64_t kNoLimitUs = int64_t{365} * 24 * 3600 * 1000000;
+  if (timeout_us > 0 && timeout_us < kNoLimitUs) {
     SteadyTime t = arrival + microseconds(timeout_us);
     d = d ? std::min(*d, t) : t;
   }
@@ -135,6 +139,9 @@ Admission ServiceCore::Submit(const std::shared_ptr<FrameState>& frame,
 
 void ServiceCore::Preprocess(const std::shared_ptr<FrameState>& frame) {
   pool_.Submit([this, frame] {
+    // Answered while it waited for a worker (superseded under latest-only, expired, cancelled
+    // with its stream): decoding it would only delay the frames behind it.
+    if (frame->completed.load()) return;
     SM4DEPTH_FAULT_POINT(kDecode, frame->stream_id());
     const SteadyTime t0 = clock_.Now();
     const std::shared_ptr<DepthModel> m = model();
@@ -296,7 +303,13 @@ class StreamState : public FrameOwner, public std::enable_shared_from_this<Strea
   void OnDone();
 
   void OnFrameDone(const std::shared_ptr<FrameState>& frame) override;
-  void OnFrameAdmitted() override { StartNextRead(); }
+  void OnFrameAdmitted() override {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      held_.reset();
+    }
+    StartNextRead();
+  }
 
  private:
   void StartNextRead();
@@ -322,6 +335,9 @@ class StreamState : public FrameOwner, public std::enable_shared_from_this<Strea
   v1::DepthResponse write_buffer_;
   std::deque<std::shared_ptr<FrameState>> pending_;  // arrival order, not yet written
   std::shared_ptr<FrameState> writing_;
+  // The frame just read, until Submit says it was not held, or until it is admitted or ends:
+  // while set (and held) the stream reads no further.
+  std::shared_ptr<FrameState> held_;
   bool read_outstanding_ = false;
   bool reads_done_ = false;
   bool cancelled_ = false;
@@ -393,16 +409,31 @@ void StreamState::OnReadDone(bool ok) {
     frame->SetRequest(std::move(read_buffer_));
     read_buffer_.Clear();
     pending_.push_back(frame);
+    held_ = frame;  // before Submit: the frame may end on another thread before it returns
   }
-  // Under the block policy a held frame stops reading until OnFrameAdmitted.
-  if (core_->Submit(frame, &stabilization_) != Admission::kHeld) StartNextRead();
+  // Under the block policy a held frame stops reading until it is admitted (OnFrameAdmitted)
+  // or ends without running (OnFrameDone: expired, cancelled, refused while stopping).
+  if (core_->Submit(frame, &stabilization_) != Admission::kHeld) {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (held_ == frame) held_.reset();
+    }
+    StartNextRead();
+  }
 }
 
 void StreamState::OnFrameDone(const std::shared_ptr<FrameState>& frame) {
   bool release_now = false;
+  bool read_on = false;
   {
     std::lock_guard<std::mutex> lock(mu_);
     frame->done = true;
+    if (held_ == frame) {
+      // Trap: a held frame that ended without being admitted stopped the stream's reading for
+      // good (its later frames and half-close were never read, and the call hung).
+      held_.reset();
+      read_on = true;
+    }
     if (finished_) {
       // Cancelled or broken: nobody will read the answer.
       auto it = std::find(pending_.begin(), pending_.end(), frame);
@@ -414,6 +445,7 @@ void StreamState::OnFrameDone(const std::shared_ptr<FrameState>& frame) {
     core_->Release(frame);
     return;
   }
+  if (read_on) StartNextRead();
   Advance();
 }
 

@@ -106,6 +106,8 @@ absl::Status CheckAnswerFits(const v1::DepthRequest& request, int64_t max_frame_
       height = request.raw().height();
     }
   }
+  // Each side first: two raw uint32 sides multiply past int64 (undefined behaviour).
+  if (width > max_frame_pixels || height > max_frame_pixels) return absl::OkStatus();
   const int64_t pixels = width * height;
   if (pixels > max_frame_pixels) return absl::OkStatus();  // the pixel limit says so, next
   auto answer_bytes = [&](int bytes_per_pixel) {

@@ -247,6 +247,8 @@ TEST_F(ServiceTest, EveryBadInputFailsAloneAndTheNextFrameSucceeds) {
   bad(raw(160, 120, 0, 160 * 120 * 3, v1::PIXEL_FORMAT_UNSPECIFIED), grpc::INVALID_ARGUMENT,
       "pixel format");
   bad(raw(100000, 100000, 0, 10, v1::RGB8), grpc::RESOURCE_EXHAUSTED, "pixel limit");
+  // Sides whose product passes int64 (undefined behaviour in the answer-size check).
+  bad(raw(0xFFFFFFFFu, 0xFFFFFFFFu, 0, 10, v1::RGB8), grpc::RESOURCE_EXHAUSTED, "pixel limit");
   bad([](auto* r) { r->clear_intrinsics(); }, grpc::INVALID_ARGUMENT, "intrinsics are missing");
   bad([](auto* r) { r->mutable_intrinsics()->set_fx(0); }, grpc::INVALID_ARGUMENT,
       "must be positive");
@@ -265,6 +267,9 @@ TEST_F(ServiceTest, EveryBadInputFailsAloneAndTheNextFrameSucceeds) {
   bad([](auto* r) { r->clear_encoded(); }, grpc::INVALID_ARGUMENT, "no image");
   bad([](auto* r) { r->mutable_intrinsics()->set_fx(1e9); r->mutable_intrinsics()->set_fy(1e9); },
       grpc::INVALID_ARGUMENT, "field-of-view window");
+  // A real narrow field of view whose window passes the pixel limit: a limit, not a bad input.
+  bad([](auto* r) { r->mutable_intrinsics()->set_fx(9000); r->mutable_intrinsics()->set_fy(9000); },
+      grpc::RESOURCE_EXHAUSTED, "field-of-view window, over the 40000000-pixel limit");
 
   std::vector<v1::DepthRequest> reqs;
   for (const auto& c : cases) {
@@ -371,6 +376,12 @@ TEST_F(ServiceTest, FrameTimeoutIsAnsweredDeadlineExceededAndNotComputed) {
   EXPECT_EQ(Code(out[1]), 0);
   auto m = ScrapeMetrics(server_->metrics_port());
   EXPECT_EQ(m["sm4depth_frames_total{status=\"deadline_exceeded\"}"], 1);
+  // The largest timeout is no limit (it overflowed the clock and expired the frame at once).
+  v1::DepthRequest forever = GoodRequest(3, SyntheticImage(64, 48, 4));
+  forever.set_timeout_us(std::numeric_limits<int64_t>::max());
+  out = RunStream(stub_.get(), {forever});
+  ASSERT_EQ(out.size(), 1u);
+  EXPECT_EQ(Code(out[0]), 0) << out[0].status().message();
 }
 
 TEST_F(ServiceTest, OversizedMessageIsRefusedByGrpcAndTheServerKeepsServing) {
@@ -433,6 +444,40 @@ TEST_F(ServiceTest, BlockPolicyBoundsFramesInFlightPerStream) {
   ASSERT_EQ(out.size(), 16u);
   for (const auto& r : out) EXPECT_EQ(Code(r), 0);
   EXPECT_LE(max_in_flight, 4 + 1);  // the limit, plus the frame being read
+}
+
+// Under block a frame beyond the stream's limit is held and the stream stops reading until it
+// is admitted. A held frame that ends otherwise (its deadline passes while held) must let the
+// stream read on: it stopped reading for good, and the stream hung with its later frames and
+// its half-close unread.
+TEST_F(ServiceTest, AHeldFrameThatExpiresLetsTheStreamReadOn) {
+  ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(30));
+  auto stream = stub_->StreamDepth(&ctx);
+  std::vector<v1::DepthRequest> reqs;
+  for (int i = 0; i < 4; ++i) reqs.push_back(GoodRequest(i, SyntheticImage(640, 480, i)));
+  reqs.push_back(GoodRequest(4, SyntheticImage(64, 48, 4)));
+  reqs.back().set_timeout_us(1000);  // passes while the four before it fill the stream's limit
+  reqs.push_back(GoodRequest(5, SyntheticImage(64, 48, 5)));
+  std::thread writer([&] {
+    for (const auto& r : reqs) {
+      if (!stream->Write(r)) break;
+    }
+    stream->WritesDone();
+  });
+  std::vector<v1::DepthResponse> out;
+  v1::DepthResponse resp;
+  while (stream->Read(&resp)) out.push_back(resp);
+  writer.join();
+  grpc::Status st = stream->Finish();
+  ASSERT_TRUE(st.ok()) << st.error_code() << ": " << st.error_message();
+  ASSERT_EQ(out.size(), 6u);
+  for (int i = 0; i < 6; ++i) {
+    EXPECT_EQ(out[i].frame_id(), static_cast<uint64_t>(i));
+    EXPECT_EQ(Code(out[i]), i == 4 ? grpc::DEADLINE_EXCEEDED : 0) << i << ": "
+                                                                 << out[i].status().message();
+  }
+  EXPECT_GE(server_->core().scheduler_stats().held, 1) << "frame 4 was held";
 }
 
 TEST_F(ServiceTest, CancellingAStreamMidFlightReleasesEverything) {
