@@ -15,11 +15,13 @@
 #include <unistd.h>
 
 #include <regex>
+#include <thread>
 
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/videoio.hpp>
 
 #include "absl/strings/match.h"
+#include "fake_depth_server.h"
 #include "server_process.h"
 #include "sm4depth/depth_encoding.h"
 #include "sm4depth/depth_model.h"
@@ -485,6 +487,55 @@ TEST(VideoCommand, SigintFinishesTheFramesInFlightAndClosesEveryFile) {
     cv::Mat png = cv::imread(dir + "/depth/" + f, cv::IMREAD_UNCHANGED);
     EXPECT_EQ(png.type(), CV_16U) << f;
   }
+}
+
+// A second Ctrl-C cancels at once also while the reading thread waits in Send for room in the
+// window (the server holds every answer, as a lost or stalled one does): the run ends 130 and
+// says how many frames it wrote. The watcher used to start only after the sending loop, so the
+// second Ctrl-C went unheard until the server answered.
+TEST(VideoCommand, ASecondSigintCancelsWhileTheWindowIsFull) {
+  REQUIRE_VTEST();
+  testing::FakeBehaviour hold;
+  hold.hold = true;
+  testing::FakeDepthServer server(hold);
+  const std::string dir = testing::MakeTempDir("video-sigint-full");
+  const std::string log = dir + "/log.txt";
+  const std::string binary = testing::BinaryDir() + "/sm4depth";
+  std::vector<std::string> args = {binary, "video", kVideo, "--fx", "700", "--fy", "700",
+                                   "--max-frames", "50", "--server", server.address(),
+                                   "--window", "2", "--out", dir, "--depth-exr"};
+  std::vector<char*> argv;
+  for (auto& a : args) argv.push_back(a.data());
+  argv.push_back(nullptr);
+  posix_spawn_file_actions_t actions;
+  posix_spawn_file_actions_init(&actions);
+  posix_spawn_file_actions_addopen(&actions, 1, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  posix_spawn_file_actions_adddup2(&actions, 1, 2);
+  pid_t pid = 0;
+  ASSERT_EQ(posix_spawn(&pid, binary.c_str(), &actions, nullptr, argv.data(), environ), 0);
+  posix_spawn_file_actions_destroy(&actions);
+  ASSERT_TRUE(testing::WaitForCondition(
+      [&] { return !server.received().empty() && !server.received()[0].empty(); },
+      std::chrono::seconds(60)))
+      << testing::ReadFileBytes(log);
+  std::this_thread::sleep_for(std::chrono::milliseconds(300));  // into Send, waiting for room
+  ::kill(pid, SIGINT);
+  std::this_thread::sleep_for(std::chrono::milliseconds(300));
+  ::kill(pid, SIGINT);
+  int status = 0;
+  const bool ended = testing::WaitForCondition(
+      [&] { return ::waitpid(pid, &status, WNOHANG) == pid; }, std::chrono::seconds(15));
+  if (!ended) {
+    ::kill(pid, SIGKILL);
+    ::waitpid(pid, &status, 0);
+  }
+  server.Release(1000);
+  ASSERT_TRUE(ended) << "still waiting 15 s after the second Ctrl-C:\n"
+                     << testing::ReadFileBytes(log);
+  ASSERT_TRUE(WIFEXITED(status)) << "killed by signal " << WTERMSIG(status);
+  EXPECT_EQ(WEXITSTATUS(status), 130) << testing::ReadFileBytes(log);
+  EXPECT_NE(testing::ReadFileBytes(log).find("interrupted: wrote 0 frames"), std::string::npos)
+      << testing::ReadFileBytes(log);
 }
 
 TEST(StreamingCommands, BadArgumentsAndInputsGiveOneLineAndTheirExitCode) {

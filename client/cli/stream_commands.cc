@@ -204,6 +204,19 @@ RunOutcome RunSession(DepthBackend& backend, SessionOptions options, const Produ
     return out;
   }
   DepthSession& s = **session;
+  // A second Ctrl-C (or SIGTERM), or a failed write, cancels what is still in flight. Watched
+  // from the start: Send blocks while the window is full (a slow or lost server), and a watcher
+  // started after the loop left a second Ctrl-C unheard until the server came back.
+  std::atomic<bool> closed{false};
+  std::thread watcher([&] {
+    while (!closed.load()) {
+      if (InterruptCount() >= 2 || write_failed.load()) {
+        s.Cancel();
+        return;
+      }
+      std::this_thread::sleep_for(std::chrono::milliseconds(50));
+    }
+  });
   while (true) {
     if (InterruptCount() > 0) break;
     if (write_failed.load()) break;
@@ -224,17 +237,6 @@ RunOutcome RunSession(DepthBackend& backend, SessionOptions options, const Produ
     ++out.sent;
     if (after_send) after_send((*f)->frame);
   }
-  // A second Ctrl-C, or a failed write, cancels what is still in flight.
-  std::atomic<bool> closed{false};
-  std::thread watcher([&] {
-    while (!closed.load()) {
-      if (InterruptCount() >= 2 || write_failed.load()) {
-        s.Cancel();
-        return;
-      }
-      std::this_thread::sleep_for(std::chrono::milliseconds(50));
-    }
-  });
   absl::Status st = s.Close();
   closed.store(true);
   watcher.join();
