@@ -608,6 +608,29 @@ TEST(StreamingCommands, BadArgumentsAndInputsGiveOneLineAndTheirExitCode) {
   }
 }
 
+// Through a server, a still whose raw pixels are over the message limit (a 24 MP photo) fails
+// alone and says how to send it; the images after it are still sent. It stopped them all.
+TEST(ImageCommand, AStillTooLargeToSendFailsAloneThroughAServer) {
+  testing::FakeDepthServer server;
+  const std::string dir = testing::MakeTempDir("image-large");
+  cv::Mat small(240, 320, CV_8UC3, cv::Scalar(30, 90, 150));
+  ASSERT_TRUE(cv::imwrite(dir + "/a.png", small));
+  ASSERT_TRUE(cv::imwrite(dir + "/photo.png", cv::Mat(4000, 6000, CV_8UC3, cv::Scalar(9, 9, 9))));
+  ASSERT_TRUE(cv::imwrite(dir + "/c.png", small));
+  Result r = RunCli("image " + dir + "/a.png " + dir + "/photo.png " + dir +
+                    "/c.png --fx 300 --fy 300 --server " + server.address() + " --out " + dir +
+                    "/o --depth-exr");
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("sm4depth: " + dir + "/photo.png: frame message of "),
+            std::string::npos)
+      << r.output;
+  EXPECT_NE(r.output.find("; --transport png sends it compressed\n"), std::string::npos)
+      << r.output;
+  EXPECT_NE(r.output.find("1 of 3 images could not be read or sent"), std::string::npos)
+      << r.output;
+  EXPECT_EQ(List(dir + "/o/depth"), (std::vector<std::string>{"a.exr", "c.exr"}));
+}
+
 TEST(ImageCommand, StillsNamedByTheirStemAndABadOneFailsAlone) {
   const std::string dir = testing::MakeTempDir("image");
   cv::Mat a(240, 320, CV_8UC3), b(300, 400, CV_8UC3);

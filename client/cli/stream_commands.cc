@@ -165,6 +165,9 @@ using Producer = std::function<absl::StatusOr<std::optional<FrameToSend>>()>;
 using Consumer = std::function<absl::Status(const DepthResult&)>;
 // Called after each Send (e.g. work that overlaps the network).
 using AfterSend = std::function<void(const DepthFrame&)>;
+// A frame the session refused at Send (over the message limit, not a frame it can send): true
+// if the command reports it and goes on with the next (stills, each its own), false to stop.
+using Refused = std::function<bool(const DepthFrame&, const absl::Status&)>;
 
 struct RunOutcome {
   int64_t sent = 0;
@@ -180,7 +183,7 @@ struct RunOutcome {
 
 RunOutcome RunSession(DepthBackend& backend, SessionOptions options, const Producer& next,
                       const Consumer& consume, ProgressReporter& progress,
-                      const AfterSend& after_send = nullptr) {
+                      const AfterSend& after_send = nullptr, const Refused& refused = nullptr) {
   RunOutcome out;
   const auto t0 = SteadyClock::now();
   std::mutex mu;
@@ -230,6 +233,7 @@ RunOutcome RunSession(DepthBackend& backend, SessionOptions options, const Produ
     if (!sent.ok()) {
       // An ended session says why in Close(); anything else is this frame's fault.
       if (!absl::IsUnavailable(sent.status()) && !absl::IsCancelled(sent.status())) {
+        if (refused && refused((*f)->frame, sent.status())) continue;
         out.read_status = sent.status();
       }
       break;
@@ -480,14 +484,28 @@ int RunImage(const ImageFlags& f) {
   Consumer consume = [&](const DepthResult& r) {
     return out.Write(r, names[static_cast<size_t>(r.index)]);
   };
+  // A still the session cannot send (its message over the limit: a large photo as raw pixels)
+  // fails alone like one that cannot be read; it stopped every image after it.
+  Refused refused = [&](const DepthFrame& frame, const absl::Status& why) {
+    absl::Status bad(why.code(), absl::StrCat(f.images[static_cast<size_t>(frame.index)], ": ",
+                                              why.message(),
+                                              absl::IsResourceExhausted(why) &&
+                                                      f.backend.transport == "raw"
+                                                  ? "; --transport png sends it compressed"
+                                                  : ""));
+    std::cerr << "sm4depth: " << bad.message() << "\n";
+    if (bad_inputs++ == 0) first_bad = bad;
+    return true;
+  };
   ProgressReporter progress("image", static_cast<int64_t>(f.images.size()));
-  RunOutcome run = RunSession(*backend->first, f.backend.Session(), next, consume, progress);
+  RunOutcome run = RunSession(*backend->first, f.backend.Session(), next, consume, progress,
+                              nullptr, refused);
   const int code = Conclude(run, out, "", f.outputs.out_dir, backend->second.where);
   if (code != kExitOk) return code;
   if (bad_inputs > 0) {
-    return Fail(absl::Status(first_bad.code(),
-                             absl::StrFormat("%d of %d images could not be read (first: %s)",
-                                             bad_inputs, f.images.size(), first_bad.message())));
+    return Fail(absl::Status(
+        first_bad.code(), absl::StrFormat("%d of %d images could not be read or sent (first: %s)",
+                                          bad_inputs, f.images.size(), first_bad.message())));
   }
   return kExitOk;
 }
