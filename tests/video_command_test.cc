@@ -381,6 +381,27 @@ TEST(VideoCommand, ReadsANetworkStreamOrStandardInputAsItReadsTheFile) {
 
 // An image sequence stops at the first missing number, as FFmpeg's does; when files follow the
 // gap, a warning names the missing one and the next.
+// A sequence (or stream) that changes size stops there and says so: the intrinsics hold for the
+// first size. It went on with them, and the depth of the later frames was silently wrong.
+TEST(VideoCommand, AnImageSequenceThatChangesSizeStopsThereAndSaysSo) {
+  const std::string dir = testing::MakeTempDir("video-size");
+  for (int i : {0, 1, 2}) {
+    cv::Mat frame = i < 2 ? cv::Mat(72, 96, CV_8UC3) : cv::Mat(90, 120, CV_8UC3);
+    cv::randu(frame, 0, 255);
+    ASSERT_TRUE(cv::imwrite(dir + "/s0" + std::to_string(i) + ".png", frame));
+  }
+  Result r = RunCli("video " + dir + "/s%02d.png --fx 90 --fy 90 --random-weights tiny --out " +
+                    dir + "/o --depth-exr --frames-csv " + dir + "/o/f.csv");
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("sm4depth: " + dir + "/s%02d.png: frame 2 is 120x90, the frames "
+                          "before it 96x72: the intrinsics hold for one size (give one size "
+                          "per run)\n"),
+            std::string::npos)
+      << r.output;
+  EXPECT_EQ(List(dir + "/o/depth").size(), 2u) << "the frames before it are written";
+  EXPECT_EQ(ReadCsv(dir + "/o/f.csv").size(), 3u);
+}
+
 TEST(VideoCommand, AnImageSequenceWithAGapStopsThereAndSaysSo) {
   const std::string dir = testing::MakeTempDir("video-gap");
   for (int i : {0, 1, 3}) {

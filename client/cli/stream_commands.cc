@@ -373,6 +373,7 @@ int RunVideo(const VideoFlags& f) {
   if (!outputs.ok()) return Fail(outputs.status());
 
   InstallInterruptHandlers();
+  const cv::Size first_size = (*first)->image.size();
   std::optional<SourceFrame> pending = std::move(**first);
   Producer next = [&]() -> absl::StatusOr<std::optional<FrameToSend>> {
     std::optional<SourceFrame> frame;
@@ -385,9 +386,15 @@ int RunVideo(const VideoFlags& f) {
       frame = std::move(*r);
     }
     if (!frame) return std::optional<FrameToSend>();
-    if (frame->image.size() != camera->map_x.size() && !camera->map_x.empty()) {
-      return absl::InvalidArgumentError(absl::StrCat((*source)->name(), ": frame ", frame->index,
-                                                     " changes size"));
+    // The intrinsics (given, or from --calib scaled to the first frame) hold for one size.
+    // Trap: only undistorting calibrations checked this, so an image sequence or stream that
+    // changed size went on with the first size's intrinsics and silently wrong metric depth.
+    if (frame->image.size() != first_size) {
+      return absl::InvalidArgumentError(absl::StrFormat(
+          "%s: frame %d is %dx%d, the frames before it %dx%d: the intrinsics hold for one size "
+          "(give one size per run)",
+          (*source)->name(), frame->index, frame->image.cols, frame->image.rows,
+          first_size.width, first_size.height));
     }
     FrameToSend s;
     s.frame.image = camera->Prepare(frame->image);
