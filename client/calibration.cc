@@ -3,6 +3,7 @@
 #include <CLI/CLI.hpp>
 
 #include <cmath>
+#include <limits>
 #include <map>
 #include <optional>
 
@@ -270,9 +271,12 @@ absl::StatusOr<StereoCalibration> ReadZedCalibration(const std::string& path, cv
   auto baseline = number("STEREO", "baseline", std::nullopt);
   if (!baseline.ok()) return baseline.status();
   // Per-resolution keys where the file has them, else the plain ones.
+  // A per-resolution value that is there but not a number is an error, not a reason to use the
+  // plain key (it was, and the rectification came out silently wrong).
   auto stereo = [&](const std::string& key) -> absl::StatusOr<double> {
-    auto x = number("STEREO", absl::AsciiStrToLower(absl::StrCat(key, "_", r)), std::nullopt);
-    if (x.ok()) return x;
+    constexpr double kAbsent = std::numeric_limits<double>::quiet_NaN();
+    auto x = number("STEREO", absl::AsciiStrToLower(absl::StrCat(key, "_", r)), kAbsent);
+    if (!x.ok() || !std::isnan(*x)) return x;
     return number("STEREO", absl::AsciiStrToLower(key), 0.0);
   };
   auto ty = stereo("TY"), tz = stereo("TZ"), rx = stereo("RX"), cv_ = stereo("CV"),

@@ -118,6 +118,15 @@ TEST(Calibration, ZedConfForTheFramesResolution) {
   auto missing = ReadZedCalibration(dir + "/SN12345.conf", cv::Size(1920, 1080));
   ASSERT_FALSE(missing.ok());
   EXPECT_NE(missing.status().message().find("LEFT_CAM_FHD"), std::string::npos);
+  // A per-resolution value that is not a number is an error (it fell back to the plain key).
+  std::string text = testing::ReadFileBytes(dir + "/SN12345.conf");
+  text.replace(text.find("RX_HD=0.001"), 11, "RX_HD=0.01x");
+  text += "RX=0.5\n";
+  testing::WriteFileBytes(dir + "/SN12345.conf", text);
+  auto bad = ReadZedCalibration(dir + "/SN12345.conf", cv::Size(1280, 720));
+  ASSERT_FALSE(bad.ok());
+  EXPECT_NE(bad.status().message().find("[STEREO] rx_hd is not a number"), std::string::npos)
+      << bad.status();
 }
 
 TEST(StereoReference, SgbmDepthOfTheAloePairMatchesItsGroundTruthDisparity) {

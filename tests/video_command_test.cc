@@ -377,10 +377,15 @@ TEST(VideoCommand, ReadsANetworkStreamOrStandardInputAsItReadsTheFile) {
       << r.output;
   EXPECT_EQ(r.output.find("s3cret"), std::string::npos) << r.output;
   EXPECT_EQ(std::count(r.output.begin(), r.output.end(), '\n'), 1) << r.output;
+  // A password holding '@' (the user information ends at the last one): none of it shows.
+  r = RunCli("video 'rtsp://viewer:p@ss@127.0.0.1:" + std::to_string(FreeLoopbackPort()) +
+             "/live'" + outputs + " --out " + dir + "/none");
+  EXPECT_EQ(r.code, 1) << r.output;
+  EXPECT_NE(r.output.find("cannot open stream rtsp://viewer:***@127.0.0.1:"), std::string::npos)
+      << r.output;
+  EXPECT_EQ(r.output.find("ss@"), std::string::npos) << r.output;
 }
 
-// An image sequence stops at the first missing number, as FFmpeg's does; when files follow the
-// gap, a warning names the missing one and the next.
 // A sequence (or stream) that changes size stops there and says so: the intrinsics hold for the
 // first size. It went on with them, and the depth of the later frames was silently wrong.
 TEST(VideoCommand, AnImageSequenceThatChangesSizeStopsThereAndSaysSo) {
@@ -402,6 +407,8 @@ TEST(VideoCommand, AnImageSequenceThatChangesSizeStopsThereAndSaysSo) {
   EXPECT_EQ(ReadCsv(dir + "/o/f.csv").size(), 3u);
 }
 
+// An image sequence stops at the first missing number, as FFmpeg's does; when files follow the
+// gap, a warning names the missing one and the next.
 TEST(VideoCommand, AnImageSequenceWithAGapStopsThereAndSaysSo) {
   const std::string dir = testing::MakeTempDir("video-gap");
   for (int i : {0, 1, 3}) {
@@ -650,6 +657,19 @@ TEST(ImageCommand, AStillTooLargeToSendFailsAloneThroughAServer) {
   EXPECT_NE(r.output.find("1 of 3 images could not be read or sent"), std::string::npos)
       << r.output;
   EXPECT_EQ(List(dir + "/o/depth"), (std::vector<std::string>{"a.exr", "c.exr"}));
+}
+
+// A very long wait is a long wait: --connect-timeout 1e10 put the deadline (now + 1e13 ms) past
+// the clock's range, in the past, and failed at once against a healthy server.
+TEST(StreamingCommands, AVeryLongConnectTimeoutStillConnects) {
+  testing::FakeDepthServer server;
+  const std::string dir = testing::MakeTempDir("long-timeout");
+  ASSERT_TRUE(cv::imwrite(dir + "/a.png", cv::Mat(48, 64, CV_8UC3, cv::Scalar(1, 2, 3))));
+  Result r = RunCli("health " + server.address() + " --timeout 1e10");
+  EXPECT_EQ(r.code, 0) << r.output;
+  r = RunCli("image " + dir + "/a.png --fx 60 --fy 60 --server " + server.address() +
+             " --connect-timeout 1e10 --out " + dir + "/o --depth-exr");
+  EXPECT_EQ(r.code, 0) << r.output;
 }
 
 TEST(ImageCommand, StillsNamedByTheirStemAndABadOneFailsAlone) {

@@ -93,7 +93,9 @@ absl::StatusOr<std::unique_ptr<DepthBackend>> BackendFlags::Build() const {
   if (!server.empty()) {
     ClientOptions o;
     o.targets = server;
-    o.connect_timeout = std::chrono::milliseconds(static_cast<int64_t>(connect_timeout_s * 1000));
+    // Clamped (a year): --connect-timeout 1e10 overflowed the clock's deadline into the past.
+    o.connect_timeout = std::chrono::milliseconds(
+        static_cast<int64_t>(std::min(connect_timeout_s, kLongestWaitS) * 1000));
     security.Apply(&o);
     auto client = DepthClient::Create(o);
     if (!client.ok()) return client.status();

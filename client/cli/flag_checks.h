@@ -28,6 +28,10 @@
 
 namespace sm4depth::cli {
 
+// The longest wait a flag in seconds asks for that is kept as given (a year); beyond it the
+// deadline (now + wait) would overflow the clock and lie in the past.
+inline constexpr double kLongestWaitS = 365.0 * 24 * 3600;
+
 namespace flag_checks_internal {
 
 inline bool ParseWhole(const std::string& s, int64_t* v) {

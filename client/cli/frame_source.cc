@@ -25,9 +25,11 @@ std::string WithoutPassword(const std::string& url) {
   const size_t scheme = url.find("://");
   if (scheme == std::string::npos) return url;
   const size_t host = scheme + 3;
-  const size_t at = url.find('@', host);
-  const size_t slash = url.find('/', host);
-  if (at == std::string::npos || (slash != std::string::npos && slash < at)) return url;
+  // The user information ends at the authority's last '@' (FFmpeg's reading; a password may
+  // hold '@': "admin:p@ss@camera" is user admin, password p@ss).
+  const size_t end = std::min(url.find_first_of("/?#", host), url.size());
+  const size_t at = url.rfind('@', end - 1);
+  if (at == std::string::npos || at < host) return url;
   const size_t colon = url.find(':', host);
   if (colon == std::string::npos || colon > at) return url;
   return url.substr(0, colon + 1) + "***" + url.substr(at);

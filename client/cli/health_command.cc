@@ -41,7 +41,8 @@ int RunHealth(const HealthFlags& flags) {
   }
   ClientOptions options;
   options.targets = address;
-  const auto timeout = std::chrono::milliseconds(static_cast<int64_t>(flags.timeout_s * 1000));
+  const auto timeout = std::chrono::milliseconds(
+      static_cast<int64_t>(std::min(flags.timeout_s, kLongestWaitS) * 1000));
   options.connect_timeout = timeout;
   options.call_timeout = timeout;
   flags.security.Apply(&options);
