@@ -3,6 +3,7 @@
 // error with its exit code for every kind of bad argument or input.
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <fstream>
 
 #include <dirent.h>
@@ -11,6 +12,7 @@
 #include <signal.h>
 #include <spawn.h>
 #include <sys/socket.h>
+#include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -454,6 +456,29 @@ TEST(VideoCommand, CalibrationFileIsScaledToTheFramesAndUndistorts) {
   EXPECT_NE(r.output.find("scaled to the 768x576 frames"), std::string::npos) << r.output;
   EXPECT_NE(r.output.find("undistorting"), std::string::npos) << r.output;
   EXPECT_EQ(List(dir + "/depth").size(), 2u);
+}
+
+// A write that fails part-way (here: a directory where frame 2's depth goes) stops the run with
+// that error, and the summary counts only the frames whose outputs were written. It counted
+// every frame answered, also the failed one and those after it that were never written.
+TEST(VideoCommand, AWriteThatFailsStopsTheRunAndTheSummaryCountsOnlyWhatWasWritten) {
+  REQUIRE_VTEST();
+  const std::string dir = testing::MakeTempDir("video-write-fails");
+  ASSERT_EQ(::mkdir((dir + "/depth").c_str(), 0755), 0);
+  ASSERT_EQ(::mkdir((dir + "/depth/000002.exr").c_str(), 0755), 0);
+  Result r = RunCli("video " + kVideo + " --fx 700 --fy 700 --max-frames 12 --random-weights " +
+                    kWeights + " --out " + dir + " --depth-exr");
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("cannot write " + dir + "/depth/000002.exr"), std::string::npos)
+      << r.output;
+  const std::vector<std::string> files = List(dir + "/depth");
+  const int written = static_cast<int>(
+      std::count_if(files.begin(), files.end(), [](const std::string& f) {
+        return f != "000002.exr";
+      }));
+  EXPECT_EQ(written, 2) << "frames 0 and 1";
+  EXPECT_NE(r.output.find("wrote 2 frames to " + dir + ": 2 EXR"), std::string::npos)
+      << r.output;
 }
 
 TEST(VideoCommand, ProgressIsABarOnATerminalAndPlainLinesOtherwise) {

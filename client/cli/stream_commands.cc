@@ -173,6 +173,9 @@ struct RunOutcome {
   int64_t sent = 0;
   int64_t done = 0;
   int64_t failed = 0;
+  // Frames with depth whose outputs were written. Not done - failed: after a failed write the
+  // frames still answered are not written (and the one that failed was not either).
+  int64_t written = 0;
   DepthResult first_failure;
   bool interrupted = false;
   absl::Status read_status;     // reading or preparing frames
@@ -189,12 +192,14 @@ RunOutcome RunSession(DepthBackend& backend, SessionOptions options, const Produ
   std::mutex mu;
   std::atomic<bool> write_failed{false};
   options.on_result = [&](DepthResult r) {
-    absl::Status st = write_failed.load() ? absl::OkStatus() : consume(r);
+    const bool skipped = write_failed.load();
+    absl::Status st = skipped ? absl::OkStatus() : consume(r);
     std::lock_guard<std::mutex> lock(mu);
     if (!st.ok() && out.write_status.ok()) {
       out.write_status = st;
       write_failed.store(true);
     }
+    if (!skipped && st.ok() && r.ok()) ++out.written;
     ++out.done;
     if (!r.ok()) {
       if (out.failed++ == 0) out.first_failure = r;
@@ -270,7 +275,7 @@ int Conclude(const RunOutcome& run, FrameOutputs& outputs, const std::string& ex
   std::string summary = outputs.Summary();
   if (!extra_summary.empty()) summary = absl::StrCat(summary, ", ", extra_summary);
   // Frames written per second: failed frames are answered too, but write nothing.
-  const int64_t written = run.done - run.failed;
+  const int64_t written = run.written;
   const double fps = run.seconds > 0 ? written / run.seconds : 0;
   std::cout << absl::StrFormat("wrote %d frame%s to %s: %s; %.1f s, %.2f fps (%s)\n", written,
                                written == 1 ? "" : "s", dir, summary, run.seconds, fps, backend);
@@ -280,7 +285,7 @@ int Conclude(const RunOutcome& run, FrameOutputs& outputs, const std::string& ex
   if (!run.session_status.ok()) return Fail(run.session_status);
   if (run.interrupted) {
     std::cerr << absl::StrFormat("sm4depth: interrupted: wrote %d frames (%d read and sent)\n",
-                                 run.done - run.failed, run.sent);
+                                 run.written, run.sent);
     return kExitInterrupted;
   }
   if (!run.read_status.ok()) return Fail(run.read_status);
