@@ -552,7 +552,11 @@ class UnaryCall : public FrameOwner {
   UnaryCall(ServiceCore* core, v1::DepthResponse* out) : core_(core), out_(out) {
     core_->metrics().stream_states_created.Add();
   }
-  ~UnaryCall() override { core_->metrics().stream_states_released.Add(); }
+  // Its place under --max-streams was taken by EstimateDepth; given back here.
+  ~UnaryCall() override {
+    core_->CloseStream();
+    core_->metrics().stream_states_released.Add();
+  }
 
   void OnFrameDone(const std::shared_ptr<FrameState>& frame) override;
   void OnFrameAdmitted() override {}
@@ -592,6 +596,25 @@ class RefusedStream : public grpc::ServerBidiReactor<v1::DepthRequest, v1::Depth
   void OnDone() override { delete this; }
 };
 
+namespace {
+
+// A unary call refused before it starts (over --max-streams).
+class RefusedCall : public grpc::ServerUnaryReactor {
+ public:
+  explicit RefusedCall(const grpc::Status& status) { Finish(status); }
+  void OnDone() override { delete this; }
+};
+
+grpc::Status TooManyStreams(const ServiceCore& core) {
+  const int limit = core.limits().max_streams;
+  return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                      absl::StrCat("this server already has ", limit,
+                                   limit == 1 ? " stream" : " streams",
+                                   " open, its --max-streams; try another server or later"));
+}
+
+}  // namespace
+
 bool ServiceCore::TryOpenStream() {
   const int limit = limits_.max_streams;
   int open = open_streams_.load();
@@ -605,11 +628,7 @@ grpc::ServerBidiReactor<v1::DepthRequest, v1::DepthResponse>* DepthServiceImpl::
     grpc::CallbackServerContext* context) {
   if (!core_->TryOpenStream()) {
     core_->metrics().streams_refused.Add();
-    return new RefusedStream(grpc::Status(
-        grpc::StatusCode::RESOURCE_EXHAUSTED,
-        absl::StrCat("this server already has ", core_->limits().max_streams,
-                     core_->limits().max_streams == 1 ? " stream" : " streams",
-                     " open, its --max-streams; try another server or later")));
+    return new RefusedStream(TooManyStreams(*core_));
   }
   return new StreamReactor(core_, context);
 }
@@ -617,6 +636,13 @@ grpc::ServerBidiReactor<v1::DepthRequest, v1::DepthResponse>* DepthServiceImpl::
 grpc::ServerUnaryReactor* DepthServiceImpl::EstimateDepth(grpc::CallbackServerContext* context,
                                                           const v1::DepthRequest* request,
                                                           v1::DepthResponse* response) {
+  // A unary call is a stream of one frame, and takes a place under --max-streams like one.
+  // Trap: uncounted, held unary frames (block policy) piled up without bound, each with its
+  // request copied.
+  if (!core_->TryOpenStream()) {
+    core_->metrics().streams_refused.Add();
+    return new RefusedCall(TooManyStreams(*core_));
+  }
   auto call = std::make_shared<UnaryCall>(core_, response);
   auto* reactor = new UnaryReactor(call);
   call->reactor = reactor;

@@ -374,6 +374,24 @@ TEST(Limits, AStreamOverMaxStreamsIsRefusedAndItsPlaceComesBack) {
                       5s));
   EXPECT_TRUE(answered);
   EXPECT_GE(ScrapeMetrics(server->metrics_port())["sm4depth_streams_refused_total"], 1);
+  // A unary call takes a place too (uncounted, held unary frames piled up without bound).
+  grpc::ClientContext held_ctx;
+  auto held = stub->StreamDepth(&held_ctx);
+  ASSERT_TRUE(held->Write(GoodRequest(2, SyntheticImage(96, 64, 2))));
+  ASSERT_TRUE(held->Read(&resp));
+  grpc::ClientContext unary_ctx;
+  grpc::Status unary =
+      stub->EstimateDepth(&unary_ctx, GoodRequest(3, SyntheticImage(96, 64, 3)), &resp);
+  EXPECT_EQ(unary.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED) << unary.error_message();
+  EXPECT_NE(unary.error_message().find("its --max-streams"), std::string::npos);
+  held->WritesDone();
+  EXPECT_TRUE(held->Finish().ok());
+  EXPECT_TRUE(WaitFor(
+      [&] {
+        grpc::ClientContext ctx;
+        return stub->EstimateDepth(&ctx, GoodRequest(4, SyntheticImage(96, 64, 4)), &resp).ok();
+      },
+      5s));
   EXPECT_TRUE(Released(*server));
 }
 
