@@ -438,7 +438,8 @@ class RemoteSession final : public OrderedSession {
     if (bytes > static_cast<size_t>(client_->options.max_message_bytes)) {
       return absl::ResourceExhaustedError(absl::StrCat(
           "frame message of ", bytes, " bytes is over the ", client_->options.max_message_bytes,
-          "-byte message limit (send PNG, or raise the limit on both sides)"));
+          "-byte message limit (send it PNG-encoded, or raise max_message_bytes here and on "
+          "the server)"));
     }
     return absl::OkStatus();
   }
@@ -505,6 +506,17 @@ void RemoteSession::Drive() {
     if (outcome.status.ok()) continue;
     last = outcome.status;
     if (!Retriable(last)) {
+      // gRPC's own words when an answer is over this client's receive limit: not a refusal by
+      // the server (one run with a larger --max-message-bytes sends such answers).
+      if (absl::IsResourceExhausted(last) &&
+          absl::StartsWith(last.message(), "Received message larger than max")) {
+        Fail(absl::ResourceExhaustedError(absl::StrCat(
+            "an answer from the server at ", client_->options.targets,
+            " is over this client's message limit (", last.message(),
+            "): raise the client's max_message_bytes to the server's (--max-message-bytes in "
+            "the CLI), or ask for FLOAT16 depth or the ALIGNED frame")));
+        return;
+      }
       Fail(absl::Status(last.code(), absl::StrCat("server at ", client_->options.targets,
                                                   " refused the stream: ", last.message())));
       return;

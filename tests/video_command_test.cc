@@ -697,6 +697,33 @@ TEST(StreamingCommands, AVeryLongConnectTimeoutStillConnects) {
   EXPECT_EQ(r.code, 0) << r.output;
 }
 
+// A server run with a larger --max-message-bytes sends answers over the client's default 64 MiB
+// (a 24 MP photo's depth on its own grid in FLOAT32: 96 MB). The client's own limit refused
+// them as "server ... refused the stream"; it now says whose limit it is and how to raise it,
+// and --max-message-bytes raises it.
+TEST(ImageCommand, AnAnswerOverTheClientsMessageLimitSaysSoAndTheLimitCanBeRaised) {
+  testing::ServerProcess server({"--random-weights", kWeights, "--max-message-bytes",
+                                 "268435456"},
+                                "big-answers");
+  ASSERT_TRUE(server.ok()) << server.log();
+  const std::string dir = testing::MakeTempDir("image-big-answer");
+  ASSERT_TRUE(cv::imwrite(dir + "/photo.png", cv::Mat(4000, 6000, CV_8UC3, cv::Scalar(9, 9, 9))));
+  const std::string cmd = "image " + dir + "/photo.png --fx 3000 --fy 3000 --server " +
+                          server.address() + " --transport png --depth-exr --out " + dir;
+  Result r = RunCli(cmd + "/default");
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("is over this client's message limit"), std::string::npos) << r.output;
+  EXPECT_NE(r.output.find("--max-message-bytes in the CLI"), std::string::npos) << r.output;
+  r = RunCli(cmd + "/raised --max-message-bytes 268435456");
+  ASSERT_EQ(r.code, 0) << r.output;
+  auto depth = ReadDepthFile(dir + "/raised/depth/photo.exr");
+  ASSERT_TRUE(depth.ok()) << depth.status();
+  EXPECT_EQ(depth->size(), cv::Size(6000, 4000));
+  r = RunCli("image " + dir + "/photo.png --fx 3000 --fy 3000 --max-message-bytes 268435456 "
+             "--random-weights tiny --out " + dir + "/x --depth-exr");
+  EXPECT_EQ(r.code, 2) << "a client flag: " << r.output;
+}
+
 TEST(ImageCommand, StillsNamedByTheirStemAndABadOneFailsAlone) {
   const std::string dir = testing::MakeTempDir("image");
   cv::Mat a(240, 320, CV_8UC3), b(300, 400, CV_8UC3);

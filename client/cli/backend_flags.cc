@@ -52,6 +52,12 @@ void BackendFlags::Add(CLI::App* cmd) {
                   "seconds to wait for a SERVING server (at the start and after losing one)")
       ->check(NumberAbove(0))
       ->capture_default_str();
+  cmd->add_option("--max-message-bytes", max_message_bytes,
+                  "largest gRPC message either way: as the server's --max-message-bytes, for "
+                  "frames or answers over the default 64 MiB")
+      ->check(WholeNumber(int64_t{1} << 20, (int64_t{1} << 31) - 1))
+      ->needs(srv)
+      ->capture_default_str();
   cmd->add_option("--window", window, "frames in flight (sent, not yet written)")
       ->check(WholeNumber(1, 256))
       ->capture_default_str();
@@ -96,6 +102,7 @@ absl::StatusOr<std::unique_ptr<DepthBackend>> BackendFlags::Build() const {
     // Clamped (a year): --connect-timeout 1e10 overflowed the clock's deadline into the past.
     o.connect_timeout = std::chrono::milliseconds(
         static_cast<int64_t>(std::min(connect_timeout_s, kLongestWaitS) * 1000));
+    o.max_message_bytes = max_message_bytes;
     security.Apply(&o);
     auto client = DepthClient::Create(o);
     if (!client.ok()) return client.status();

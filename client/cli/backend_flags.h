@@ -32,6 +32,7 @@ struct BackendFlags {
   SecurityFlags security;
   std::string server;
   double connect_timeout_s = 20;
+  int64_t max_message_bytes = kDefaultMaxMessageBytes;  // the server's --max-message-bytes
   int max_batch_size = 1;
   // Session
   int window = 4;
