@@ -142,14 +142,14 @@ absl::Status CheckWritable(const std::string& path) {
   const Target t = ResolveTarget(path);
   if (t.error != 0) return CannotWrite(path, t.error);
   if (t.in_place) {
-    if (::access(path.c_str(), W_OK) != 0 && errno != ENOENT) return CannotWrite(path, errno);
-    if (errno == ENOENT && ::access(path.c_str(), F_OK) != 0) {
-      // A new file under /dev/ or /proc/: whether it can be created.
-      const int fd = ::open(path.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, 0644);
-      if (fd < 0) return CannotWrite(path, errno);
-      ::close(fd);
-      std::remove(path.c_str());
+    if (::access(path.c_str(), F_OK) == 0) {
+      return ::access(path.c_str(), W_OK) == 0 ? absl::OkStatus() : CannotWrite(path, errno);
     }
+    // A new file under /dev/ or /proc/: whether it can be created.
+    const int fd = ::open(path.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, 0644);
+    if (fd < 0) return CannotWrite(path, errno);
+    ::close(fd);
+    std::remove(path.c_str());
     return absl::OkStatus();
   }
   const std::string tmp = TemporaryBeside(t.file);

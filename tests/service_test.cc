@@ -22,6 +22,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <limits>
+#include <optional>
 #include <thread>
 
 #include <opencv2/imgcodecs.hpp>
@@ -45,10 +46,12 @@ using grpc::ClientContext;
 int Code(const v1::DepthResponse& r) { return r.status().code(); }
 
 // Sends every request on one stream (from a writer thread) and reads every answer.
-std::vector<v1::DepthResponse> RunStream(v1::DepthService::Stub* stub,
-                                         const std::vector<v1::DepthRequest>& requests,
-                                         grpc::Status* status = nullptr) {
+std::vector<v1::DepthResponse> RunStream(
+    v1::DepthService::Stub* stub, const std::vector<v1::DepthRequest>& requests,
+    grpc::Status* status = nullptr,
+    std::optional<std::chrono::system_clock::time_point> deadline = std::nullopt) {
   ClientContext ctx;
+  if (deadline) ctx.set_deadline(*deadline);
   auto stream = stub->StreamDepth(&ctx);
   std::thread writer([&] {
     for (const auto& r : requests) {
@@ -451,25 +454,14 @@ TEST_F(ServiceTest, BlockPolicyBoundsFramesInFlightPerStream) {
 // stream read on: it stopped reading for good, and the stream hung with its later frames and
 // its half-close unread.
 TEST_F(ServiceTest, AHeldFrameThatExpiresLetsTheStreamReadOn) {
-  ClientContext ctx;
-  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(30));
-  auto stream = stub_->StreamDepth(&ctx);
   std::vector<v1::DepthRequest> reqs;
   for (int i = 0; i < 4; ++i) reqs.push_back(GoodRequest(i, SyntheticImage(640, 480, i)));
   reqs.push_back(GoodRequest(4, SyntheticImage(64, 48, 4)));
   reqs.back().set_timeout_us(1000);  // passes while the four before it fill the stream's limit
   reqs.push_back(GoodRequest(5, SyntheticImage(64, 48, 5)));
-  std::thread writer([&] {
-    for (const auto& r : reqs) {
-      if (!stream->Write(r)) break;
-    }
-    stream->WritesDone();
-  });
-  std::vector<v1::DepthResponse> out;
-  v1::DepthResponse resp;
-  while (stream->Read(&resp)) out.push_back(resp);
-  writer.join();
-  grpc::Status st = stream->Finish();
+  grpc::Status st;
+  auto out = RunStream(stub_.get(), reqs, &st,
+                       std::chrono::system_clock::now() + std::chrono::seconds(30));
   ASSERT_TRUE(st.ok()) << st.error_code() << ": " << st.error_message();
   ASSERT_EQ(out.size(), 6u);
   for (int i = 0; i < 6; ++i) {
