@@ -375,10 +375,19 @@ TEST(Limits, AStreamOverMaxStreamsIsRefusedAndItsPlaceComesBack) {
   EXPECT_TRUE(answered);
   EXPECT_GE(ScrapeMetrics(server->metrics_port())["sm4depth_streams_refused_total"], 1);
   // A unary call takes a place too (uncounted, held unary frames piled up without bound).
-  grpc::ClientContext held_ctx;
-  auto held = stub->StreamDepth(&held_ctx);
-  ASSERT_TRUE(held->Write(GoodRequest(2, SyntheticImage(96, 64, 2))));
-  ASSERT_TRUE(held->Read(&resp));
+  // The place of the last stream comes back when the server has released it: retried.
+  std::unique_ptr<grpc::ClientContext> held_ctx;
+  std::unique_ptr<grpc::ClientReaderWriter<v1::DepthRequest, v1::DepthResponse>> held;
+  ASSERT_TRUE(WaitFor(
+      [&] {
+        held_ctx = std::make_unique<grpc::ClientContext>();
+        held = stub->StreamDepth(held_ctx.get());
+        held->Write(GoodRequest(2, SyntheticImage(96, 64, 2)));
+        if (held->Read(&resp)) return true;
+        held->Finish();
+        return false;
+      },
+      5s));
   grpc::ClientContext unary_ctx;
   grpc::Status unary =
       stub->EstimateDepth(&unary_ctx, GoodRequest(3, SyntheticImage(96, 64, 3)), &resp);
