@@ -160,6 +160,11 @@ int64_t InputPool::allocations() const {
   return state_->allocations;
 }
 
+size_t InputPool::cached_bytes() const {
+  std::lock_guard<std::mutex> lock(state_->mu);
+  return state_->free.size() * sizeof(float) * 3 * static_cast<size_t>(width_) * height_;
+}
+
 int64_t InputPool::ring_misses() const {
   std::lock_guard<std::mutex> lock(state_->mu);
   return state_->ring_misses;

@@ -72,12 +72,23 @@ ServiceCore::ServiceCore(const SchedulerOptions& scheduler_options, const Servic
         {"cancelled", static_cast<double>(s.cancelled)},
         {"shutting_down", static_cast<double>(s.refused_stopping)}};
   };
+  metrics_->input_buffers = [this] {
+    ServiceMetrics::InputBuffers out;
+    if (const std::shared_ptr<DepthModel> m = model()) {
+      const InputPool& pool = m->inputs();
+      out.allocations = static_cast<double>(pool.allocations());
+      out.ring_misses = static_cast<double>(pool.ring_misses());
+      out.cached_bytes = static_cast<double>(pool.cached_bytes());
+    }
+    return out;
+  };
   scheduler_.Start(this);
 }
 
 ServiceCore::~ServiceCore() {
   Stop();
   metrics_->dropped_frames = nullptr;
+  metrics_->input_buffers = nullptr;
 }
 
 void ServiceCore::InstallModel(std::shared_ptr<DepthModel> model) {

@@ -140,6 +140,16 @@ std::string ServiceMetrics::RenderPrometheus() const {
                "Batches whose inputs did not lie side by side in the input ring and were copied "
                "into one tensor.",
                gathered_batches.value());
+  const InputBuffers inputs = input_buffers ? input_buffers() : InputBuffers{};
+  RenderScalar(&out, "sm4depth_input_buffer_allocations_total", "counter",
+               "Network input buffers allocated (the input ring counts once); flat in a steady "
+               "state.",
+               inputs.allocations);
+  RenderScalar(&out, "sm4depth_input_ring_misses_total", "counter",
+               "Frames whose slot in the input ring was still out, aligned into a pooled buffer.",
+               inputs.ring_misses);
+  RenderScalar(&out, "sm4depth_input_cached_bytes", "gauge",
+               "Input buffers given back and held for reuse, in bytes.", inputs.cached_bytes);
   RenderHistogram(&out, "sm4depth_batch_frames", "Frames per batch.", batch_frames);
   RenderHistogram(&out, "sm4depth_queue_seconds",
                   "Admission to the start of the frame's batch.", queue_seconds);

@@ -82,6 +82,13 @@ struct ServiceMetrics {
   CounterFamily frames;          // sm4depth_frames_total{status} (final status of every frame)
   // sm4depth_frames_dropped_total{reason}: read from the scheduler at scrape time.
   std::function<std::map<std::string, double>()> dropped_frames;
+  // The model's input buffers (InputPool), read at scrape time: buffers allocated so far
+  // (sm4depth_input_buffer_allocations_total), frames whose ring slot was still out
+  // (sm4depth_input_ring_misses_total), bytes held for reuse (sm4depth_input_cached_bytes).
+  struct InputBuffers {
+    double allocations = 0, ring_misses = 0, cached_bytes = 0;
+  };
+  std::function<InputBuffers()> input_buffers;
   Counter batches;               // sm4depth_batches_total
   Counter gathered_batches;      // sm4depth_gathered_batches_total (inputs copied together)
   Histogram batch_frames;        // sm4depth_batch_frames

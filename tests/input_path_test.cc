@@ -140,10 +140,13 @@ TEST(InputPool, ReusesWhatIsGivenBackAndHoldsAtMostKeep) {
     InputBuffer copy = held[0];        // copies share the buffer
     EXPECT_EQ(copy.data(), held[0].data());
   }
-  // Four given back, two kept: two acquires reuse, the third allocates.
+  // Four given back, two kept (and counted as held for reuse): two acquires reuse, the third
+  // allocates.
+  EXPECT_EQ(pool.cached_bytes(), 2 * sizeof(float) * 3 * 64 * 32);
   std::vector<InputBuffer> again;
   for (int i = 0; i < 3; ++i) again.push_back(pool.Acquire());
   EXPECT_EQ(pool.allocations(), 5);
+  EXPECT_EQ(pool.cached_bytes(), 0u) << "every buffer is out";
 }
 
 TEST(InputPool, RingGivesNeighboursInSequenceAndAnotherBufferWhileASlotIsOut) {

@@ -171,6 +171,18 @@ TEST(ServiceInputRing, FullBatchesRunOnTheAlignedInputsWithoutACopy) {
   EXPECT_EQ(m["sm4depth_batches_total"], 4);
   ASSERT_EQ(m.count("sm4depth_gathered_batches_total"), 1u);
   EXPECT_EQ(m["sm4depth_gathered_batches_total"], 0) << "a batch's inputs were copied together";
+  // The input buffers: no slot of the ring found still out; a second run of the stream
+  // allocates none and takes none of those held for reuse (the warm-up's buffers).
+  EXPECT_EQ(m.at("sm4depth_input_ring_misses_total"), 0);
+  const double allocations = m.at("sm4depth_input_buffer_allocations_total");
+  const double cached = m.at("sm4depth_input_cached_bytes");
+  EXPECT_GE(allocations, 1);
+  EXPECT_EQ(RunStream(stub.get(), requests).size(), 16u);
+  m = ScrapeMetrics(server->metrics_port());
+  EXPECT_EQ(m.at("sm4depth_input_buffer_allocations_total"), allocations)
+      << "a steady stream allocated input buffers";
+  EXPECT_EQ(m.at("sm4depth_input_cached_bytes"), cached);
+  EXPECT_EQ(m.at("sm4depth_input_ring_misses_total"), 0);
   server->Shutdown();
 }
 

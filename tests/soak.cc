@@ -58,11 +58,14 @@ struct Sample {
   double resident = 0;   // VmRSS
   double heap_held = 0;  // the pages the allocator holds (its metadata included)
   double heap_used = 0;  // the bytes in use by the program
+  double cached = 0;     // of those, the model's input buffers held for reuse (InputPool)
 };
 
-Sample TakeSample(double t) {
+Sample TakeSample(double t, const server::ServiceMetrics& metrics) {
   Sample s;
   s.t = t;
+  // Read before the heap, so that a buffer given back in between is left in the count.
+  if (metrics.input_buffers) s.cached = metrics.input_buffers().cached_bytes;
   s.resident = static_cast<double>(ResidentBytes());
   const HeapState heap = ProcessHeapState();
   if (heap.jemalloc) {
@@ -314,16 +317,21 @@ int Run(int argc, char** argv) {
       while (Clock::now() < end) OneStream(stub.get(), rng, &totals);
     });
   }
-  // One sample a second; the first quarter is the warm-up (allocator pools, OpenCV, gRPC).
+  // Four samples a second; the first quarter is the warm-up (allocator pools, OpenCV, gRPC).
+  // A window's floor is its lowest sample, the moment fewest frames were out: the more samples,
+  // the nearer it comes to the memory at rest (once a second, the floors of 30 s windows of a
+  // run that leaked nothing wandered 132-143 MiB).
   std::vector<Sample> samples;
   while (Clock::now() < end) {
-    std::this_thread::sleep_for(std::chrono::seconds(1));
-    samples.push_back(TakeSample(std::chrono::duration<double>(Clock::now() - start).count()));
-    if (verbose) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(250));
+    samples.push_back(TakeSample(std::chrono::duration<double>(Clock::now() - start).count(),
+                                 (*server)->metrics()));
+    if (verbose && samples.size() % 4 == 0) {
       const Sample& s = samples.back();
-      std::printf("soak: %.0f s %.1f MiB %lld answered; heap %.1f MiB, %.1f MiB in use\n", s.t,
-                  s.resident / kMiB, static_cast<long long>(totals.answered.load()),
-                  s.heap_held / kMiB, s.heap_used / kMiB);
+      std::printf("soak: %.0f s %.1f MiB %lld answered; heap %.1f MiB, %.1f MiB in use (%.1f MiB "
+                  "input buffers held for reuse)\n",
+                  s.t, s.resident / kMiB, static_cast<long long>(totals.answered.load()),
+                  s.heap_held / kMiB, s.heap_used / kMiB, s.cached / kMiB);
       std::fflush(stdout);
     }
   }
@@ -344,7 +352,16 @@ int Run(int argc, char** argv) {
   // a 120 s CI run failed at 25.5 MiB of resident growth while the bytes in use stayed flat.
   // Those steps are reported (the heap held) but are not a leak; the long run in
   // docs/SECURITY.md is where the heap is seen to level off.
-  const Growth used = FloorGrowth(samples, [](const Sample& s) { return s.heap_used; });
+  // TRAP: the model's input pool keeps up to 16 buffers given back (2.9 MiB each here) for
+  // reuse, and it keeps one more whenever more frames than ever before are out beside the
+  // input ring at once: a high-water mark that the bytes in use rise with, one buffer at a
+  // time, for minutes (jeprof: InputPool::Acquire 54 -> 57 MiB between two points of one run;
+  // a CI run failed at 25.2 MiB: floor 142.8 -> 163.3). Bounded by the pool (input_path_test),
+  // it is not a leak, so what is judged is the bytes in use less those held for reuse. A buffer
+  // that is never given back is not in the pool, and still counted.
+  const Growth used =
+      FloorGrowth(samples, [](const Sample& s) { return s.heap_used - s.cached; });
+  const Growth cached = FloorGrowth(samples, [](const Sample& s) { return s.cached; });
   const Growth outside =
       FloorGrowth(samples, [](const Sample& s) { return s.resident - s.heap_held; });
   const Growth held = FloorGrowth(samples, [](const Sample& s) { return s.heap_held; });
@@ -364,7 +381,8 @@ int Run(int argc, char** argv) {
                        : " (reported, not judged)");
   };
   std::printf("soak: threshold %.1f MiB\n", threshold_mib);
-  report("heap in use", used, true);
+  report("heap in use, less input buffers held for reuse", used, true);
+  report("input buffers held for reuse", cached, false);
   report("resident outside the heap", outside, true);
   report("heap held (high-water mark and fragmentation)", held, false);
   report("resident size", resident, false);

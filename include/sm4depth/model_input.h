@@ -69,6 +69,9 @@ class InputPool {
   int64_t allocations() const;
   // AcquireInSequence calls that found their ring slot still out (and took another buffer).
   int64_t ring_misses() const;
+  // Bytes of the buffers given back and held for reuse (at most `keep` of them): memory the
+  // pool keeps that no frame uses. It rises to the most buffers out beside the ring at once.
+  size_t cached_bytes() const;
 
  private:
   struct State;
