@@ -16,6 +16,7 @@
 
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 #include "absl/strings/str_split.h"
 #include "device_execution.h"
 #include "infer_config.h"
@@ -222,6 +223,7 @@ int ApplyThreads(int requested) {
 
 absl::StatusOr<std::unique_ptr<DepthModel::Impl>> BuildImpl(const NetworkConfig& config,
                                                             const ModelOptions& options) {
+  if (absl::Status st = CheckModelOptions(options); !st.ok()) return st;
   auto device = ResolveDevice(options);
   if (!device.ok()) return device.status();
   if (absl::Status st = CheckInputSize(config, options.input_height, options.input_width);
@@ -277,6 +279,10 @@ absl::Status Finish(DepthModel::Impl& impl) {
 }  // namespace
 
 absl::Status CheckModelOptions(const ModelOptions& options) {
+  if (options.threads < 0 || options.threads > kMaxThreads) {
+    return absl::InvalidArgumentError(absl::StrFormat(
+        "--threads must be in 0..%d (0: one per core), got %d", kMaxThreads, options.threads));
+  }
   return ResolveDevice(options).status();
 }
 
@@ -525,10 +531,13 @@ absl::StatusOr<std::vector<DepthPrediction>> DepthModel::PredictInputs(
   }
 }
 
-absl::Status DepthModel::Warmup(int max_batch_size) {
+absl::Status DepthModel::Warmup(int max_batch_size, const std::function<bool()>& stop) {
   cv::Mat grey(impl_->info.input_height, impl_->info.input_width, CV_32FC3,
                cv::Scalar(0.5, 0.5, 0.5));
   for (int b = 1; b <= max_batch_size; ++b) {
+    if (stop && stop()) {
+      return absl::CancelledError(absl::StrFormat("warm-up stopped before batch size %d", b));
+    }
     auto r = Predict(std::vector<cv::Mat>(b, grey));
     if (!r.ok()) return r.status();
   }

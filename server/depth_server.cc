@@ -7,6 +7,7 @@
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <system_error>
 
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
@@ -59,8 +60,8 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
     int64_t value, min, max;
     const char* note;
   } ranges[] = {
-      {"--threads", o.threads, 0, kNone, " (0: one per core)"},
-      {"--preprocess-threads", o.preprocess_threads, 1, kNone, ""},
+      {"--threads", o.threads, 0, kMaxThreads, " (0: one per core)"},
+      {"--preprocess-threads", o.preprocess_threads, 1, kMaxThreads, ""},
       {"--max-batch-size", o.max_batch_size, 1, 64, ""},
       {"--max-queue-delay-us", o.max_queue_delay_us, 0, kNone, ""},
       {"--max-queue-frames", o.max_queue_frames, 1, kNone, ""},
@@ -154,8 +155,15 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
   limits.max_frame_pixels = options.max_frame_pixels;
   limits.max_message_bytes = options.max_message_bytes;
   limits.max_streams = options.max_streams;
-  server->core_ =
-      std::make_unique<ServiceCore>(so, limits, options.preprocess_threads, &server->metrics_);
+  try {
+    server->core_ =
+        std::make_unique<ServiceCore>(so, limits, options.preprocess_threads, &server->metrics_);
+  } catch (const std::system_error& e) {
+    // TRAP: a thread that cannot start throws (uncaught, it aborted the server): a container's
+    // limit on processes, or --preprocess-threads near that limit.
+    return absl::ResourceExhaustedError(absl::StrCat(
+        "cannot start ", options.preprocess_threads, " preprocessing threads: ", e.what()));
+  }
   server->service_ = std::make_unique<DepthServiceImpl>(server->core_.get(), kServerVersion);
 
   grpc::EnableDefaultHealthCheckService(true);
@@ -221,6 +229,7 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
                options.metrics_listen.empty() ? "off"
                                               : absl::StrCat("on port ", server->metrics_port_));
   spdlog::info("transport: {}", credentials->description);
+  server->announced_ = true;
   server->loader_ = std::thread([s = server.get()] { s->LoadModel(); });
   return server;
 }
@@ -246,7 +255,9 @@ void DepthServer::LoadModel() {
   absl::Status status = model.status();
   if (status.ok() && options_.warmup) {
     spdlog::info("warming up batch sizes 1..{}", options_.max_batch_size);
-    status = (*model)->Warmup(options_.max_batch_size);
+    // Asked between batch sizes: SIGTERM during a long warm-up stops it (the server then
+    // exits 0 within one batch; it waited out every batch size before).
+    status = (*model)->Warmup(options_.max_batch_size, [this] { return shut_down_.load(); });
   }
   const double seconds =
       std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
@@ -270,6 +281,8 @@ void DepthServer::LoadModel() {
     SetHealth(true);
     spdlog::info("SERVING {} ({:.1f} M parameters) on {} after {:.1f} s", info.variant,
                  info.parameters / 1e6, info.device, seconds);
+  } else if (absl::IsCancelled(status)) {
+    spdlog::info("model loading stopped: {}", std::string(status.message()));
   } else if (!status.ok()) {
     spdlog::error("model loading failed: {}", std::string(status.message()));
   }
@@ -296,7 +309,7 @@ absl::Status DepthServer::load_status() const {
 
 void DepthServer::Shutdown() {
   if (shut_down_.exchange(true)) return;
-  spdlog::info("shutting down: NOT_SERVING, finishing frames in flight");
+  if (announced_) spdlog::info("shutting down: NOT_SERVING, finishing frames in flight");
   SetHealth(false);
   if (core_) {
     core_->StopServing("the server is shutting down");
@@ -312,7 +325,7 @@ void DepthServer::Shutdown() {
   if (loader_.joinable()) loader_.join();
   if (core_) core_->Stop();
   if (metrics_server_) metrics_server_->Stop();
-  spdlog::info("stopped");
+  if (announced_) spdlog::info("stopped");
 }
 
 DepthServer::~DepthServer() {

@@ -98,6 +98,8 @@ class DepthServer {
   bool load_finished_ = false;
   absl::Status load_status_;
   std::atomic<bool> shut_down_{false};
+  // After "listening on": Shutdown logs only then, so a Start that fails says one line.
+  bool announced_ = false;
 };
 
 }  // namespace sm4depth::server

@@ -259,7 +259,8 @@ int main(int argc, char** argv) {
   std::atomic<bool> load_failed{false};
   std::thread watcher([&] {
     absl::Status st = (*server)->WaitUntilServing(std::chrono::hours(24 * 365));
-    if (!st.ok() && !absl::IsDeadlineExceeded(st)) {
+    // CANCELLED: the warm-up was stopped by the signal being handled, not a failure.
+    if (!st.ok() && !absl::IsDeadlineExceeded(st) && !absl::IsCancelled(st)) {
       load_failed.store(true);
       kill(getpid(), SIGTERM);
     }

@@ -15,8 +15,15 @@ namespace sm4depth::server {
 
 class ThreadPool {
  public:
+  // Throws std::system_error when a thread cannot start, after joining those that did (a
+  // joinable std::thread destroyed by the unwinding would call std::terminate).
   explicit ThreadPool(int threads) {
-    for (int i = 0; i < std::max(1, threads); ++i) workers_.emplace_back([this] { Loop(); });
+    try {
+      for (int i = 0; i < std::max(1, threads); ++i) workers_.emplace_back([this] { Loop(); });
+    } catch (...) {
+      Stop();
+      throw;
+    }
   }
   ~ThreadPool() { Stop(); }
   ThreadPool(const ThreadPool&) = delete;

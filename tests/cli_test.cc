@@ -208,7 +208,9 @@ TEST(CliErrors, NumericFlagsSayWhatTheyTakeAndWhatTheyGot) {
   ExpectBadInput(video + " --max-frames abc", "--max-frames: must be a whole number >= 1, got 'abc'");
   ExpectBadInput(video + " --max-batch-size 65",
                  "--max-batch-size: must be a whole number in 1..64, got '65'");
-  ExpectBadInput(video + " --threads -2", "--threads: must be a whole number >= 0, got '-2'");
+  ExpectBadInput(video + " --threads -2", "--threads: must be a whole number in 0..1024, got '-2'");
+  ExpectBadInput(video + " --threads 100000",
+                 "--threads: must be a whole number in 0..1024, got '100000'");
   ExpectBadInput(video + " --stabilize --blend 1", "--blend: must be a number in [0, 0.999], got '1'");
   ExpectBadInput("bench --server 127.0.0.1:1 --seconds 0", "--seconds: must be a number > 0, got '0'");
   ExpectBadInput("bench --server 127.0.0.1:1 --fps nan", "--fps: must be a number > 0, got 'nan'");

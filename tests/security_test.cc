@@ -526,7 +526,13 @@ TEST(Limits, InconsistentOrNonPositiveLimitsAreRefusedAtStartUp) {
   EXPECT_EQ(message([](server::ServerOptions& o) { o.max_queue_delay_us = -5; }),
             "--max-queue-delay-us must be at least 0, got -5");
   EXPECT_EQ(message([](server::ServerOptions& o) { o.threads = -2; }),
-            "--threads must be at least 0 (0: one per core), got -2");
+            "--threads must be in 0..1024 (0: one per core), got -2");
+  // 100000 threads ran for 14 minutes without serving and ignored SIGTERM; 100000
+  // preprocessing threads aborted the server (an uncaught std::system_error).
+  EXPECT_EQ(message([](server::ServerOptions& o) { o.threads = 100000; }),
+            "--threads must be in 0..1024 (0: one per core), got 100000");
+  EXPECT_EQ(message([](server::ServerOptions& o) { o.preprocess_threads = 100000; }),
+            "--preprocess-threads must be in 1..1024, got 100000");
   // A negative drain grace was taken before and drained nothing.
   EXPECT_EQ(message([](server::ServerOptions& o) { o.shutdown_grace_ms = -1; }),
             "--shutdown-grace-ms must be at least 0, got -1");

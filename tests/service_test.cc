@@ -807,6 +807,65 @@ TEST(ServiceLifecycle, SigtermStopsTheServerProcessGracefullyWithExitZero) {
   EXPECT_NE(text.find("warming up batch sizes 1..3"), std::string::npos) << text;
 }
 
+TEST(ServiceLifecycle, SigtermDuringTheWarmUpStopsItWithExitZero) {
+  // Batch sizes 1..64 of the tiny network take over a minute on two cores; the server used to
+  // run them all before it heard SIGTERM (Kubernetes kills it after 30 s).
+  const std::string dir = MakeTempDir("sigterm-warmup");
+  const std::string log = dir + "/server.log";
+  const std::string binary = BinaryDir() + "/sm4depth-server";
+  std::vector<std::string> args = {binary,     "--random-weights", "tiny", "--max-batch-size",
+                                   "64",       "--listen",         "127.0.0.1:0"};
+  std::vector<char*> argv;
+  for (auto& a : args) argv.push_back(a.data());
+  argv.push_back(nullptr);
+  posix_spawn_file_actions_t actions;
+  posix_spawn_file_actions_init(&actions);
+  posix_spawn_file_actions_addopen(&actions, 2, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+  pid_t pid = 0;
+  ASSERT_EQ(posix_spawn(&pid, binary.c_str(), &actions, nullptr, argv.data(), environ), 0);
+  posix_spawn_file_actions_destroy(&actions);
+  ASSERT_TRUE(WaitFor([&] { return ReadFileBytes(log).find("warming up") != std::string::npos; },
+                      std::chrono::seconds(60)))
+      << ReadFileBytes(log);
+  std::this_thread::sleep_for(std::chrono::milliseconds(500));
+  ::kill(pid, SIGTERM);
+  int status = 0;
+  const bool exited = WaitFor([&] { return ::waitpid(pid, &status, WNOHANG) == pid; },
+                              std::chrono::seconds(30));
+  if (!exited) {
+    ::kill(pid, SIGKILL);
+    ::waitpid(pid, &status, 0);
+  }
+  const std::string text = ReadFileBytes(log);
+  ASSERT_TRUE(exited) << "still warming up 30 s after SIGTERM:\n" << text;
+  ASSERT_TRUE(WIFEXITED(status)) << "killed by signal " << WTERMSIG(status);
+  EXPECT_EQ(WEXITSTATUS(status), 0) << text;
+  EXPECT_NE(text.find("model loading stopped: warm-up stopped before batch size"),
+            std::string::npos)
+      << text;
+  EXPECT_EQ(text.find("SERVING tiny"), std::string::npos) << text;
+  EXPECT_EQ(text.find("error"), std::string::npos) << text;
+  EXPECT_NE(text.find("stopped"), std::string::npos) << text;
+}
+
+TEST(ServiceLifecycle, ThreadsThatCannotStartAreOneLineNotAnAbort) {
+#if defined(__SANITIZE_ADDRESS__)
+  GTEST_SKIP() << "AddressSanitizer reserves terabytes of address space: no limit on it (ulimit "
+                  "-v) can be set here; the Release build runs this";
+#endif
+  // Under a 4 GB address space (the server alone takes under 2), 1000 threads' stacks do not
+  // fit: the server said "terminate called after throwing an instance of 'std::system_error'"
+  // and aborted (a container's limit on processes does the same).
+  std::string out;
+  const int rc = RunCommand("ulimit -v 4000000 && " + BinaryDir() +
+                                "/sm4depth-server --listen 127.0.0.1:0 --random-weights tiny "
+                                "--preprocess-threads 1000",
+                            &out);
+  EXPECT_EQ(rc, 2) << out;
+  EXPECT_EQ(out, "sm4depth-server: cannot start 1000 preprocessing threads: Resource temporarily "
+                 "unavailable\n");
+}
+
 TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
   for (const std::string args : {"--random-weights huge07", "--checkpoint /etc/hostname",
                                  "--random-weights tiny --drop-policy sometimes",
@@ -814,6 +873,8 @@ TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
                                  "--random-weights tiny --precision fp16",
                                  "--random-weights tiny --precision fp8",
                                  "--random-weights tiny --cuda-graphs",
+                                 "--random-weights tiny --threads 100000",
+                                 "--random-weights tiny --preprocess-threads 100000",
                                  "--config /nonexistent.toml"}) {
     std::string out;
     int rc = RunCommand(BinaryDir() + "/sm4depth-server --listen 127.0.0.1:0 " + args, &out);

@@ -43,7 +43,7 @@ std::vector<CLI::Option*> WeightsFlags::Add(CLI::App* cmd) {
       "--cuda-graphs", cuda_graphs,
       "CUDA: capture each batch size's forward as a CUDA graph and replay it"));
   added.push_back(cmd->add_option("--threads", threads, "intra-op threads (0: one per core)")
-                      ->check(WholeNumber(0))
+                      ->check(WholeNumber(0, kMaxThreads))
                       ->capture_default_str());
   return added;
 }

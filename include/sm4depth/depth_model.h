@@ -6,6 +6,7 @@
 
 #include <array>
 #include <cstdint>
+#include <functional>
 #include <memory>
 #include <optional>
 #include <string>
@@ -42,7 +43,7 @@ struct ModelOptions {
   // runs the Swin linears, attention products and decoder convolutions in the low type, the
   // rest in fp32 (core/reduced_precision.h).
   Precision precision = Precision::kFloat32;
-  int threads = 0;  // intra-op threads; 0: one per core
+  int threads = 0;  // intra-op threads, 0..kMaxThreads; 0: one per core
   int input_height = kAlignedHeight;
   int input_width = kAlignedWidth;
   // CUDA only: capture the plain forward of each batch size as a CUDA graph the first time it
@@ -61,6 +62,10 @@ struct ModelOptions {
 // precision runs on it (bf16 on this CPU needs AVX512-BF16 or AMX; fp16 needs CUDA), CUDA
 // graphs only on CUDA, threads.
 absl::Status CheckModelOptions(const ModelOptions& options);
+// The most intra-op threads a model takes (ModelOptions::threads). TRAP: LibTorch starts the
+// pool it is told at the first forward: 100000 threads ran for 14 minutes without serving a
+// frame and ignored SIGTERM.
+inline constexpr int kMaxThreads = 1024;
 
 struct ModelInfo {
   std::string variant;     // base07, large07, tiny, custom
@@ -135,8 +140,10 @@ class DepthModel {
   // PredictInputs batches that were gathered (one copy of each input) since the model loaded.
   int64_t gathered_batches() const;
   // Runs every batch size from 1 to max_batch_size once, so first requests are not slow (and,
-  // with cuda_graphs, captures their graphs).
-  absl::Status Warmup(int max_batch_size);
+  // with cuda_graphs, captures their graphs). `stop`, asked before each batch size, ends it
+  // early with CANCELLED (a server told to stop while it warms up: batches 1..64 of base07 take
+  // minutes).
+  absl::Status Warmup(int max_batch_size, const std::function<bool()>& stop = nullptr);
   // With cuda_graphs: the batch sizes captured so far, and why the last failed capture failed
   // (empty: none failed). 0 and empty otherwise.
   int captured_cuda_graphs() const;
