@@ -119,7 +119,9 @@ Admission Scheduler::Admit(const FramePtr& frame) {
       StreamCounts& s = streams_[id];
       const int limit = options_.max_inflight_per_stream;
       // Memory bound under every policy: answers not yet delivered to a slow reader.
-      const bool writer_backlog = s.unreleased >= 4 * limit;
+      // (In 64 bits: 4 x a limit over 2^29 overflowed, and every frame of every stream was
+      // held for good.)
+      const bool writer_backlog = s.unreleased >= 4 * int64_t{limit};
       switch (options_.drop_policy) {
         case DropPolicy::kBlock:
           // Every event that makes room admits held frames at once, so a newcomer never

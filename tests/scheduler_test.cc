@@ -5,6 +5,7 @@
 #include <gtest/gtest.h>
 
 #include <atomic>
+#include <limits>
 #include <mutex>
 #include <set>
 #include <thread>
@@ -274,6 +275,18 @@ TEST_F(SchedulerTest, DropOldestEvictsTheStreamsOldestQueuedFrameAtItsLimit) {
   EXPECT_EQ(sink.ended[0].second.code(), absl::StatusCode::kResourceExhausted);
   EXPECT_NE(sink.ended[0].second.message().find("2 frames in flight"), std::string::npos);
   EXPECT_EQ(scheduler->stats().dropped_stream_limit, 1);
+}
+
+TEST_F(SchedulerTest, TheLargestPerStreamLimitAdmitsUnderEveryPolicy) {
+  // --max-inflight-per-stream takes any positive int: the writer's backlog bound, 4 x the
+  // limit, overflowed above 2^29 and held every frame under drop-oldest and latest-only.
+  for (DropPolicy p : {DropPolicy::kBlock, DropPolicy::kDropOldest, DropPolicy::kLatestOnly}) {
+    Make(Options(4, 1000, 64, std::numeric_limits<int>::max(), p));
+    Ready(7);
+    EXPECT_EQ(last_admission, Admission::kQueued) << DropPolicyName(p);
+    EXPECT_EQ(scheduler->stats().held_now, 0) << DropPolicyName(p);
+    scheduler.reset();
+  }
 }
 
 TEST_F(SchedulerTest, LatestOnlyKeepsOneQueuedFramePerStream) {
