@@ -65,10 +65,10 @@ class EmbeddedSession final : public OrderedSession {
       if (it != slots_.end()) it->second.attempts = 1;
     }
     const auto now = std::chrono::steady_clock::now();
-    std::optional<server::SteadyTime> deadline;
-    if (request->timeout_us() > 0) deadline = now + std::chrono::microseconds(request->timeout_us());
-    auto frame = std::make_shared<server::FrameState>(owner_, stream_id_, now, deadline,
-                                                      &shared_->metrics);
+    // As the server does (it overflowed here: the largest timeout expired the frame at once).
+    auto frame = std::make_shared<server::FrameState>(
+        owner_, stream_id_, now, server::FrameDeadline(std::nullopt, now, request->timeout_us()),
+        &shared_->metrics);
     frame->SetRequest(*request);
     shared_->core->Submit(frame, &stabilization_);
   }

@@ -3,6 +3,7 @@
 #include <sys/socket.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <cerrno>
 #include <cstdint>
 #include <cstring>
@@ -20,6 +21,15 @@
 #include "spdlog/spdlog.h"
 
 namespace sm4depth::server {
+
+namespace {
+// TRAP: a flag in microseconds or milliseconds becomes nanoseconds (Duration), and above about
+// 292 years the product overflows: --max-queue-delay-us 9223372036854775807 meant no delay at
+// all, and --shutdown-grace-ms 9223372036854775807 no grace (every frame cancelled at once). A
+// year is as good as no limit.
+constexpr int64_t kYearMs = int64_t{365} * 24 * 3600 * 1000;
+constexpr int64_t kYearUs = kYearMs * 1000;
+}  // namespace
 
 namespace {
 
@@ -147,7 +157,7 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
   std::unique_ptr<DepthServer> server(new DepthServer(options));
   SchedulerOptions so;
   so.max_batch_size = options.max_batch_size;
-  so.max_queue_delay = std::chrono::microseconds(options.max_queue_delay_us);
+  so.max_queue_delay = std::chrono::microseconds(std::min(options.max_queue_delay_us, kYearUs));
   so.max_queue_frames = options.max_queue_frames;
   so.max_inflight_per_stream = options.max_inflight_per_stream;
   so.drop_policy = *policy;
@@ -313,7 +323,7 @@ void DepthServer::Shutdown() {
   SetHealth(false);
   if (core_) {
     core_->StopServing("the server is shutting down");
-    if (!core_->Drain(std::chrono::milliseconds(options_.shutdown_grace_ms))) {
+    if (!core_->Drain(std::chrono::milliseconds(std::min(options_.shutdown_grace_ms, kYearMs)))) {
       spdlog::warn("frames still in flight after {} ms; cancelling them",
                    options_.shutdown_grace_ms);
     }

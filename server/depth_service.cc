@@ -29,6 +29,8 @@ std::optional<SteadyTime> CallDeadline(const grpc::CallbackServerContext* contex
          duration_cast<std::chrono::steady_clock::duration>(deadline - now);
 }
 
+}  // namespace
+
 std::optional<SteadyTime> FrameDeadline(std::optional<SteadyTime> call_deadline,
                                         SteadyTime arrival, int64_t timeout_us) {
   std::optional<SteadyTime> d = call_deadline;
@@ -42,8 +44,6 @@ std::optional<SteadyTime> FrameDeadline(std::optional<SteadyTime> call_deadline,
   }
   return d;
 }
-
-}  // namespace
 
 FrameState::FrameState(std::weak_ptr<FrameOwner> frame_owner, uint64_t stream_id,
                        SteadyTime arrival, std::optional<SteadyTime> deadline,

@@ -31,6 +31,12 @@ struct ServiceLimits {
 
 class FrameState;
 
+// A frame's deadline: the earlier of its call's and `timeout_us` after its arrival (0 or over
+// a year: no limit of its own). The server's streams and unary calls and the in-process
+// back end all take it from here.
+std::optional<SteadyTime> FrameDeadline(std::optional<SteadyTime> call_deadline,
+                                        SteadyTime arrival, int64_t timeout_us);
+
 // Whoever answers a frame: a stream or a unary call.
 class FrameOwner {
  public:

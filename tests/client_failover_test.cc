@@ -7,6 +7,7 @@
 
 #include <atomic>
 #include <mutex>
+#include <limits>
 #include <thread>
 
 #include <opencv2/imgproc.hpp>
@@ -155,6 +156,24 @@ TEST(InProcess, TwoHundredFramesWindowEightInOrderOnce) {
   }
   sender.join();
   EXPECT_EQ(n, 200);
+}
+
+TEST(InProcess, TheLargestFrameTimeoutIsNoLimit) {
+  // In microseconds on the clock's nanoseconds the largest timeout overflowed into the past:
+  // every frame was answered DEADLINE_EXCEEDED (the server had the same trap, fixed before).
+  EmbeddedOptions eo;
+  eo.random_weights = kWeights;
+  auto backend = CreateEmbeddedBackend(eo);
+  ASSERT_TRUE(backend.ok()) << backend.status();
+  SessionOptions so;
+  so.request.frame_timeout_us = std::numeric_limits<int64_t>::max();
+  auto session = (*backend)->OpenSession(so);
+  ASSERT_TRUE(session.ok());
+  ASSERT_TRUE((*session)->Send(Frame(0, 64, 48)).ok());
+  ASSERT_TRUE((*session)->Close().ok());
+  auto r = (*session)->Next();
+  ASSERT_TRUE(r.has_value());
+  EXPECT_TRUE(r->ok()) << r->status;
 }
 
 TEST(Backends, InProcessAndThroughAServerGiveTheSameResults) {

@@ -7,6 +7,7 @@
 #include <gtest/gtest.h>
 
 #include <atomic>
+#include <limits>
 #include <chrono>
 #include <condition_variable>
 #include <mutex>
@@ -250,6 +251,24 @@ TEST_F(CancellationRace, CancelWhileItsAnswerIsBeingWritten) {
   std::this_thread::sleep_for(200ms);
   gate.Open();
   ExpectCleanAfter(victim);
+}
+
+TEST(ShutdownDrain, TheLargestGraceWaitsForTheBatchThatRuns) {
+  // --shutdown-grace-ms takes any int64: in nanoseconds the largest overflowed to a negative
+  // wait, so the drain gave up at once and gRPC's own 2 s cut the stream.
+  server::ServerOptions o = TestServerOptions();
+  o.shutdown_grace_ms = std::numeric_limits<int64_t>::max();
+  auto server = StartTestServer(o);
+  ASSERT_NE(server, nullptr);
+  Gate gate(Point::kRun);
+  StreamCall call(Channel(server->port()), 1, 1);
+  ASSERT_TRUE(gate.WaitReached(20s));
+  std::thread stopper([&] { server->Shutdown(); });
+  std::this_thread::sleep_for(3s);  // past gRPC's 2 s: only the drain keeps the stream open
+  gate.Open();
+  stopper.join();
+  EXPECT_TRUE(call.Join().ok());
+  EXPECT_EQ(call.answered(), 1) << "the frame running at SIGTERM was not answered";
 }
 
 }  // namespace

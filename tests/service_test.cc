@@ -866,6 +866,32 @@ TEST(ServiceLifecycle, ThreadsThatCannotStartAreOneLineNotAnAbort) {
                  "unavailable\n");
 }
 
+TEST(ServiceLifecycle, TheLargestQueueDelayAndGraceMeanWaitingNotNone) {
+  // Both flags take any int64; in nanoseconds the largest overflowed to a negative delay: the
+  // frame left at once, and the drain gave up at once and cancelled it.
+  server::ServerOptions o = TestServerOptions();
+  o.max_batch_size = 4;
+  o.max_queue_delay_us = std::numeric_limits<int64_t>::max();
+  o.shutdown_grace_ms = std::numeric_limits<int64_t>::max();
+  auto server = StartTestServer(o);
+  ASSERT_NE(server, nullptr);
+  auto stub = v1::DepthService::NewStub(Channel(server->port()));
+  grpc::ClientContext ctx;
+  auto stream = stub->StreamDepth(&ctx);
+  ASSERT_TRUE(stream->Write(GoodRequest(1, SyntheticImage(64, 48, 1))));
+  stream->WritesDone();
+  // One frame of a batch of four waits for three more...
+  std::this_thread::sleep_for(std::chrono::milliseconds(1500));
+  EXPECT_EQ(server->metrics().frames_in_flight.value(), 1) << "the frame left without waiting";
+  // ...until the drain sends the partial batch, and waits for it.
+  std::thread stopper([&] { server->Shutdown(); });
+  v1::DepthResponse r;
+  ASSERT_TRUE(stream->Read(&r));
+  EXPECT_EQ(Code(r), 0) << r.status().message();
+  stopper.join();
+  stream->Finish();
+}
+
 TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
   for (const std::string args : {"--random-weights huge07", "--checkpoint /etc/hostname",
                                  "--random-weights tiny --drop-policy sometimes",
