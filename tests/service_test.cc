@@ -10,7 +10,6 @@
 #include <fcntl.h>
 #include <netinet/in.h>
 #include <poll.h>
-#include <spawn.h>
 #include <sys/socket.h>
 #include <unistd.h>
 #include <sys/wait.h>
@@ -782,17 +781,9 @@ TEST(ServiceLifecycle, SigtermStopsTheServerProcessGracefullyWithExitZero) {
   // Flags from a config file, with the same keys.
   WriteFileBytes(dir + "/server.toml", "random-weights = \"tiny\"\nmax-batch-size = 3\n");
   const std::string binary = BinaryDir() + "/sm4depth-server";
-  std::vector<std::string> args = {binary, "--config", dir + "/server.toml", "--listen",
-                                   "127.0.0.1:0"};
-  std::vector<char*> argv;
-  for (auto& a : args) argv.push_back(a.data());
-  argv.push_back(nullptr);
-  posix_spawn_file_actions_t actions;
-  posix_spawn_file_actions_init(&actions);
-  posix_spawn_file_actions_addopen(&actions, 2, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-  pid_t pid = 0;
-  ASSERT_EQ(posix_spawn(&pid, binary.c_str(), &actions, nullptr, argv.data(), environ), 0);
-  posix_spawn_file_actions_destroy(&actions);
+  const pid_t pid =
+      SpawnLogging({binary, "--config", dir + "/server.toml", "--listen", "127.0.0.1:0"}, log);
+  ASSERT_GT(pid, 0);
   ASSERT_TRUE(WaitFor([&] { return ReadFileBytes(log).find("SERVING") != std::string::npos; },
                       std::chrono::seconds(60)))
       << ReadFileBytes(log);
@@ -813,17 +804,10 @@ TEST(ServiceLifecycle, SigtermDuringTheWarmUpStopsItWithExitZero) {
   const std::string dir = MakeTempDir("sigterm-warmup");
   const std::string log = dir + "/server.log";
   const std::string binary = BinaryDir() + "/sm4depth-server";
-  std::vector<std::string> args = {binary,     "--random-weights", "tiny", "--max-batch-size",
-                                   "64",       "--listen",         "127.0.0.1:0"};
-  std::vector<char*> argv;
-  for (auto& a : args) argv.push_back(a.data());
-  argv.push_back(nullptr);
-  posix_spawn_file_actions_t actions;
-  posix_spawn_file_actions_init(&actions);
-  posix_spawn_file_actions_addopen(&actions, 2, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-  pid_t pid = 0;
-  ASSERT_EQ(posix_spawn(&pid, binary.c_str(), &actions, nullptr, argv.data(), environ), 0);
-  posix_spawn_file_actions_destroy(&actions);
+  const pid_t pid = SpawnLogging(
+      {binary, "--random-weights", "tiny", "--max-batch-size", "64", "--listen", "127.0.0.1:0"},
+      log);
+  ASSERT_GT(pid, 0);
   ASSERT_TRUE(WaitFor([&] { return ReadFileBytes(log).find("warming up") != std::string::npos; },
                       std::chrono::seconds(60)))
       << ReadFileBytes(log);

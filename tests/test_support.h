@@ -56,6 +56,8 @@ std::string TestDevice();
 std::string BinaryDir();
 // Runs a command through /bin/sh; returns the exit code and captures stdout+stderr.
 int RunCommand(const std::string& command, std::string* output);
+// Starts args[0] with args, stdout and stderr into `log`; the child's pid, or -1.
+int SpawnLogging(std::vector<std::string> args, const std::string& log);
 
 }  // namespace sm4depth::testing
 

@@ -10,7 +10,6 @@
 #include <fcntl.h>
 #include <netinet/in.h>
 #include <signal.h>
-#include <spawn.h>
 #include <sys/socket.h>
 #include <sys/stat.h>
 #include <sys/wait.h>
@@ -29,7 +28,6 @@
 #include "sm4depth/depth_model.h"
 #include "test_support.h"
 
-extern char** environ;
 
 namespace sm4depth {
 namespace {
@@ -499,21 +497,6 @@ TEST(VideoCommand, ProgressIsABarOnATerminalAndPlainLinesOtherwise) {
   EXPECT_NE(plain.find("video: 8/8 frames"), std::string::npos) << plain;
 }
 
-// Starts args[0] with args, stdout and stderr into `log`; the child's pid, or -1.
-pid_t SpawnLogging(std::vector<std::string> args, const std::string& log) {
-  std::vector<char*> argv;
-  for (auto& a : args) argv.push_back(a.data());
-  argv.push_back(nullptr);
-  posix_spawn_file_actions_t actions;
-  posix_spawn_file_actions_init(&actions);
-  posix_spawn_file_actions_addopen(&actions, 1, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-  posix_spawn_file_actions_adddup2(&actions, 1, 2);
-  pid_t pid = 0;
-  const int rc = posix_spawn(&pid, argv[0], &actions, nullptr, argv.data(), environ);
-  posix_spawn_file_actions_destroy(&actions);
-  return rc == 0 ? pid : -1;
-}
-
 TEST(VideoCommand, SigintFinishesTheFramesInFlightAndClosesEveryFile) {
   REQUIRE_VTEST();
   const std::string dir = testing::MakeTempDir("video-sigint");
@@ -523,7 +506,7 @@ TEST(VideoCommand, SigintFinishesTheFramesInFlightAndClosesEveryFile) {
                                    "--max-frames", "500", "--random-weights", kWeights,
                                    "--out", dir, "--depth-png16", "x256", "--preview",
                                    dir + "/preview.mp4", "--frames-csv", dir + "/frames.csv"};
-  const pid_t pid = SpawnLogging(args, log);
+  const pid_t pid = testing::SpawnLogging(args, log);
   ASSERT_GT(pid, 0);
   ASSERT_TRUE(testing::WaitForCondition([&] { return List(dir + "/depth").size() >= 4; },
                                         std::chrono::seconds(120)))
@@ -564,7 +547,7 @@ TEST(VideoCommand, ASecondSigintCancelsWhileTheWindowIsFull) {
   std::vector<std::string> args = {binary, "video", kVideo, "--fx", "700", "--fy", "700",
                                    "--max-frames", "50", "--server", server.address(),
                                    "--window", "2", "--out", dir, "--depth-exr"};
-  const pid_t pid = SpawnLogging(args, log);
+  const pid_t pid = testing::SpawnLogging(args, log);
   ASSERT_GT(pid, 0);
   ASSERT_TRUE(testing::WaitForCondition(
       [&] { return !server.received().empty() && !server.received()[0].empty(); },
