@@ -22,6 +22,7 @@
 #include <opencv2/videoio.hpp>
 
 #include "absl/strings/match.h"
+#include "absl/strings/str_cat.h"
 #include "fake_depth_server.h"
 #include "server_process.h"
 #include "sm4depth/depth_encoding.h"
@@ -384,6 +385,73 @@ TEST(VideoCommand, ReadsANetworkStreamOrStandardInputAsItReadsTheFile) {
   EXPECT_NE(r.output.find("cannot open stream rtsp://viewer:***@127.0.0.1:"), std::string::npos)
       << r.output;
   EXPECT_EQ(r.output.find("ss@"), std::string::npos) << r.output;
+}
+
+// A stream whose sender stops sending but keeps the connection open (a camera that froze, a
+// link that dropped) is a stall after --stream-timeout: its frames are written, in order, then
+// one line and exit 1. It used to end as if the sender had finished: exit 0, a short output.
+TEST(VideoCommand, AStreamThatStallsIsAnErrorAfterItsFramesNotTheEnd) {
+  REQUIRE_VTEST();
+  if (RunCommand("command -v ffmpeg", nullptr) != 0) GTEST_SKIP() << "ffmpeg is not installed";
+  const std::string dir = testing::MakeTempDir("video-stall");
+  std::string out;
+  // 10 frames, then the sender holds the connection for 8 s without a byte. Motion JPEG: a
+  // decoder that holds frames back for later ones (vtest.avi's MPEG-4) cannot give its last
+  // ones up before the end of the stream, and a stalled stream never reaches it.
+  ASSERT_EQ(RunCommand("ffmpeg -nostdin -hide_banner -loglevel error -i " + kVideo +
+                           " -t 1 -c:v mjpeg -q:v 2 " + dir + "/clip.mkv",
+                       &out),
+            0)
+      << out;
+  const int port = FreeLoopbackPort();
+  ASSERT_GT(port, 0);
+  char listening[64];  // the port's line in /proc/net/tcp once sm4depth listens on it
+  std::snprintf(listening, sizeof(listening), ":%04X 00000000:0000 0A", port);
+  const std::string url = "tcp://127.0.0.1:" + std::to_string(port);
+  out.clear();
+  const int rc = RunCommand(
+      "(" + Cli() + " video '" + url + "?listen=1' --stream-timeout 3 --fx 700 --fy 700 "
+          "--random-weights tiny --depth-exr --out " + dir + "/o --frames-csv " + dir +
+          "/o/f.csv > " + dir + "/stall.log 2>&1; echo $? > " + dir + "/stall.rc) & "
+          "for i in $(seq 200); do grep -q '" + listening + "' /proc/net/tcp && break; "
+          "sleep 0.02; done; (cat " + dir + "/clip.mkv; sleep 8) | ffmpeg -nostdin -hide_banner "
+          "-loglevel error -f matroska -i - -c copy -f matroska " + url + " 2>/dev/null; wait",
+      &out);
+  ASSERT_EQ(rc, 0) << out;
+  const std::string log = testing::ReadFileBytes(dir + "/stall.log");
+  EXPECT_EQ(testing::ReadFileBytes(dir + "/stall.rc"), "1\n") << log;
+  // Every frame that came through FFmpeg is written (its demuxers may keep the last one until
+  // the next arrives or the stream ends, which a stalled stream never does).
+  auto csv = ReadCsv(dir + "/o/f.csv");
+  ASSERT_GE(csv.size(), 6u) << log;
+  ASSERT_LE(csv.size(), 11u) << log;
+  const int n = static_cast<int>(csv.size()) - 1;
+  for (int i = 0; i < n; ++i) {
+    EXPECT_EQ(csv[i + 1][0], std::to_string(i)) << "in order";
+    EXPECT_EQ(csv[i + 1][3], "ok");
+  }
+  EXPECT_NE(log.find(absl::StrCat("wrote ", n, " frames")), std::string::npos) << log;
+  EXPECT_NE(log.find(absl::StrCat("sm4depth: ", url, "?listen=1 sent nothing for 3 s after frame ",
+                                  n - 1, ": it stalled or the connection dropped "
+                                  "(--stream-timeout waits longer)\n")),
+            std::string::npos)
+      << log;
+  // The same frames from the file: the same depth; it ends (exit 0) without a stall.
+  const Result r = RunCli("video " + dir + "/clip.mkv --stream-timeout 3 --fx 700 --fy 700 "
+                          "--random-weights tiny --depth-exr --out " + dir + "/file");
+  EXPECT_EQ(r.code, 0) << r.output;
+  ExpectSameDepth(dir + "/o", dir + "/file", n);
+  // --stream-timeout is a number of seconds in [0.1, 86400].
+  for (const char* bad : {"0", "-1", "abc", "1e9"}) {
+    const Result b = RunCli("video " + dir + "/clip.mkv --stream-timeout " + std::string(bad) +
+                            " --fx 700 --fy 700 --random-weights tiny --depth-exr --out " + dir +
+                            "/bad");
+    EXPECT_EQ(b.code, 2) << bad << ": " << b.output;
+    EXPECT_NE(b.output.find("--stream-timeout: must be a number in [0.1, 86400], got '" +
+                            std::string(bad) + "'"),
+              std::string::npos)
+        << b.output;
+  }
 }
 
 // A sequence (or stream) that changes size stops there and says so: the intrinsics hold for the

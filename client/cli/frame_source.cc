@@ -80,28 +80,42 @@ class VideoSource : public FrameSource {
   // video piped in: its own timestamps, never live.
   // TRAP: FFmpeg's default for a stream that does not answer is to wait without end (an RTSP
   // camera that is off, a TCP port nobody sends to); OpenCV's open and read timeouts bound it.
-  static absl::StatusOr<std::unique_ptr<FrameSource>> OpenStream(const std::string& url) {
+  // TRAP: after that timeout OpenCV's read fails just as it does at the end of the stream, so
+  // a stalled sender (a camera that froze, a dropped link) looked like a finished one: exit 0
+  // and a short output. The read's duration tells them apart (Read).
+  static absl::StatusOr<std::unique_ptr<FrameSource>> OpenStream(const std::string& url,
+                                                                 const SourceOptions& options) {
     auto s = std::unique_ptr<VideoSource>(new VideoSource());
     const bool piped = url == "pipe:0";
     s->name_ = piped ? "standard input" : WithoutPassword(url);
-    const std::vector<int> params = {cv::CAP_PROP_OPEN_TIMEOUT_MSEC, kStreamTimeoutMs,
-                                     cv::CAP_PROP_READ_TIMEOUT_MSEC, kStreamTimeoutMs};
+    s->timeout_ms_ = static_cast<int>(std::lround(options.stream_timeout_s * 1000));
+    const std::vector<int> params = {cv::CAP_PROP_OPEN_TIMEOUT_MSEC, s->timeout_ms_,
+                                     cv::CAP_PROP_READ_TIMEOUT_MSEC, s->timeout_ms_};
+    const auto asked = std::chrono::steady_clock::now();
     try {
       s->cap_.open(url, cv::CAP_FFMPEG, params);
     } catch (const cv::Exception&) {
     }
+    // TRAP: an open whose probing ran into the timeout can still succeed, with the
+    // connection's error set for good: the first read then fails at once.
+    // TRAP: FFmpeg's pipe reads block without checking the timeout, so standard input is
+    // never taken as stalled: a read that ends after a long wait there is its end of file.
+    s->detect_stalls_ = !piped;
+    s->open_timed_out_ = s->TookTheTimeout(asked);
     if (!s->cap_.isOpened() && piped) {
       return absl::InvalidArgumentError(
-          "cannot open video from standard input: nothing came within 10 s, or not a video "
-          "FFmpeg can read from a pipe (give a streamable container: matroska, mpegts, nut)");
+          absl::StrFormat("cannot open video from standard input: nothing came within %s, or "
+                          "not a video FFmpeg can read from a pipe (give a streamable "
+                          "container: matroska, mpegts, nut)",
+                          Seconds(s->timeout_ms_)));
     }
     if (!s->cap_.isOpened()) {
       // Unavailable (exit 1, as for a server that cannot be reached): OpenCV does not say
       // why, and a camera that is off now may answer later.
       return absl::UnavailableError(absl::StrFormat(
-          "cannot open stream %s: FFmpeg could not read it within %d s (unreachable, refused, "
+          "cannot open stream %s: FFmpeg could not read it within %s (unreachable, refused, "
           "or not a stream it knows)",
-          s->name_, kStreamTimeoutMs / 1000));
+          s->name_, Seconds(s->timeout_ms_)));
     }
     s->fps_ = s->cap_.get(cv::CAP_PROP_FPS);
     const double n = s->cap_.get(cv::CAP_PROP_FRAME_COUNT);
@@ -115,6 +129,7 @@ class VideoSource : public FrameSource {
     auto s = std::unique_ptr<VideoSource>(new VideoSource());
     s->name_ = absl::StrCat("camera ", index);
     s->live_ = true;
+    s->camera_ = true;
     try {
       s->cap_.open(index, cv::CAP_V4L2);
     } catch (const cv::Exception&) {
@@ -129,10 +144,13 @@ class VideoSource : public FrameSource {
   }
 
   absl::StatusOr<std::optional<SourceFrame>> Read() override {
+    if (absl::Status st = Stalled(); !st.ok()) return st;
     SourceFrame f;
     // A fresh Mat per frame: results keep the frames they were computed from.
+    const auto asked = std::chrono::steady_clock::now();
     if (!cap_.read(f.image) || f.image.empty()) {
-      ended_ = true;
+      Ended(asked);
+      if (absl::Status st = Stalled(); !st.ok()) return st;
       return std::optional<SourceFrame>();
     }
     if (f.image.type() != CV_8UC3) {
@@ -155,9 +173,10 @@ class VideoSource : public FrameSource {
 
   // grab() moves on without decoding: exact frame numbers, unlike seeking to a key frame.
   void Skip(int64_t n) override {
-    for (int64_t i = 0; i < n; ++i) {
+    for (int64_t i = 0; i < n && !ended_; ++i) {
+      const auto asked = std::chrono::steady_clock::now();
       if (!cap_.grab()) {
-        ended_ = true;
+        Ended(asked);
         return;
       }
       ++next_;
@@ -171,7 +190,7 @@ class VideoSource : public FrameSource {
   // a few frames short is no sign of damage; and it is a warning, not an error: every frame
   // that decoded was processed and written, and nothing more can be had from the file.
   std::string EndedEarly() const override {
-    if (!ended_ || live_ || count_ <= 0) return "";
+    if (!ended_ || stalled_ || live_ || count_ <= 0) return "";
     if (next_ + std::max<int64_t>(2, count_ / 50) >= count_) return "";
     return absl::StrFormat(
         "%s ended after %d of the %d frames it announces: truncated or damaged from there on",
@@ -179,12 +198,44 @@ class VideoSource : public FrameSource {
   }
 
  private:
+  static std::string Seconds(int ms) { return absl::StrFormat("%g s", ms / 1000.0); }
+
+  // The read or grab asked at `asked` failed. A camera never ends by itself; a stream whose
+  // read took its whole timeout stalled (OpenCV's interrupt callback gave up; an end of stream
+  // comes when the sender closes, without that wait).
+  bool TookTheTimeout(std::chrono::steady_clock::time_point asked) const {
+    return detect_stalls_ && std::chrono::steady_clock::now() - asked >=
+                                  std::chrono::milliseconds(timeout_ms_ - 50);
+  }
+  void Ended(std::chrono::steady_clock::time_point asked) {
+    ended_ = true;
+    stalled_ = camera_ || TookTheTimeout(asked) || (next_ == 0 && open_timed_out_);
+  }
+  absl::Status Stalled() const {
+    if (!stalled_) return absl::OkStatus();
+    if (camera_) {
+      return absl::UnavailableError(absl::StrFormat(
+          "%s stopped delivering frames %s (unplugged, or taken by another program)", name_,
+          next_ == 0 ? "before its first frame" : absl::StrFormat("after frame %d", next_ - 1)));
+    }
+    return absl::UnavailableError(absl::StrFormat(
+        "%s sent nothing for %s %s: it stalled or the connection dropped (--stream-timeout "
+        "waits longer)",
+        name_, Seconds(timeout_ms_),
+        next_ == 0 ? "before its first frame" : absl::StrFormat("after frame %d", next_ - 1)));
+  }
+
   cv::VideoCapture cap_;
   double fps_ = 0;
   int64_t count_ = -1;
   int64_t next_ = 0;
   bool live_ = false;
+  bool camera_ = false;
+  int timeout_ms_ = 0;   // streams: OpenCV's open and read timeout; 0 for files and cameras
+  bool detect_stalls_ = false;  // network streams: their reads give up at the timeout
+  bool open_timed_out_ = false;
   bool ended_ = false;
+  bool stalled_ = false;  // ended by a camera's failure or a stream's timeout: an error
   std::chrono::steady_clock::time_point start_;
 };
 
@@ -274,15 +325,16 @@ class ImageSource : public FrameSource {
 
 }  // namespace
 
-absl::StatusOr<std::unique_ptr<FrameSource>> FrameSource::Open(const std::string& spec) {
+absl::StatusOr<std::unique_ptr<FrameSource>> FrameSource::Open(const std::string& spec,
+                                                               const SourceOptions& options) {
   if (spec.empty()) return absl::InvalidArgumentError("no input given");
   int camera = 0;
   if (std::all_of(spec.begin(), spec.end(), [](char c) { return absl::ascii_isdigit(c); }) &&
       absl::SimpleAtoi(spec, &camera)) {
     return VideoSource::OpenCamera(camera);
   }
-  if (IsUrl(spec)) return VideoSource::OpenStream(spec);
-  if (spec == "-") return VideoSource::OpenStream("pipe:0");
+  if (IsUrl(spec)) return VideoSource::OpenStream(spec, options);
+  if (spec == "-") return VideoSource::OpenStream("pipe:0", options);
   if (absl::StrContains(spec, '%')) return ImageSource::OpenSequence(spec);
   const std::string lower = absl::AsciiStrToLower(spec);
   if (absl::EndsWith(lower, ".jpg") || absl::EndsWith(lower, ".jpeg") ||

@@ -22,19 +22,27 @@ struct SourceFrame {
   int64_t timestamp_us = 0;
 };
 
+struct SourceOptions {
+  // How long a network stream may take to open, and to deliver each next frame. A stream that
+  // sends nothing for longer has stalled: Read() fails (UNAVAILABLE, exit 1) rather than
+  // ending as if the sender had finished. (Standard input waits while its writer keeps it open,
+  // as pipes do; the timeout bounds only its opening.)
+  double stream_timeout_s = 10;
+};
+
 class FrameSource {
  public:
   // By the spec's form: all digits, a camera; SCHEME://..., a network stream; "-", a video on
-  // standard input; with '%', an
-  // image sequence; .jpg/.jpeg/.png, one still; anything else, a video file. Errors (exit 2):
-  // missing, unreadable, not a video; a stream that does not open within kStreamTimeoutMs.
-  static absl::StatusOr<std::unique_ptr<FrameSource>> Open(const std::string& spec);
-  // How long a network stream may take to open, and to deliver its next frame before it is
-  // taken as ended.
-  static constexpr int kStreamTimeoutMs = 10'000;
+  // standard input; with '%', an image sequence; .jpg/.jpeg/.png, one still; anything else, a
+  // video file. Errors (exit 2): missing, unreadable, not a video; (exit 1) a stream that does
+  // not open within options.stream_timeout_s.
+  static absl::StatusOr<std::unique_ptr<FrameSource>> Open(const std::string& spec,
+                                                           const SourceOptions& options = {});
   virtual ~FrameSource() = default;
 
-  // The next frame, or nullopt at the end.
+  // The next frame, or nullopt at the end. A camera that stops delivering, or a stream that
+  // stalls past its timeout, is an error (UNAVAILABLE), not the end: the frames read before it
+  // stay good.
   virtual absl::StatusOr<std::optional<SourceFrame>> Read() = 0;
   // Passes over n frames (without decoding where the source allows).
   virtual void Skip(int64_t n) = 0;

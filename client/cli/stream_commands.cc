@@ -139,9 +139,16 @@ struct IntrinsicsFlags {
   }
 };
 
+// Which frames are read, and how long a stream may keep them waiting.
 struct SelectionFlags {
   FrameSelection selection;
+  SourceOptions source;
   void Add(CLI::App* cmd) {
+    cmd->add_option("--stream-timeout", source.stream_timeout_s,
+                    "seconds a network stream may take to open and to send each next frame; "
+                    "longer is a stall (exit 1), not the end")
+        ->check(NumberIn(0.1, 86400))
+        ->capture_default_str();
     cmd->add_option("--start", selection.start, "first source frame (0-based)")
         ->check(WholeNumber(0))
         ->capture_default_str();
@@ -358,7 +365,7 @@ int RunVideo(const VideoFlags& f) {
   }
   if (absl::Status st = f.backend.Validate(); !st.ok()) return Fail(st);
   if (absl::Status st = f.intrinsics.Validate(); !st.ok()) return Fail(st);
-  auto source = FrameSource::Open(f.input);
+  auto source = FrameSource::Open(f.input, f.selection.source);
   if (!source.ok()) return Fail(source.status());
   SelectedFrames frames(source->get(), f.selection.selection);
   auto first = frames.Next();
@@ -542,15 +549,15 @@ class StereoPairs {
   static absl::StatusOr<StereoPairs> Open(const StereoFlags& f) {
     StereoPairs p;
     if (!f.sbs.empty()) {
-      auto s = FrameSource::Open(f.sbs);
+      auto s = FrameSource::Open(f.sbs, f.selection.source);
       if (!s.ok()) return s.status();
       p.sbs_ = std::move(*s);
       p.left_frames_.emplace(p.sbs_.get(), f.selection.selection);
       return p;
     }
-    auto l = FrameSource::Open(f.left);
+    auto l = FrameSource::Open(f.left, f.selection.source);
     if (!l.ok()) return l.status();
-    auto r = FrameSource::Open(f.right);
+    auto r = FrameSource::Open(f.right, f.selection.source);
     if (!r.ok()) return r.status();
     p.left_ = std::move(*l);
     p.right_ = std::move(*r);
