@@ -17,6 +17,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "fault_injection.h"
 #include "sm4depth/checkpoint.h"
 #include "spdlog/spdlog.h"
 
@@ -271,27 +272,44 @@ void DepthServer::LoadModel() {
   }
   const double seconds =
       std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  if (status.ok() && !shut_down_.load()) {
-    const ModelInfo& info = (*model)->info();
-    metrics_.model_labels = {{"variant", info.variant},
-                             {"device", info.device},
-                             {"precision", PrecisionName(info.precision)},
-                             {"random_weights", info.random_weights ? "true" : "false"}};
-    if (info.random_weights) {
-      spdlog::warn("serving a randomly initialised network ({}): depth values are meaningless",
-                   info.source);
-    }
+  SM4DEPTH_FAULT_POINT(kInstall, uint64_t{0});
+  bool serving = false;
+  if (status.ok()) {
+    const ModelInfo info = (*model)->info();
     if (info.cuda_graphs) {
       spdlog::info("CUDA graphs: {} batch sizes captured", (*model)->captured_cuda_graphs());
       if (const std::string why = (*model)->cuda_graph_error(); !why.empty()) {
         spdlog::warn("CUDA graph capture failed, that batch size runs eagerly: {}", why);
       }
     }
-    core_->InstallModel(std::shared_ptr<DepthModel>(std::move(*model)));
-    SetHealth(true);
-    spdlog::info("SERVING {} ({:.1f} M parameters) on {} after {:.1f} s", info.variant,
-                 info.parameters / 1e6, info.device, seconds);
-  } else if (absl::IsCancelled(status)) {
+    {
+      // TRAP: checked and installed under mu_, which Shutdown takes to set shut_down_: the
+      // server serves before its shutdown or never. Checked without it, a SIGTERM between the
+      // check and the install left the serving gauge at 1 and the health SERVING after
+      // Shutdown had set NOT_SERVING.
+      std::lock_guard<std::mutex> lock(mu_);
+      if (!shut_down_.load()) {
+        metrics_.model_labels = {{"variant", info.variant},
+                                 {"device", info.device},
+                                 {"precision", PrecisionName(info.precision)},
+                                 {"random_weights", info.random_weights ? "true" : "false"}};
+        core_->InstallModel(std::shared_ptr<DepthModel>(std::move(*model)));
+        SetHealth(true);
+        serving = true;
+      }
+    }
+    if (serving) {
+      if (info.random_weights) {
+        spdlog::warn("serving a randomly initialised network ({}): depth values are meaningless",
+                     info.source);
+      }
+      spdlog::info("SERVING {} ({:.1f} M parameters) on {} after {:.1f} s", info.variant,
+                   info.parameters / 1e6, info.device, seconds);
+    } else {
+      status = absl::CancelledError("the server shut down before the model served");
+    }
+  }
+  if (absl::IsCancelled(status)) {
     spdlog::info("model loading stopped: {}", std::string(status.message()));
   } else if (!status.ok()) {
     spdlog::error("model loading failed: {}", std::string(status.message()));
@@ -318,7 +336,10 @@ absl::Status DepthServer::load_status() const {
 }
 
 void DepthServer::Shutdown() {
-  if (shut_down_.exchange(true)) return;
+  {
+    std::lock_guard<std::mutex> lock(mu_);  // against LoadModel's install (see there)
+    if (shut_down_.exchange(true)) return;
+  }
   if (announced_) spdlog::info("shutting down: NOT_SERVING, finishing frames in flight");
   SetHealth(false);
   if (core_) {

@@ -15,6 +15,7 @@ enum class Point {
   kAdmission,  // on the stream's gRPC thread, before the scheduler admits the frame
   kRun,        // on the device thread, before the batch runs (once per frame in it)
   kWrite,      // before the stream starts writing an answer
+  kInstall,    // on the loader thread, the model loaded and warmed up, before it serves (0)
 };
 
 // Called at every point with the frame's stream; may block. Set before traffic, cleared after.

@@ -6,6 +6,7 @@
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <atomic>
 #include <limits>
 #include <chrono>
@@ -15,9 +16,13 @@
 
 #include <opencv2/core.hpp>
 
+#include "absl/strings/match.h"
+#include "absl/strings/str_join.h"
 #include "fault_injection.h"
 #include "frame_processing.h"
 #include "service_test_support.h"
+#include "spdlog/sinks/ringbuffer_sink.h"
+#include "spdlog/spdlog.h"
 
 namespace sm4depth::testing {
 namespace {
@@ -269,6 +274,42 @@ TEST(ShutdownDrain, TheLargestGraceWaitsForTheBatchThatRuns) {
   stopper.join();
   EXPECT_TRUE(call.Join().ok());
   EXPECT_EQ(call.answered(), 1) << "the frame running at SIGTERM was not answered";
+}
+
+// A SIGTERM just as the loaded model is about to serve: the server serves before its shutdown or
+// never. LoadModel checked for the shutdown, then installed the model without a lock, so one
+// between the two left the serving gauge at 1 (and the health SERVING) after Shutdown had set
+// NOT_SERVING.
+TEST(ShutdownDrain, AShutdownAsTheModelIsInstalledLeavesItNotServing) {
+  // The server's log lines, in order: SERVING must never follow "shutting down".
+  auto lines = std::make_shared<spdlog::sinks::ringbuffer_sink_mt>(64);
+  spdlog::default_logger()->sinks().push_back(lines);
+  struct Unhook {
+    ~Unhook() { spdlog::default_logger()->sinks().pop_back(); }
+  } unhook;
+  Gate gate(Point::kInstall);
+  auto server = server::DepthServer::Start(TestServerOptions());
+  ASSERT_TRUE(server.ok()) << server.status();
+  ASSERT_TRUE(gate.WaitReached(120s));
+  std::thread stopper([&] { (*server)->Shutdown(); });
+  std::this_thread::sleep_for(300ms);  // Shutdown has said NOT_SERVING; it waits for the loader
+  gate.Open();
+  stopper.join();
+  EXPECT_EQ((*server)->metrics().serving.value(), 0);
+  EXPECT_TRUE(absl::IsCancelled((*server)->load_status())) << (*server)->load_status();
+  EXPECT_EQ((*server)->load_status().message(), "the server shut down before the model served");
+  const std::vector<std::string> log = lines->last_formatted();
+  const auto shutting_down = std::find_if(log.begin(), log.end(), [](const std::string& l) {
+    return absl::StrContains(l, "shutting down: NOT_SERVING");
+  });
+  ASSERT_NE(shutting_down, log.end()) << absl::StrJoin(log, "");
+  EXPECT_TRUE(std::none_of(shutting_down, log.end(), [](const std::string& l) {
+    return absl::StrContains(l, "SERVING tiny");
+  })) << absl::StrJoin(log, "");
+  EXPECT_NE(absl::StrJoin(log, "").find("model loading stopped: the server shut down before the "
+                                        "model served"),
+            std::string::npos)
+      << absl::StrJoin(log, "");
 }
 
 }  // namespace
