@@ -138,6 +138,24 @@ TEST(BenchCommand, BadArgumentsGiveOneLineAndExitCode2) {
     EXPECT_EQ(code, 2) << args << "\n" << output;
     EXPECT_EQ(std::count(output.begin(), output.end(), '\n'), 1) << args << "\n" << output;
   }
+  // Rates and windows at the ends of a double: --fps 1e-300 overflowed each frame's send time
+  // and measured the closed loop; --seconds 1e300 overflowed each window's end, which came at
+  // once ("no frame answered").
+  const std::pair<const char*, const char*> refused[] = {
+      {"--fps 1e-300", "--fps 1e-300 with --seconds 10 sends less than one frame per stream in a "
+                       "window: raise --fps or --seconds"},
+      {"--fps 0.5 --seconds 1", "--fps 0.5 with --seconds 1 sends less than one frame"},
+      {"--seconds 1e300", "--seconds: must be a number in [0.001, 86400], got '1e300'"},
+  };
+  for (const auto& [args, message] : refused) {
+    std::string output;
+    const int code = testing::RunCommand(
+        testing::BinaryDir() + "/sm4depth bench --random-weights tiny " + std::string(args), &output);
+    EXPECT_EQ(code, 2) << args << "\n" << output;
+    EXPECT_NE(output.find("sm4depth: " + std::string(message)), std::string::npos)
+        << args << "\n" << output;
+    EXPECT_EQ(std::count(output.begin(), output.end(), '\n'), 1) << args << "\n" << output;
+  }
 }
 
 }  // namespace

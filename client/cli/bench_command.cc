@@ -214,6 +214,15 @@ int RunBench(const BenchFlags& f) {
   if (f.fps > 0 && f.max) {
     return Fail(absl::InvalidArgumentError("--fps and --max exclude each other"));
   }
+  // TRAP: a rate so low that a frame's send time (n / fps) overflowed the clock sent every
+  // frame at once, so --fps 1e-300 measured the closed loop. Each stream sends at least one
+  // frame a window, or no window could be measured.
+  if (f.fps > 0 && f.fps * f.seconds < 1) {
+    return Fail(absl::InvalidArgumentError(absl::StrFormat(
+        "--fps %g with --seconds %g sends less than one frame per stream in a window: raise "
+        "--fps or --seconds",
+        f.fps, f.seconds)));
+  }
   Intrinsics k(f.fx, f.fy);
   if (absl::Status st = ValidateIntrinsics(k); !st.ok()) return Fail(st);
   if (!f.json.empty() && f.json != "-") {
@@ -412,8 +421,10 @@ std::function<int()> AddBenchCommand(CLI::App& app) {
   auto* max = cmd->add_flag("--max", f->max,
                             "as fast as each stream's window allows (closed loop; the default)");
   fps->excludes(max);
+  // At most a day: every window's end (now + 1001 windows) stays on the clock; 1e300 s
+  // overflowed it and ended each window at once.
   cmd->add_option("--seconds", f->seconds, "length of each measurement window")
-      ->check(NumberAbove(0))
+      ->check(NumberIn(0.001, 86400))
       ->capture_default_str();
   cmd->add_option("--max-windows", f->max_windows, "give up after this many windows")
       ->check(WholeNumber(3, 1000))
