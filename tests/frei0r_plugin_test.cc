@@ -10,7 +10,11 @@
 #include <cmath>
 #include <cstdlib>
 #include <fstream>
+#include <map>
+#include <regex>
+#include <string>
 #include <thread>
+#include <vector>
 
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
@@ -22,6 +26,8 @@ extern "C" {
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/videoio.hpp>
 
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_split.h"
 #include "depth_matte.h"
 #include "sm4depth/depth_encoding.h"
 #include "test_support.h"
@@ -151,6 +157,85 @@ TEST(Frei0rPlugin, DescribesItselfAndItsParametersInOrder) {
   p.get(inst, &v, 2);
   EXPECT_DOUBLE_EQ(v, hfov);
   p.destruct(inst);
+}
+
+// Kdenlive's effect XML and Shotcut's metadata are read by the editors only, so nothing else
+// would catch a parameter renamed, added or rescaled in the plugin and not there. Kdenlive's
+// parameters are the plugin's, in order, each with a widget of its type; a constant's default
+// and range, converted as Kdenlive converts (display = x * factor + offset), are the plugin's
+// default and inside its [0, 1]; every list entry is a value the plugin renders.
+TEST(Frei0rPlugin, TheEditorsDescriptionsMatchItsParameters) {
+  Plugin& p = ThePlugin();
+  ASSERT_NE(p.handle, nullptr);
+  const std::string editors = std::string(SM4DEPTH_SOURCE_DIR) + "/client/frei0r/editors";
+  const std::string xml = testing::ReadFileBytes(editors + "/kdenlive/frei0r_sm4depth.xml");
+  ASSERT_FALSE(xml.empty());
+  EXPECT_NE(xml.find("<effect tag=\"frei0r.sm4depth\" id=\"frei0r.sm4depth\">"),
+            std::string::npos);
+  const std::regex parameter(R"(<parameter\s+([^>]*)>)"), attribute(R"re((\w+)="([^"]*)")re");
+  std::vector<std::map<std::string, std::string>> params;
+  for (auto it = std::sregex_iterator(xml.begin(), xml.end(), parameter);
+       it != std::sregex_iterator(); ++it) {
+    const std::string attrs = (*it)[1];
+    std::map<std::string, std::string>& a = params.emplace_back();
+    for (auto at = std::sregex_iterator(attrs.begin(), attrs.end(), attribute);
+         at != std::sregex_iterator(); ++at) {
+      a[(*at)[1]] = (*at)[2];
+    }
+  }
+  size_t closed = 0;
+  for (size_t at = xml.find("</parameter>"); at != std::string::npos;
+       at = xml.find("</parameter>", at + 1)) {
+    ++closed;
+  }
+  EXPECT_EQ(closed, params.size()) << "every <parameter> is closed";
+  f0r_plugin_info_t info{};
+  p.info(&info);
+  ASSERT_EQ(static_cast<int>(params.size()), info.num_params);
+  f0r_instance_t inst = p.construct(64, 48);
+  ASSERT_NE(inst, nullptr);
+  for (int i = 0; i < info.num_params; ++i) {
+    f0r_param_info_t pi{};
+    p.param_info(&pi, i);
+    std::map<std::string, std::string>& a = params[i];
+    SCOPED_TRACE(pi.name);
+    EXPECT_EQ(a["name"], pi.name);
+    if (pi.type == F0R_PARAM_DOUBLE) {
+      ASSERT_EQ(a["type"], "constant");
+      const double factor = a.count("factor") ? std::stod(a["factor"]) : 1;
+      const double offset = a.count("offset") ? std::stod(a["offset"]) : 0;
+      double x = -1;
+      p.get(inst, &x, i);
+      EXPECT_NEAR((std::stod(a["default"]) - offset) / factor, x, 1e-9) << "default";
+      EXPECT_GE((std::stod(a["min"]) - offset) / factor, 0.0);
+      EXPECT_LE((std::stod(a["max"]) - offset) / factor, 1.0);
+      EXPECT_LT(std::stod(a["min"]), std::stod(a["max"]));
+    } else if (pi.type == F0R_PARAM_BOOL) {
+      ASSERT_EQ(a["type"], "bool");
+      double x = -1;
+      p.get(inst, &x, i);
+      EXPECT_EQ(std::stod(a["default"]), x) << "default";
+    } else if (pi.type == F0R_PARAM_STRING) {
+      ASSERT_TRUE(a["type"] == "keywords" || a["type"] == "list") << a["type"];
+      f0r_param_string v = nullptr;
+      p.get(inst, &v, i);
+      ASSERT_NE(v, nullptr);
+      EXPECT_EQ(a["default"], v) << "default";
+      if (a["type"] == "list") {
+        ASSERT_EQ(a["name"], "output") << "a list whose entries this test does not check";
+        for (const std::string& entry :
+             std::vector<std::string>(absl::StrSplit(a["paramlist"], ';'))) {
+          EXPECT_TRUE(frei0r_plugin::ParseMatteStyle(entry).ok()) << entry;
+        }
+      }
+    } else {
+      ADD_FAILURE() << "a parameter type the editors' files do not describe: " << pi.type;
+    }
+  }
+  p.destruct(inst);
+  const std::string qml = testing::ReadFileBytes(editors + "/shotcut/sm4depth/meta.qml");
+  EXPECT_NE(qml.find(absl::StrCat("mlt_service: \"frei0r.", info.name, "\"")), std::string::npos)
+      << qml;
 }
 
 // Offline `sm4depth infer` of the frame, through the same mapping. (Not the client library in
