@@ -212,7 +212,8 @@ TEST(CliErrors, NumericFlagsSayWhatTheyTakeAndWhatTheyGot) {
   ExpectBadInput(video + " --threads 100000",
                  "--threads: must be a whole number in 0..1024, got '100000'");
   ExpectBadInput(video + " --stabilize --blend 1", "--blend: must be a number in [0, 0.999], got '1'");
-  ExpectBadInput("bench --server 127.0.0.1:1 --seconds 0", "--seconds: must be a number > 0, got '0'");
+  ExpectBadInput("bench --server 127.0.0.1:1 --seconds 0",
+                 "--seconds: must be a number in [0.001, 86400], got '0'");
   ExpectBadInput("bench --server 127.0.0.1:1 --fps nan", "--fps: must be a number > 0, got 'nan'");
   ExpectBadInput("video /x.avi --server 127.0.0.1:1 --connect-timeout -3 --fx 9 --fy 9",
                  "--connect-timeout: must be a number > 0, got '-3'");
