@@ -454,6 +454,74 @@ TEST(VideoCommand, AStreamThatStallsIsAnErrorAfterItsFramesNotTheEnd) {
   }
 }
 
+// A live source faster than the network, with --skip-to-latest: each frame sent is the newest
+// there is, so depth keeps up with the source and ends at its last frame; every source frame is
+// either answered or counted as skipped. (Without it each frame waits for all before it.)
+TEST(VideoCommand, SkipToLatestKeepsUpWithALiveStreamAndCountsWhatItSkips) {
+  REQUIRE_VTEST();
+  if (RunCommand("command -v ffmpeg", nullptr) != 0) GTEST_SKIP() << "ffmpeg is not installed";
+  const std::string dir = testing::MakeTempDir("video-latest");
+  std::string out;
+  // 160 frames at 40 frames/s, sent in real time: 4 s, faster than the network here.
+  ASSERT_EQ(RunCommand("ffmpeg -nostdin -hide_banner -loglevel error -i " + kVideo +
+                           " -frames:v 160 -vf setpts=0.25*PTS -r 40 -c:v mjpeg -q:v 3 " + dir +
+                           "/fast.mkv",
+                       &out),
+            0)
+      << out;
+  const int port = FreeLoopbackPort();
+  ASSERT_GT(port, 0);
+  char listening[64];
+  std::snprintf(listening, sizeof(listening), ":%04X 00000000:0000 0A", port);
+  const std::string url = "tcp://127.0.0.1:" + std::to_string(port);
+  out.clear();
+  // MPEG-TS announces no length: a live stream.
+  const int rc = RunCommand(
+      "(" + Cli() + " video '" + url + "?listen=1' --skip-to-latest --window 1 --fx 700 "
+          "--fy 700 --random-weights tiny --out " + dir + "/o --frames-csv " + dir +
+          "/o/f.csv > " + dir + "/latest.log 2>&1; echo $? > " + dir + "/latest.rc) & "
+          "for i in $(seq 200); do grep -q '" + listening + "' /proc/net/tcp && break; "
+          "sleep 0.02; done; ffmpeg -nostdin -hide_banner -loglevel error -re -i " + dir +
+          "/fast.mkv -c:v mpeg2video -q:v 3 -f mpegts " + url + "; wait",
+      &out);
+  ASSERT_EQ(rc, 0) << out;
+  const std::string log = testing::ReadFileBytes(dir + "/latest.log");
+  ASSERT_EQ(testing::ReadFileBytes(dir + "/latest.rc"), "0\n") << log;
+  auto csv = ReadCsv(dir + "/o/f.csv");
+  ASSERT_GE(csv.size(), 3u) << log;
+  const int n = static_cast<int>(csv.size()) - 1;
+  int64_t last = -1;
+  for (int i = 1; i <= n; ++i) {
+    const int64_t index = std::stoll(csv[i][0]);
+    EXPECT_GT(index, last) << "in order";
+    EXPECT_EQ(csv[i][3], "ok");
+    last = index;
+  }
+  EXPECT_EQ(last, 159) << "depth ends at the source's last frame\n" << log;
+  const std::string skipped = absl::StrCat("skipped ", 160 - n, n == 159 ? " frame" : " frames",
+                                           " to keep up with the source");
+  EXPECT_NE(log.find(absl::StrCat("wrote ", n, " frames")), std::string::npos) << log;
+  EXPECT_NE(log.find(skipped), std::string::npos) << "every frame answered or skipped\n" << log;
+  EXPECT_LT(n, 160) << "the network here is slower than 40 frames/s\n" << log;
+  // For live sources only, and without --start or --stride: one line, exit 2.
+  const std::string flags = " --skip-to-latest --fx 700 --fy 700 --random-weights tiny --out " +
+                            dir + "/bad --frames-csv " + dir + "/bad/f.csv";
+  Result r = RunCli("video " + dir + "/fast.mkv" + flags);
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("sm4depth: --skip-to-latest is for live sources (a camera, or a stream "
+                          "that announces no length); " + dir + "/fast.mkv has all its frames "
+                          "waiting: use --stride to skip some\n"),
+            std::string::npos)
+      << r.output;
+  EXPECT_EQ(std::count(r.output.begin(), r.output.end(), '\n'), 1) << r.output;
+  r = RunCli("video " + url + flags + " --stride 2");
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("sm4depth: --skip-to-latest sends the newest frame each time: --start "
+                          "and --stride do not apply\n"),
+            std::string::npos)
+      << r.output;
+}
+
 // A sequence (or stream) that changes size stops there and says so: the intrinsics hold for the
 // first size. It went on with them, and the depth of the later frames was silently wrong.
 TEST(VideoCommand, AnImageSequenceThatChangesSizeStopsThereAndSaysSo) {

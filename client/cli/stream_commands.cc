@@ -161,6 +161,78 @@ struct SelectionFlags {
   }
 };
 
+// ---- A live source read at its own pace ------------------------------------------------------
+
+// --skip-to-latest: reads a live source on its own thread as fast as it delivers and keeps only
+// the newest frame; Take() gives it. Frames that came in between are skipped and counted, so the
+// depth keeps up with the camera (bounded latency) when the network is slower than it; without
+// this the camera's or the network's buffers fill and every frame comes later than the last.
+class LatestFrameReader {
+ public:
+  LatestFrameReader(FrameSource* source, int64_t max_frames)
+      : source_(source), max_frames_(max_frames), thread_([this] { Loop(); }) {}
+  ~LatestFrameReader() {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      stop_ = true;
+    }
+    thread_.join();  // after the read in progress: one frame interval, or the stream timeout
+  }
+  // A frame newer than the last one taken (waiting for it); nullopt at the end of the source or
+  // after --max-frames; the source's error once the frames before it are taken.
+  absl::StatusOr<std::optional<SourceFrame>> Take() {
+    std::unique_lock<std::mutex> lock(mu_);
+    if (max_frames_ >= 0 && taken_ >= max_frames_) return std::optional<SourceFrame>();
+    cv_.wait(lock, [&] { return latest_.has_value() || ended_; });
+    if (!latest_) {
+      if (!status_.ok()) return status_;
+      return std::optional<SourceFrame>();
+    }
+    ++taken_;
+    std::optional<SourceFrame> f = std::move(latest_);
+    latest_.reset();
+    return f;
+  }
+  int64_t skipped() const {
+    std::lock_guard<std::mutex> lock(mu_);
+    return skipped_;
+  }
+
+ private:
+  void Loop() {
+    while (true) {
+      {
+        std::lock_guard<std::mutex> lock(mu_);
+        // After --max-frames no frame is read: it would be counted as skipped.
+        if (stop_ || (max_frames_ >= 0 && taken_ >= max_frames_)) return;
+      }
+      auto f = source_->Read();
+      std::lock_guard<std::mutex> lock(mu_);
+      if (!f.ok() || !f->has_value()) {
+        status_ = f.status();
+        ended_ = true;
+        cv_.notify_all();
+        return;
+      }
+      if (latest_) ++skipped_;
+      latest_ = std::move(**f);
+      cv_.notify_all();
+    }
+  }
+
+  FrameSource* source_;
+  const int64_t max_frames_;
+  mutable std::mutex mu_;
+  std::condition_variable cv_;
+  std::optional<SourceFrame> latest_;
+  absl::Status status_;
+  bool ended_ = false;
+  bool stop_ = false;
+  int64_t taken_ = 0;
+  int64_t skipped_ = 0;
+  std::thread thread_;  // last: it starts once the members it uses are there
+};
+
 // ---- One session over a run of frames ---------------------------------------------------------
 
 struct FrameToSend {
@@ -191,9 +263,12 @@ struct RunOutcome {
   double seconds = 0;
 };
 
+// take_when_room: ask `next` for a frame only once the window has room for it, so that the frame
+// is the newest a live source has (--skip-to-latest) rather than one that waits in Send.
 RunOutcome RunSession(DepthBackend& backend, SessionOptions options, const Producer& next,
                       const Consumer& consume, ProgressReporter& progress,
-                      const AfterSend& after_send = nullptr, const Refused& refused = nullptr) {
+                      const AfterSend& after_send = nullptr, const Refused& refused = nullptr,
+                      bool take_when_room = false) {
   RunOutcome out;
   const auto t0 = SteadyClock::now();
   std::mutex mu;
@@ -232,9 +307,14 @@ RunOutcome RunSession(DepthBackend& backend, SessionOptions options, const Produ
       std::this_thread::sleep_for(std::chrono::milliseconds(50));
     }
   });
+  const int64_t window = options.window;
   while (true) {
     if (InterruptCount() > 0) break;
     if (write_failed.load()) break;
+    if (take_when_room && s.stats().in_flight >= window) {
+      std::this_thread::sleep_for(std::chrono::milliseconds(2));
+      continue;
+    }
     auto f = next();
     if (!f.ok()) {
       out.read_status = f.status();
@@ -343,6 +423,7 @@ struct StabilizeFlags {
 
 struct VideoFlags {
   std::string input;
+  bool skip_to_latest = false;
   IntrinsicsFlags intrinsics;
   SelectionFlags selection;
   BackendFlags backend;
@@ -365,9 +446,19 @@ int RunVideo(const VideoFlags& f) {
   }
   if (absl::Status st = f.backend.Validate(); !st.ok()) return Fail(st);
   if (absl::Status st = f.intrinsics.Validate(); !st.ok()) return Fail(st);
+  const FrameSelection& selection = f.selection.selection;
+  if (f.skip_to_latest && (selection.start != 0 || selection.stride != 1)) {
+    return Fail(absl::InvalidArgumentError(
+        "--skip-to-latest sends the newest frame each time: --start and --stride do not apply"));
+  }
   auto source = FrameSource::Open(f.input, f.selection.source);
   if (!source.ok()) return Fail(source.status());
-  SelectedFrames frames(source->get(), f.selection.selection);
+  if (f.skip_to_latest && !(*source)->live()) {
+    return Fail(absl::InvalidArgumentError(absl::StrCat(
+        "--skip-to-latest is for live sources (a camera, or a stream that announces no length); ",
+        (*source)->name(), " has all its frames waiting: use --stride to skip some")));
+  }
+  SelectedFrames frames(source->get(), selection);
   auto first = frames.Next();
   if (!first.ok()) return Fail(first.status());
   if (!first->has_value()) {
@@ -387,9 +478,20 @@ int RunVideo(const VideoFlags& f) {
   InstallInterruptHandlers();
   const cv::Size first_size = (*first)->image.size();
   std::optional<SourceFrame> pending = std::move(**first);
+  // --skip-to-latest: the frame read for its size came before the network was ready; from now
+  // on the reader keeps the newest.
+  std::optional<LatestFrameReader> latest;
+  if (f.skip_to_latest) {
+    pending.reset();
+    latest.emplace(source->get(), selection.max_frames);
+  }
   Producer next = [&]() -> absl::StatusOr<std::optional<FrameToSend>> {
     std::optional<SourceFrame> frame;
-    if (pending) {
+    if (latest) {
+      auto r = latest->Take();
+      if (!r.ok()) return r.status();
+      frame = std::move(*r);
+    } else if (pending) {
       frame = std::move(pending);
       pending.reset();
     } else {
@@ -420,9 +522,16 @@ int RunVideo(const VideoFlags& f) {
   ProgressReporter progress("video", frames.expected());
   SessionOptions session = f.backend.Session();
   session.request.stabilize = f.stabilize.Options();
-  RunOutcome run = RunSession(*backend->first, session, next, consume, progress);
+  RunOutcome run = RunSession(*backend->first, session, next, consume, progress, nullptr, nullptr,
+                              f.skip_to_latest);
+  std::string skipped;
+  if (latest) {
+    const int64_t n = latest->skipped() + 1;  // and the one read for its size
+    skipped = absl::StrFormat("skipped %d frame%s to keep up with the source", n, n == 1 ? "" : "s");
+    latest.reset();  // its thread reads the source: done before the source is asked below
+  }
   WarnIfEndedEarly({(*source)->EndedEarly()}, run);
-  return Conclude(run, out, "", f.outputs.out_dir, backend->second.where);
+  return Conclude(run, out, skipped, f.outputs.out_dir, backend->second.where);
 }
 
 // ---- image ---------------------------------------------------------------------------------
@@ -815,6 +924,9 @@ std::function<int()> AddVideoCommand(CLI::App& app) {
       "video", "metric depth for every frame of a video file or camera, in order");
   cmd->add_option("IN", f->input, "video file (anything FFmpeg reads) or camera index")
       ->required();
+  cmd->add_flag("--skip-to-latest", f->skip_to_latest,
+                "live sources: each time the window has room, send the newest frame and skip "
+                "those that came in between (counted), so that depth keeps up with the source");
   f->intrinsics.Add(cmd);
   f->selection.Add(cmd);
   f->outputs.Add(cmd, /*with_preview=*/true);
