@@ -310,6 +310,15 @@ int FreeLoopbackPort() {
   return port;
 }
 
+// Shell: waits (up to 4 s) until something listens on loopback `port` (its line in
+// /proc/net/tcp, state 0A), so that a sender started next finds sm4depth's ?listen=1 there.
+std::string WaitUntilListening(int port) {
+  char line[64];
+  std::snprintf(line, sizeof(line), ":%04X 00000000:0000 0A", port);
+  return absl::StrCat("for i in $(seq 200); do grep -q '", line,
+                      "' /proc/net/tcp && break; sleep 0.02; done; ");
+}
+
 // The first `frames` depth EXRs of two output directories agree (mean relative difference).
 void ExpectSameDepth(const std::string& a_dir, const std::string& b_dir, int frames) {
   for (int i = 0; i < frames; ++i) {
@@ -405,17 +414,15 @@ TEST(VideoCommand, AStreamThatStallsIsAnErrorAfterItsFramesNotTheEnd) {
       << out;
   const int port = FreeLoopbackPort();
   ASSERT_GT(port, 0);
-  char listening[64];  // the port's line in /proc/net/tcp once sm4depth listens on it
-  std::snprintf(listening, sizeof(listening), ":%04X 00000000:0000 0A", port);
   const std::string url = "tcp://127.0.0.1:" + std::to_string(port);
   out.clear();
   const int rc = RunCommand(
       "(" + Cli() + " video '" + url + "?listen=1' --stream-timeout 3 --fx 700 --fy 700 "
           "--random-weights tiny --depth-exr --out " + dir + "/o --frames-csv " + dir +
-          "/o/f.csv > " + dir + "/stall.log 2>&1; echo $? > " + dir + "/stall.rc) & "
-          "for i in $(seq 200); do grep -q '" + listening + "' /proc/net/tcp && break; "
-          "sleep 0.02; done; (cat " + dir + "/clip.mkv; sleep 8) | ffmpeg -nostdin -hide_banner "
-          "-loglevel error -f matroska -i - -c copy -f matroska " + url + " 2>/dev/null; wait",
+          "/o/f.csv > " + dir + "/stall.log 2>&1; echo $? > " + dir + "/stall.rc) & " +
+          WaitUntilListening(port) + "(cat " + dir + "/clip.mkv; sleep 8) | ffmpeg -nostdin "
+          "-hide_banner -loglevel error -f matroska -i - -c copy -f matroska " + url +
+          " 2>/dev/null; wait",
       &out);
   ASSERT_EQ(rc, 0) << out;
   const std::string log = testing::ReadFileBytes(dir + "/stall.log");
@@ -471,17 +478,14 @@ TEST(VideoCommand, SkipToLatestKeepsUpWithALiveStreamAndCountsWhatItSkips) {
       << out;
   const int port = FreeLoopbackPort();
   ASSERT_GT(port, 0);
-  char listening[64];
-  std::snprintf(listening, sizeof(listening), ":%04X 00000000:0000 0A", port);
   const std::string url = "tcp://127.0.0.1:" + std::to_string(port);
   out.clear();
   // MPEG-TS announces no length: a live stream.
   const int rc = RunCommand(
       "(" + Cli() + " video '" + url + "?listen=1' --skip-to-latest --window 1 --fx 700 "
           "--fy 700 --random-weights tiny --out " + dir + "/o --frames-csv " + dir +
-          "/o/f.csv > " + dir + "/latest.log 2>&1; echo $? > " + dir + "/latest.rc) & "
-          "for i in $(seq 200); do grep -q '" + listening + "' /proc/net/tcp && break; "
-          "sleep 0.02; done; ffmpeg -nostdin -hide_banner -loglevel error -re -i " + dir +
+          "/o/f.csv > " + dir + "/latest.log 2>&1; echo $? > " + dir + "/latest.rc) & " +
+          WaitUntilListening(port) + "ffmpeg -nostdin -hide_banner -loglevel error -re -i " + dir +
           "/fast.mkv -c:v mpeg2video -q:v 3 -f mpegts " + url + "; wait",
       &out);
   ASSERT_EQ(rc, 0) << out;
