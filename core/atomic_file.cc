@@ -17,11 +17,26 @@
 
 namespace sm4depth {
 
+absl::Status WriteError(const std::string& path, int err) {
+  switch (err) {
+    case 0:
+      return absl::UnavailableError(absl::StrCat("cannot write ", path, ": the write failed"));
+    case ENOSPC:
+    case EDQUOT:
+    case EFBIG:
+    case EIO:
+    case ENOMEM:
+      return absl::UnavailableError(
+          absl::StrCat("cannot write ", path, ": ", std::strerror(err)));
+    default:
+      return absl::InvalidArgumentError(
+          absl::StrCat("cannot write ", path, ": ", std::strerror(err)));
+  }
+}
+
 namespace {
 
-absl::Status CannotWrite(const std::string& path, int err) {
-  return absl::InvalidArgumentError(absl::StrCat("cannot write ", path, ": ", std::strerror(err)));
-}
+absl::Status CannotWrite(const std::string& path, int err) { return WriteError(path, err); }
 
 // Where the bytes for `path` land. A symbolic link is followed: the file it names is replaced
 // and the link stays. A path that names something other than a regular file (/dev/stdout, a
@@ -188,8 +203,12 @@ absl::Status MakeDirectories(const std::string& path) {
     if (i == path.size() || (path[i] == '/' && i > 0)) {
       partial = path.substr(0, i);
       if (::mkdir(partial.c_str(), 0755) != 0 && errno != EEXIST) {
-        return absl::InvalidArgumentError(
-            absl::StrCat("cannot create directory ", partial, ": ", std::strerror(errno)));
+        const int err = errno;
+        const std::string what = absl::StrCat("cannot create directory ", partial, ": ",
+                                              std::strerror(err));
+        // A full disk is a failure while running, as for WriteError.
+        return err == ENOSPC || err == EDQUOT || err == EIO ? absl::UnavailableError(what)
+                                                              : absl::InvalidArgumentError(what);
       }
     }
   }

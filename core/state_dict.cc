@@ -1,5 +1,6 @@
 #include "state_dict.h"
 
+#include <cerrno>
 #include <cstring>
 #include <fstream>
 
@@ -429,21 +430,40 @@ absl::Status WriteSafetensors(const StateDict& dict, const std::string& path,
   const std::string tmp = TemporaryPathFor(path);
   {
     std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
-    if (!f) return absl::InvalidArgumentError(absl::StrCat("cannot write ", path));
+    if (!f) return WriteError(path, errno);
+    // errno right after the write that failed (ENOSPC: the disk is full); later calls may
+    // change it.
+    int err = 0;
+    auto put = [&](const void* data, size_t n) {
+      if (err != 0) return;
+      errno = 0;
+      f.write(static_cast<const char*>(data), static_cast<std::streamsize>(n));
+      if (!f) err = errno != 0 ? errno : EIO;
+    };
     uint8_t len[8];
     for (int k = 0; k < 8; ++k) len[k] = static_cast<uint8_t>(text.size() >> (8 * k));
-    f.write(reinterpret_cast<const char*>(len), 8);
-    f.write(text.data(), static_cast<std::streamsize>(text.size()));
+    put(len, 8);
+    put(text.data(), text.size());
     std::vector<uint8_t> buf;
     for (const auto& [name, t] : dict.tensors) {
+      if (err != 0) break;
       buf.resize(static_cast<size_t>(t.numel()) * DTypeSize(t.dtype));
       t.CopyContiguous(buf.data());
-      f.write(reinterpret_cast<const char*>(buf.data()), static_cast<std::streamsize>(buf.size()));
+      put(buf.data(), buf.size());
     }
-    f.flush();
-    if (!f) {
+    if (err == 0) {
+      errno = 0;
+      f.flush();
+      if (!f) err = errno != 0 ? errno : EIO;
+    }
+    if (err == 0) {
+      errno = 0;
+      f.close();
+      if (!f) err = errno != 0 ? errno : EIO;
+    }
+    if (err != 0) {
       std::remove(tmp.c_str());
-      return absl::InternalError(absl::StrCat("write to ", path, " failed (disk full?)"));
+      return WriteError(path, err);
     }
   }
   return CommitTemporary(tmp, path);

@@ -2,10 +2,12 @@
 #include "sm4depth/atomic_file.h"
 
 #include <gtest/gtest.h>
+#include <sys/resource.h>
 #include <sys/stat.h>
 #include <sys/sysmacros.h>
 #include <unistd.h>
 
+#include <csignal>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
@@ -116,6 +118,40 @@ TEST(AtomicFile, ADirectoryIsRefusedBeforeAndAfter) {
   EXPECT_EQ(CommitTemporary(tmp, dir + "/x.csv").message(),
             "cannot write " + dir + "/x.csv: Is a directory");
   EXPECT_FALSE(fs::exists(tmp));
+}
+
+// A full disk or a file size limit is a failure while running (Unavailable: exit 1), and the
+// file is left as it was; a bad path is a bad argument (InvalidArgument: exit 2). Disk-full
+// errors were InvalidArgument, so `sm4depth video` on a full disk exited 2, "bad input".
+TEST(AtomicFile, AFullDiskIsAFailureWhileRunningAndABadPathIsABadArgument) {
+  absl::Status full = WriteFileAtomically("/dev/full", "depth");  // every write: ENOSPC
+  EXPECT_TRUE(absl::IsUnavailable(full)) << full;
+  EXPECT_EQ(full.message(), "cannot write /dev/full: No space left on device");
+  absl::Status missing = WriteFileAtomically("/nonexistent-dir/x.pfm", "depth");
+  EXPECT_TRUE(absl::IsInvalidArgument(missing)) << missing;
+  EXPECT_TRUE(absl::IsInvalidArgument(WriteError("x", EACCES)));
+  EXPECT_TRUE(absl::IsInvalidArgument(WriteError("x", EROFS)));
+  for (int err : {ENOSPC, EDQUOT, EFBIG, EIO, 0}) {
+    EXPECT_TRUE(absl::IsUnavailable(WriteError("x", err))) << err;
+  }
+
+  // A file size limit (ulimit -f) reached part-way: EFBIG, and the old file stays whole.
+  const std::string dir = testing::MakeTempDir("atomic-fsize");
+  const std::string path = dir + "/depth.pfm";
+  ASSERT_TRUE(WriteFileAtomically(path, "old").ok());
+  struct rlimit saved;
+  ASSERT_EQ(::getrlimit(RLIMIT_FSIZE, &saved), 0);
+  auto* old_handler = std::signal(SIGXFSZ, SIG_IGN);
+  struct rlimit small = saved;
+  small.rlim_cur = 4096;
+  ASSERT_EQ(::setrlimit(RLIMIT_FSIZE, &small), 0);
+  absl::Status big = WriteFileAtomically(path, std::string(64 * 1024, 'x'));
+  ::setrlimit(RLIMIT_FSIZE, &saved);
+  std::signal(SIGXFSZ, old_handler);
+  EXPECT_TRUE(absl::IsUnavailable(big)) << big;
+  EXPECT_EQ(big.message(), "cannot write " + path + ": File too large");
+  EXPECT_EQ(Read(path), "old");
+  EXPECT_FALSE(fs::exists(TemporaryPathFor(path)));
 }
 
 }  // namespace

@@ -619,6 +619,52 @@ TEST(VideoCommand, AWriteThatFailsStopsTheRunAndTheSummaryCountsOnlyWhatWasWritt
       << r.output;
 }
 
+// A full disk or a file size limit is a failure while running (exit 1, not 2 "bad input"), and
+// what it took is not there and not counted. Trap: cv::VideoWriter reports no write error, so a
+// preview cut short by the limit (an MP4 without its index, unplayable) was renamed into place
+// and the run said "preview 30 frames", exit 0. The limit here is the shell's ulimit -f (the
+// same EFBIG a full disk gives as ENOSPC; /dev/full gives that for the CSV).
+TEST(VideoCommand, AFullDiskOrSizeLimitIsARuntimeErrorAndLeavesNoTruncatedFile) {
+  REQUIRE_VTEST();
+  const std::string dir = testing::MakeTempDir("video-disk-full");
+  const std::string limited = "trap '' XFSZ; ulimit -f 400; exec " + Cli() + " video " + kVideo +
+                              " --fx 700 --fy 700 --random-weights tiny:11 --out " + dir;
+  for (const char* ext : {"mp4", "avi"}) {
+    const std::string preview = absl::StrCat(dir, "/side.", ext);
+    Result r;
+    r.code = RunCommand(limited + " --max-frames 30 --preview " + preview, &r.output);
+    EXPECT_EQ(r.code, 1) << r.output;
+    EXPECT_NE(r.output.find("sm4depth: cannot write the preview " + preview + ": File too large"),
+              std::string::npos)
+        << r.output;
+    EXPECT_NE(r.output.find("wrote 30 frames to " + dir + ": no preview (not written)"),
+              std::string::npos)
+        << r.output;
+    EXPECT_FALSE(std::ifstream(preview).good()) << "no truncated preview under its name";
+  }
+  // The same preview under no limit is written and checked whole.
+  Result fine = RunCli("video " + kVideo + " --fx 700 --fy 700 --max-frames 30 --random-weights "
+                       "tiny:11 --out " + dir + " --preview " + dir + "/whole.mp4");
+  ASSERT_EQ(fine.code, 0) << fine.output;
+  EXPECT_EQ(cv::VideoCapture(dir + "/whole.mp4").get(cv::CAP_PROP_FRAME_COUNT), 30);
+
+  Result exr;
+  exr.code = RunCommand(limited + " --max-frames 12 --depth-exr", &exr.output);
+  EXPECT_EQ(exr.code, 1) << exr.output;
+  EXPECT_NE(exr.output.find(": File too large"), std::string::npos) << exr.output;
+
+  Result csv = RunCli("video " + kVideo + " --fx 700 --fy 700 --max-frames 3 --random-weights "
+                      "tiny:11 --out " + dir + "/c --depth-exr --frames-csv /dev/full");
+  EXPECT_EQ(csv.code, 1) << csv.output;
+  EXPECT_NE(csv.output.find("3 EXR, no CSV (not written)"), std::string::npos) << csv.output;
+  EXPECT_NE(csv.output.find("sm4depth: cannot write /dev/full: No space left on device"),
+            std::string::npos)
+      << csv.output;
+  for (const std::string& f : List(dir)) {
+    EXPECT_EQ(f.find(".partial-"), std::string::npos) << "a temporary was left: " << f;
+  }
+}
+
 TEST(VideoCommand, ProgressIsABarOnATerminalAndPlainLinesOtherwise) {
   REQUIRE_VTEST();
   if (RunCommand("command -v script", nullptr) != 0) GTEST_SKIP() << "no script(1) for a tty";

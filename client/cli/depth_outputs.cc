@@ -1,7 +1,10 @@
 #include "depth_outputs.h"
 
+#include <sys/resource.h>
 #include <sys/stat.h>
+#include <sys/statvfs.h>
 
+#include <cerrno>
 #include <cmath>
 #include <cstdio>
 
@@ -119,8 +122,9 @@ absl::StatusOr<std::unique_ptr<FrameOutputs>> FrameOutputs::Open(const OutputFla
   }
   if (!flags.frames_csv.empty()) {
     o->csv_tmp_ = TemporaryPathFor(flags.frames_csv);
+    errno = 0;
     o->csv_.open(o->csv_tmp_, std::ios::trunc);
-    if (!o->csv_) return absl::InvalidArgumentError(absl::StrCat("cannot write ", flags.frames_csv));
+    if (!o->csv_) return WriteError(flags.frames_csv, errno);
     std::vector<std::string> cols = {"frame", "name", "timestamp_s", "status"};
     for (float b : o->bounds_) cols.push_back(absl::StrFormat("p_le_%gm", b));
     for (const char* c : {"median_depth_m", "valid_fraction", "preprocess_ms", "queue_ms",
@@ -267,12 +271,70 @@ absl::Status FrameOutputs::Write(const DepthResult& r, const std::string& name) 
       f.insert(f.end(), 4, "");
     }
     f.push_back(r.ok() ? "" : CsvField(std::string(r.status.message())));
+    errno = 0;
     csv_ << absl::StrJoin(f, ",") << "\n";
-    if (!csv_) return absl::InvalidArgumentError(absl::StrCat("cannot write ", flags_.frames_csv));
+    if (!csv_) {
+      csv_failed_ = true;
+      return WriteError(flags_.frames_csv, errno);
+    }
     ++counts_.csv_rows;
   }
   return absl::OkStatus();
 }
+
+namespace {
+
+// Why a file under `path` came out short, when the system can tell: its disk is (nearly) full,
+// or the process's file size limit (ulimit -f) was reached. 0 when neither.
+int WhyShort(const std::string& path) {
+  const size_t slash = path.rfind('/');
+  const std::string dir = slash == std::string::npos ? "." : path.substr(0, slash + 1);
+  struct statvfs fs;
+  if (::statvfs(dir.c_str(), &fs) == 0 &&
+      static_cast<double>(fs.f_bavail) * static_cast<double>(fs.f_frsize) < (1 << 20)) {
+    return ENOSPC;
+  }
+  struct rlimit limit;
+  struct stat st;
+  if (::getrlimit(RLIMIT_FSIZE, &limit) == 0 && limit.rlim_cur != RLIM_INFINITY &&
+      ::stat(path.c_str(), &st) == 0 && static_cast<rlim_t>(st.st_size) + (1 << 16) >=
+                                             limit.rlim_cur) {
+    return EFBIG;
+  }
+  return 0;
+}
+
+// Trap: cv::VideoWriter reports no write error. A full disk or a file size limit left a
+// truncated preview (an MP4 without its index, which plays not at all) while write() and
+// release() said nothing and the run ended "preview N frames", exit 0. So the finished file is
+// read back: it must open, hold every frame written, and its last frame must decode. That reads
+// the container's index and one group of pictures, not the whole video.
+absl::Status CheckPreview(const std::string& file, const std::string& name, int64_t frames) {
+  int64_t have = 0;
+  bool last = false;
+  {
+    cv::VideoCapture back(file, cv::CAP_FFMPEG);
+    if (back.isOpened()) {
+      have = static_cast<int64_t>(back.get(cv::CAP_PROP_FRAME_COUNT));
+      if (have == frames && frames > 0 &&
+          back.set(cv::CAP_PROP_POS_FRAMES, static_cast<double>(frames - 1))) {
+        cv::Mat m;
+        last = back.read(m) && !m.empty();
+      }
+    }
+  }
+  if (have == frames && last) return absl::OkStatus();
+  if (const int err = WhyShort(file); err != 0) {
+    return WriteError(absl::StrCat("the preview ", name), err);
+  }
+  return absl::UnavailableError(absl::StrCat(
+      "cannot write the preview ", name, ": the encoded video is incomplete (",
+      have == frames ? "its last frame does not decode" : absl::StrCat(have, " of ", frames,
+                                                                        " frames read back"),
+      ")"));
+}
+
+}  // namespace
 
 absl::Status FrameOutputs::Close() {
   if (closed_) return absl::OkStatus();
@@ -280,16 +342,26 @@ absl::Status FrameOutputs::Close() {
   absl::Status status;
   if (preview_.isOpened()) {
     preview_.release();  // writes the trailer: the file plays to its last frame
-    status.Update(CommitTemporary(preview_tmp_, flags_.preview));
+    absl::Status st = CheckPreview(preview_tmp_, flags_.preview, counts_.preview_frames);
+    if (st.ok()) st = CommitTemporary(preview_tmp_, flags_.preview);
+    if (!st.ok()) {
+      std::remove(preview_tmp_.c_str());
+      preview_failed_ = true;
+    }
+    status.Update(st);
   }
   if (csv_.is_open()) {
+    errno = 0;
     csv_.close();
-    if (!csv_) {
-      status.Update(absl::InvalidArgumentError(absl::StrCat("cannot write ", flags_.frames_csv)));
+    absl::Status st = csv_ ? CommitTemporary(csv_tmp_, flags_.frames_csv)
+                           : WriteError(flags_.frames_csv, errno);
+    if (!st.ok()) {
       std::remove(csv_tmp_.c_str());
-    } else {
-      status.Update(CommitTemporary(csv_tmp_, flags_.frames_csv));
+      csv_failed_ = true;
     }
+    status.Update(st);
+  } else if (csv_failed_) {
+    std::remove(csv_tmp_.c_str());
   }
   return status;
 }
@@ -302,10 +374,15 @@ std::string FrameOutputs::Summary() const {
   if (flags_.depth_exr) parts.push_back(absl::StrCat(counts_.depth_exr, " EXR"));
   if (flags_.mask) parts.push_back(absl::StrCat(counts_.masks, " masks"));
   if (flags_.pointcloud) parts.push_back(absl::StrCat(counts_.pointclouds, " point clouds"));
+  // A preview or CSV that failed is not there: the summary says so rather than its count.
   if (!flags_.preview.empty()) {
-    parts.push_back(absl::StrCat("preview ", counts_.preview_frames, " frames"));
+    parts.push_back(preview_failed_ ? std::string("no preview (not written)")
+                                    : absl::StrCat("preview ", counts_.preview_frames, " frames"));
   }
-  if (!flags_.frames_csv.empty()) parts.push_back(absl::StrCat("CSV ", counts_.csv_rows, " rows"));
+  if (!flags_.frames_csv.empty()) {
+    parts.push_back(csv_failed_ ? std::string("no CSV (not written)")
+                                : absl::StrCat("CSV ", counts_.csv_rows, " rows"));
+  }
   return absl::StrJoin(parts, ", ");
 }
 

@@ -79,6 +79,7 @@ class FrameOutputs {
   std::ofstream csv_;
   std::string csv_tmp_;
   bool closed_ = false;
+  bool preview_failed_ = false, csv_failed_ = false;  // not written: Close() removed them
   OutputCounts counts_;
 };
 

@@ -283,7 +283,11 @@ RunOutcome RunSession(DepthBackend& backend, SessionOptions options, const Produ
     }
     if (!skipped && st.ok() && r.ok()) ++out.written;
     ++out.done;
-    if (!r.ok()) {
+    // Frames this command cancelled (after a failed write, or a second Ctrl-C) are not the
+    // network's failures: the progress line counted them as "failed".
+    const bool cancelled_here =
+        absl::IsCancelled(r.status) && (write_failed.load() || InterruptCount() >= 2);
+    if (!r.ok() && !cancelled_here) {
       if (out.failed++ == 0) out.first_failure = r;
     }
     progress.Update(out.done, out.failed);

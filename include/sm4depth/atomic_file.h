@@ -24,6 +24,13 @@ absl::Status CommitTemporary(const std::string& temporary, const std::string& pa
 // long run whose result would have nowhere to go. The error is WriteFileAtomically's.
 absl::Status CheckWritable(const std::string& path);
 
+// The error for a file that could not be written, "cannot write PATH: <strerror>". A full disk,
+// a quota, a file size limit or an I/O error (ENOSPC, EDQUOT, EFBIG, EIO, ENOMEM) is a failure
+// while running: Unavailable (exit 1). Anything about the path itself (a missing directory, no
+// permission, a directory in the way, a read-only file system) is a bad argument:
+// InvalidArgument (exit 2). err 0 (a stream that failed without saying why) counts as running.
+absl::Status WriteError(const std::string& path, int err);
+
 // Creates a directory and its parents (like mkdir -p); OK if it exists.
 absl::Status MakeDirectories(const std::string& path);
 
