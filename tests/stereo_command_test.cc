@@ -300,5 +300,81 @@ TEST(StereoCommand, AnEmptySideIsNamedAndSgbmSettingsAreCheckedFirst) {
   EXPECT_EQ(rows[2], "1,,,,,0.000000");
 }
 
+// A live side-by-side camera faster than the network (here vtest.avi beside itself, 160 frames
+// at 40 frames/s sent in real time over TCP as MPEG-TS, which announces no length): with
+// --skip-to-latest the newest pair is sent each time the window has room, the pairs in between
+// are skipped and counted, and depth ends at the source's last frame. Only for live sources,
+// and not with --stride: one line, exit 2.
+TEST(StereoCommand, SkipToLatestKeepsUpWithALiveSideBySideCamera) {
+  const std::string video = kData + "/vtest.avi";
+  if (!std::ifstream(video).good()) GTEST_SKIP() << video << " not found (opencv-doc)";
+  if (testing::RunCommand("command -v ffmpeg", nullptr) != 0) GTEST_SKIP() << "no ffmpeg";
+  const std::string dir = testing::MakeTempDir("stereo-latest");
+  {
+    cv::FileStorage fs(dir + "/calib.yml", cv::FileStorage::WRITE);
+    cv::Mat k = (cv::Mat_<double>(3, 3) << 700, 0, 384, 0, 700, 288, 0, 0, 1);
+    fs << "M1" << k << "D1" << cv::Mat::zeros(1, 5, CV_64F) << "M2" << k << "D2"
+       << cv::Mat::zeros(1, 5, CV_64F) << "R" << cv::Mat::eye(3, 3, CV_64F) << "T"
+       << (cv::Mat_<double>(3, 1) << -0.1, 0, 0);
+  }
+  std::string out;
+  ASSERT_EQ(testing::RunCommand("ffmpeg -nostdin -hide_banner -loglevel error -i " + video +
+                                    " -frames:v 160 -filter_complex "
+                                    "'[0:v]setpts=0.25*PTS,split[a][b];[a][b]hstack' -r 40 "
+                                    "-c:v mjpeg -q:v 3 " + dir + "/sbs.mkv",
+                                &out),
+            0)
+      << out;
+  const int port = testing::FreeLoopbackPort();
+  ASSERT_GT(port, 0);
+  const std::string url = "tcp://127.0.0.1:" + std::to_string(port);
+  const std::string cli = "env -u SM4DEPTH_CHECKPOINT " + testing::BinaryDir() + "/sm4depth";
+  out.clear();
+  const int rc = testing::RunCommand(
+      "(" + cli + " stereo --sbs '" + url + "?listen=1' --skip-to-latest --window 1 --calib " +
+          dir + "/calib.yml --random-weights tiny --out " + dir + "/o --frames-csv " + dir +
+          "/o/f.csv > " + dir + "/latest.log 2>&1; echo $? > " + dir + "/latest.rc) & " +
+          testing::WaitUntilListening(port) +
+          "ffmpeg -nostdin -hide_banner -loglevel error -re -i " + dir +
+          "/sbs.mkv -c:v mpeg2video -q:v 3 -f mpegts " + url + "; wait",
+      &out);
+  ASSERT_EQ(rc, 0) << out;
+  const std::string log = testing::ReadFileBytes(dir + "/latest.log");
+  ASSERT_EQ(testing::ReadFileBytes(dir + "/latest.rc"), "0\n") << log;
+  const std::vector<std::string> rows = Lines(dir + "/o/f.csv");
+  ASSERT_GE(rows.size(), 3u) << log;
+  const int n = static_cast<int>(rows.size()) - 1;
+  int64_t last = -1;
+  for (int i = 1; i <= n; ++i) {
+    const int64_t index = std::stoll(rows[i].substr(0, rows[i].find(',')));
+    EXPECT_GT(index, last) << "in order";
+    EXPECT_NE(rows[i].find(",ok,"), std::string::npos) << rows[i];
+    last = index;
+  }
+  EXPECT_EQ(last, 159) << "depth ends at the source's last frame\n" << log;
+  EXPECT_LT(n, 160) << "the network here is slower than 40 frames/s\n" << log;
+  EXPECT_NE(log.find("wrote " + std::to_string(n) + " frames"), std::string::npos) << log;
+  const std::string skipped = "skipped " + std::to_string(160 - n) +
+                              (n == 159 ? " frame" : " frames") + " to keep up with the source";
+  EXPECT_NE(log.find(skipped), std::string::npos) << "every frame answered or skipped\n" << log;
+
+  // Files have every frame waiting; --stride does not apply.
+  const std::string flags = " --skip-to-latest --calib " + dir + "/calib.yml --random-weights "
+                            "tiny --out " + dir + "/bad --depth-exr";
+  out.clear();
+  EXPECT_EQ(testing::RunCommand(cli + " stereo --left " + video + " --right " + video + flags,
+                                &out),
+            2)
+      << out;
+  EXPECT_EQ(out, "sm4depth: --skip-to-latest is for live sources (a camera, or a stream that "
+                 "announces no length); " + video + " has all its frames waiting: use --stride "
+                 "to skip some\n");
+  out.clear();
+  EXPECT_EQ(testing::RunCommand(cli + " stereo --sbs " + url + flags + " --stride 2", &out), 2)
+      << out;
+  EXPECT_EQ(out, "sm4depth: --skip-to-latest sends the newest frame each time: --start and "
+                 "--stride do not apply\n");
+}
+
 }  // namespace
 }  // namespace sm4depth

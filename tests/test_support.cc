@@ -2,7 +2,10 @@
 
 #include <thread>
 
+#include <arpa/inet.h>
 #include <fcntl.h>
+#include <netinet/in.h>
+#include <sys/socket.h>
 #include <spawn.h>
 #include <unistd.h>
 #include <sys/stat.h>
@@ -130,6 +133,31 @@ int RunCommand(const std::string& command, std::string* output) {
   }
   int status = ::pclose(p);
   return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+}
+
+// A free TCP port on loopback (bound and released: the one who binds it next is the test).
+int FreeLoopbackPort() {
+  const int fd = ::socket(AF_INET, SOCK_STREAM, 0);
+  sockaddr_in a{};
+  a.sin_family = AF_INET;
+  a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  socklen_t len = sizeof(a);
+  int port = 0;
+  if (::bind(fd, reinterpret_cast<sockaddr*>(&a), sizeof(a)) == 0 &&
+      ::getsockname(fd, reinterpret_cast<sockaddr*>(&a), &len) == 0) {
+    port = ntohs(a.sin_port);
+  }
+  ::close(fd);
+  return port;
+}
+
+// Shell: waits (up to 4 s) until something listens on loopback `port` (its line in
+// /proc/net/tcp, state 0A), so that a sender started next finds sm4depth's ?listen=1 there.
+std::string WaitUntilListening(int port) {
+  char line[64];
+  std::snprintf(line, sizeof(line), ":%04X 00000000:0000 0A", port);
+  return std::string("for i in $(seq 200); do grep -q '") + line +
+         "' /proc/net/tcp && break; sleep 0.02; done; ";
 }
 
 }  // namespace sm4depth::testing

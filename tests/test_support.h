@@ -58,6 +58,11 @@ std::string BinaryDir();
 int RunCommand(const std::string& command, std::string* output);
 // Starts args[0] with args, stdout and stderr into `log`; the child's pid, or -1.
 int SpawnLogging(std::vector<std::string> args, const std::string& log);
+// A free TCP port on loopback (bound and released: the one who binds it next is the test).
+int FreeLoopbackPort();
+// Shell: waits (up to 4 s) until something listens on loopback `port` (its line in
+// /proc/net/tcp, state 0A), so that a sender started next finds sm4depth's ?listen=1 there.
+std::string WaitUntilListening(int port);
 
 }  // namespace sm4depth::testing
 

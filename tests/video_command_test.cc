@@ -33,7 +33,9 @@
 namespace sm4depth {
 namespace {
 
+using testing::FreeLoopbackPort;
 using testing::RunCommand;
+using testing::WaitUntilListening;
 
 const std::string kData = "/usr/share/doc/opencv-doc/examples/data";
 const std::string kVideo = kData + "/vtest.avi";
@@ -292,31 +294,6 @@ TEST(VideoCommand, AVideoCutOffPartWayIsProcessedToItsEndWithOneWarning) {
   EXPECT_EQ(r.code, 0) << r.output;
   EXPECT_EQ(ReadCsv(dir + "/whole/f.csv").size(), 6u);
   EXPECT_EQ(r.output.find("warning"), std::string::npos) << r.output;
-}
-
-// A free TCP port on loopback (bound and released: the one who binds it next is the test).
-int FreeLoopbackPort() {
-  const int fd = ::socket(AF_INET, SOCK_STREAM, 0);
-  sockaddr_in a{};
-  a.sin_family = AF_INET;
-  a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
-  socklen_t len = sizeof(a);
-  int port = 0;
-  if (::bind(fd, reinterpret_cast<sockaddr*>(&a), sizeof(a)) == 0 &&
-      ::getsockname(fd, reinterpret_cast<sockaddr*>(&a), &len) == 0) {
-    port = ntohs(a.sin_port);
-  }
-  ::close(fd);
-  return port;
-}
-
-// Shell: waits (up to 4 s) until something listens on loopback `port` (its line in
-// /proc/net/tcp, state 0A), so that a sender started next finds sm4depth's ?listen=1 there.
-std::string WaitUntilListening(int port) {
-  char line[64];
-  std::snprintf(line, sizeof(line), ":%04X 00000000:0000 0A", port);
-  return absl::StrCat("for i in $(seq 200); do grep -q '", line,
-                      "' /proc/net/tcp && break; sleep 0.02; done; ");
 }
 
 // The first `frames` depth EXRs of two output directories agree (mean relative difference).

@@ -233,6 +233,28 @@ class LatestFrameReader {
   std::thread thread_;  // last: it starts once the members it uses are there
 };
 
+constexpr char kSkipToLatestHelp[] =
+    "live sources: each time the window has room, send the newest frame and skip those that "
+    "came in between (counted), so that depth keeps up with the source";
+
+// --skip-to-latest applies to live sources only, and not with --start or --stride.
+absl::Status CheckSkipToLatest(const FrameSelection& selection,
+                               const std::vector<const FrameSource*>& sources) {
+  if (selection.start != 0 || selection.stride != 1) {
+    return absl::InvalidArgumentError(
+        "--skip-to-latest sends the newest frame each time: --start and --stride do not apply");
+  }
+  for (const FrameSource* source : sources) {
+    if (!source->live()) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "--skip-to-latest is for live sources (a camera, or a stream that announces no "
+          "length); ",
+          source->name(), " has all its frames waiting: use --stride to skip some"));
+    }
+  }
+  return absl::OkStatus();
+}
+
 // ---- One session over a run of frames ---------------------------------------------------------
 
 struct FrameToSend {
@@ -452,15 +474,12 @@ int RunVideo(const VideoFlags& f) {
   if (absl::Status st = f.intrinsics.Validate(); !st.ok()) return Fail(st);
   const FrameSelection& selection = f.selection.selection;
   if (f.skip_to_latest && (selection.start != 0 || selection.stride != 1)) {
-    return Fail(absl::InvalidArgumentError(
-        "--skip-to-latest sends the newest frame each time: --start and --stride do not apply"));
+    return Fail(CheckSkipToLatest(selection, {}));
   }
   auto source = FrameSource::Open(f.input, f.selection.source);
   if (!source.ok()) return Fail(source.status());
-  if (f.skip_to_latest && !(*source)->live()) {
-    return Fail(absl::InvalidArgumentError(absl::StrCat(
-        "--skip-to-latest is for live sources (a camera, or a stream that announces no length); ",
-        (*source)->name(), " has all its frames waiting: use --stride to skip some")));
+  if (f.skip_to_latest) {
+    if (absl::Status st = CheckSkipToLatest(selection, {source->get()}); !st.ok()) return Fail(st);
   }
   SelectedFrames frames(source->get(), selection);
   auto first = frames.Next();
@@ -649,6 +668,7 @@ struct StereoFlags {
   std::string calib, extrinsics;
   std::string translation_unit = "m";
   std::string reference = "none";
+  bool skip_to_latest = false;
   SgbmOptions sgbm;
   SelectionFlags selection;
   BackendFlags backend;
@@ -679,14 +699,43 @@ class StereoPairs {
     return p;
   }
 
+  // Every source (both sides, or the side-by-side one).
+  std::vector<const FrameSource*> sources() const {
+    if (sbs_) return {sbs_.get()};
+    return {left_.get(), right_.get()};
+  }
+  // --skip-to-latest: from here on each side is read on its own thread, which keeps its newest
+  // frame; a pair is the newest of each side (two cameras are not synchronised anyway).
+  void SkipToLatest(int64_t max_frames) {
+    left_latest_ = std::make_unique<LatestFrameReader>(sbs_ ? sbs_.get() : left_.get(),
+                                                       max_frames);
+    if (!sbs_) right_latest_ = std::make_unique<LatestFrameReader>(right_.get(), max_frames);
+  }
+  // "skipped 12 frames to keep up with the source" (or "... 12 left and 11 right frames ..."),
+  // counting the pair read before the network was ready; "" without --skip-to-latest. Stops
+  // the readers: their threads read the sources, which EndedEarly() then asks.
+  std::string StopSkipping() {
+    if (!left_latest_) return "";
+    const int64_t l = left_latest_->skipped() + 1;
+    const int64_t r = right_latest_ ? right_latest_->skipped() + 1 : 0;
+    left_latest_.reset();
+    right_latest_.reset();
+    if (sbs_) {
+      return absl::StrFormat("skipped %d frame%s to keep up with the source", l,
+                             l == 1 ? "" : "s");
+    }
+    return absl::StrFormat("skipped %d left and %d right frames to keep up with the sources", l,
+                           r);
+  }
+
   // The next pair, or nullopt when either side ends.
   absl::StatusOr<std::optional<std::pair<SourceFrame, cv::Mat>>> Next() {
-    auto l = left_frames_->Next();
+    auto l = left_latest_ ? left_latest_->Take() : left_frames_->Next();
     if (!l.ok()) return l.status();
     if (!l->has_value()) {
       if (pairs_ == 0) empty_ = sbs_ ? sbs_.get() : left_.get();
       if (right_frames_) {
-        auto r = right_frames_->Next();
+        auto r = right_latest_ ? right_latest_->Take() : right_frames_->Next();
         if (r.ok() && r->has_value()) {
           shorter_ = absl::StrFormat("%s ended after %d pairs while %s goes on", left_->name(),
                                      pairs_, right_->name());
@@ -705,7 +754,7 @@ class StereoPairs {
       right = left.image(cv::Rect(w, 0, w, left.image.rows)).clone();
       left.image = left.image(cv::Rect(0, 0, w, left.image.rows)).clone();
     } else {
-      auto r = right_frames_->Next();
+      auto r = right_latest_ ? right_latest_->Take() : right_frames_->Next();
       if (!r.ok()) return r.status();
       if (!r->has_value()) {
         if (pairs_ == 0) empty_ = right_.get();
@@ -742,6 +791,7 @@ class StereoPairs {
  private:
   std::unique_ptr<FrameSource> sbs_, left_, right_;
   std::optional<SelectedFrames> left_frames_, right_frames_;
+  std::unique_ptr<LatestFrameReader> left_latest_, right_latest_;  // --skip-to-latest
   int64_t pairs_ = 0;
   const FrameSource* empty_ = nullptr;  // the side that ended before the first pair
   std::string shorter_;
@@ -775,8 +825,16 @@ int RunStereo(const StereoFlags& f) {
         "no stereo calibration: give --calib (OpenCV M1 D1 M2 D2 R T, with --extrinsics when R "
         "and T are in their own file, or a ZED SN<serial>.conf)"));
   }
+  if (f.skip_to_latest) {
+    if (absl::Status st = CheckSkipToLatest(f.selection.selection, {}); !st.ok()) return Fail(st);
+  }
   auto pairs = StereoPairs::Open(f);
   if (!pairs.ok()) return Fail(pairs.status());
+  if (f.skip_to_latest) {
+    if (absl::Status st = CheckSkipToLatest(f.selection.selection, pairs->sources()); !st.ok()) {
+      return Fail(st);
+    }
+  }
   auto first = pairs->Next();
   if (!first.ok()) return Fail(first.status());
   if (!first->has_value()) return Fail(pairs->NoFrames(f.selection.selection.start));
@@ -813,6 +871,12 @@ int RunStereo(const StereoFlags& f) {
 
   InstallInterruptHandlers();
   std::optional<std::pair<SourceFrame, cv::Mat>> pending = std::move(**first);
+  // --skip-to-latest: the pair read for its size came before the network was ready; from now
+  // on the readers keep the newest.
+  if (f.skip_to_latest) {
+    pending.reset();
+    pairs->SkipToLatest(f.selection.selection.max_frames);
+  }
   Producer next = [&]() -> absl::StatusOr<std::optional<FrameToSend>> {
     std::optional<std::pair<SourceFrame, cv::Mat>> pair;
     if (pending) {
@@ -886,10 +950,11 @@ int RunStereo(const StereoFlags& f) {
   ProgressReporter progress("stereo", pairs->expected());
   SessionOptions session = f.backend.Session();
   session.request.stabilize = f.stabilize.Options();  // of the left view's depth
-  RunOutcome run = RunSession(*backend->first, session, next, consume, progress, after_send);
+  RunOutcome run = RunSession(*backend->first, session, next, consume, progress, after_send,
+                              nullptr, f.skip_to_latest);
+  std::string extra = pairs->StopSkipping();
   WarnIfEndedEarly(pairs->EndedEarly(), run);
 
-  std::string extra;
   if (reference) {
     std::string csv = "frame,delta1,abs_rel,rmse,scale_ratio,valid_fraction\n";
     std::vector<int64_t> xs;
@@ -915,7 +980,8 @@ int RunStereo(const StereoFlags& f) {
                                absl::string_view(reinterpret_cast<char*>(png.data()), png.size()));
     }
     if (!st.ok()) return Fail(st);
-    extra = absl::StrCat("metrics.csv ", rows.size(), " rows, rmse.png");
+    extra = absl::StrCat(extra, extra.empty() ? "" : ", ", "metrics.csv ", rows.size(),
+                         " rows, rmse.png");
   }
   return Conclude(run, out, extra, dir, backend->second.where);
 }
@@ -928,9 +994,7 @@ std::function<int()> AddVideoCommand(CLI::App& app) {
       "video", "metric depth for every frame of a video file or camera, in order");
   cmd->add_option("IN", f->input, "video file (anything FFmpeg reads) or camera index")
       ->required();
-  cmd->add_flag("--skip-to-latest", f->skip_to_latest,
-                "live sources: each time the window has room, send the newest frame and skip "
-                "those that came in between (counted), so that depth keeps up with the source");
+  cmd->add_flag("--skip-to-latest", f->skip_to_latest, kSkipToLatestHelp);
   f->intrinsics.Add(cmd);
   f->selection.Add(cmd);
   f->outputs.Add(cmd, /*with_preview=*/true);
@@ -991,6 +1055,7 @@ std::function<int()> AddStereoCommand(CLI::App& app) {
                   "stereo depth beyond this (metres) is left out of the comparison")
       ->check(NumberAbove(0))
       ->capture_default_str();
+  cmd->add_flag("--skip-to-latest", f->skip_to_latest, kSkipToLatestHelp);
   f->selection.Add(cmd);
   f->outputs.Add(cmd, /*with_preview=*/true);
   f->backend.Add(cmd);
