@@ -21,6 +21,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <functional>
+#include <limits>
 #include <random>
 #include <set>
 #include <thread>
@@ -243,6 +244,10 @@ struct DepthClient::Shared {
   bool seen_serving = false;
   std::mutex settle_mu;
   bool settled = false;  // under settle_mu
+  // options.max_message_bytes 0: the server's limit, from its ModelInfo (under limit_mu).
+  std::mutex limit_mu;
+  bool limit_known = false;
+  int64_t server_limit = kDefaultMaxMessageBytes;
 
   // Where the next stream (or call) goes: of the READY endpoints, the one with the fewest of
   // this client's streams (ties taken in turn), not `avoid` (where the last attempt failed)
@@ -391,6 +396,48 @@ struct DepthClient::Shared {
     return absl::OkStatus();
   }
 
+  // From a ModelInfo: the limit its server takes (0 from a server that does not say).
+  void LearnLimit(const v1::ModelInfo& info) {
+    const uint64_t v = info.limits().max_message_bytes();
+    std::lock_guard<std::mutex> lock(limit_mu);
+    if (limit_known) return;
+    limit_known = true;
+    if (v >= (1u << 20) && v <= static_cast<uint64_t>(std::numeric_limits<int>::max())) {
+      server_limit = static_cast<int64_t>(v);
+    }
+  }
+
+  // The largest frame message to send: this client's limit when it has one, else the server's
+  // (asked once; the default when it cannot be asked, which the session then reports anyway).
+  int64_t MessageLimit() {
+    if (options.max_message_bytes > 0) return options.max_message_bytes;
+    {
+      std::lock_guard<std::mutex> lock(limit_mu);
+      if (limit_known) return server_limit;
+    }
+    std::lock_guard<std::mutex> ask(ask_limit_mu);  // sessions starting together ask once
+    {
+      std::lock_guard<std::mutex> lock(limit_mu);
+      if (limit_known) return server_limit;
+    }
+    v1::ModelInfo info;
+    Endpoint* e = EnsureServing().ok()
+                      ? WaitForEndpoint(Clock::now() + options.connect_timeout, nullptr)
+                      : nullptr;
+    if (e != nullptr) {
+      grpc::ClientContext ctx;
+      Prepare(&ctx, call_timeout_or_connect());
+      if (!e->stub->GetModelInfo(&ctx, v1::GetModelInfoRequest(), &info).ok()) info.Clear();
+    }
+    LearnLimit(info);
+    std::lock_guard<std::mutex> lock(limit_mu);
+    return server_limit;
+  }
+  std::mutex ask_limit_mu;
+  std::chrono::milliseconds call_timeout_or_connect() const {
+    return std::min(options.call_timeout, options.connect_timeout);
+  }
+
   // Before the first stream or call: a server is SERVING, and the others have had their chance
   // to connect (so that streams opened together at start-up spread over every server).
   absl::Status EnsureServing(const std::function<bool()>& stop = nullptr) {
@@ -435,11 +482,18 @@ class RemoteSession final : public OrderedSession {
 
   absl::Status CheckRequest(const v1::DepthRequest& request) override {
     const size_t bytes = request.ByteSizeLong();
-    if (bytes > static_cast<size_t>(client_->options.max_message_bytes)) {
+    const int64_t limit = client_->MessageLimit();
+    if (bytes > static_cast<size_t>(limit)) {
+      const ClientOptions::SettingNames& n = client_->options.names;
+      if (client_->options.max_message_bytes == 0) {
+        return absl::ResourceExhaustedError(absl::StrCat(
+            "frame message of ", bytes, " bytes is over the server's ", limit,
+            "-byte message limit (send it PNG-encoded, or raise --max-message-bytes on the "
+            "server)"));
+      }
       return absl::ResourceExhaustedError(absl::StrCat(
-          "frame message of ", bytes, " bytes is over the ", client_->options.max_message_bytes,
-          "-byte message limit (send it PNG-encoded, or raise max_message_bytes here and on "
-          "the server)"));
+          "frame message of ", bytes, " bytes is over the ", limit, "-byte message limit ",
+          "(send it PNG-encoded, or raise ", n.max_message_bytes, " here and on the server)"));
     }
     return absl::OkStatus();
   }
@@ -513,8 +567,9 @@ void RemoteSession::Drive() {
         Fail(absl::ResourceExhaustedError(absl::StrCat(
             "an answer from the server at ", client_->options.targets,
             " is over this client's message limit (", last.message(),
-            "): raise the client's max_message_bytes to the server's (--max-message-bytes in "
-            "the CLI), or ask for FLOAT16 depth or the ALIGNED frame")));
+            "): raise this client's ", client_->options.names.max_message_bytes,
+            " to the server's (or leave it unset: the server's is then used), or ask for "
+            "FLOAT16 depth or the ALIGNED frame")));
         return;
       }
       Fail(absl::Status(last.code(), absl::StrCat("server at ", client_->options.targets,
@@ -696,14 +751,22 @@ void DropGrpcLogLinesUnlessAsked() {
 absl::StatusOr<std::unique_ptr<DepthClient>> DepthClient::Create(const ClientOptions& options) {
   auto targets = ChannelTargets(options.targets);
   if (!targets.ok()) return targets.status();
-  if (options.max_message_bytes < (1 << 20) || options.max_message_bytes > (int64_t{1} << 31) - 1) {
-    return absl::InvalidArgumentError("max message bytes must be between 1 MiB and 2 GiB");
+  if (options.max_message_bytes != 0 && (options.max_message_bytes < (1 << 20) ||
+                                         options.max_message_bytes > (int64_t{1} << 31) - 1)) {
+    return absl::InvalidArgumentError(
+        "max message bytes must be 0 (the server's) or between 1 MiB and 2 GiB");
   }
   auto shared = std::make_shared<Shared>();
   shared->options = options;
   grpc::ChannelArguments args;
-  args.SetMaxReceiveMessageSize(static_cast<int>(options.max_message_bytes));
-  args.SetMaxSendMessageSize(static_cast<int>(options.max_message_bytes));
+  // 0: the server's limit, which it keeps itself (its answers are checked against it before
+  // they are made); frames are checked against it in CheckRequest. The channel takes anything
+  // protobuf can hold.
+  const int channel_limit = options.max_message_bytes > 0
+                                ? static_cast<int>(options.max_message_bytes)
+                                : std::numeric_limits<int>::max();
+  args.SetMaxReceiveMessageSize(channel_limit);
+  args.SetMaxSendMessageSize(channel_limit);
   args.SetInt(GRPC_ARG_KEEPALIVE_TIME_MS, options.keepalive_time_ms);
   args.SetInt(GRPC_ARG_KEEPALIVE_TIMEOUT_MS, options.keepalive_timeout_ms);
   args.SetInt(GRPC_ARG_KEEPALIVE_PERMIT_WITHOUT_CALLS, 1);
@@ -805,6 +868,7 @@ absl::StatusOr<BackendInfo> DepthClient::Describe() {
                         absl::StrCat("server at ", shared_->options.targets, ": ",
                                      st.error_message()));
   }
+  shared_->LearnLimit(info);
   BackendInfo b;
   b.where = absl::StrCat("server ", shared_->options.targets);
   b.variant = info.variant();

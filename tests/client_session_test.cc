@@ -243,6 +243,37 @@ TEST(RemoteSession, CancelAnswersEveryOutstandingFrameCancelledOnTheCallback) {
   EXPECT_TRUE(absl::IsCancelled(results[4].status));
 }
 
+// With no limit of its own (the default), a session checks frames against the limit the
+// server advertises, asked before the first frame is sent (no Describe needed): a frame over
+// it fails alone at Send, naming the server's limit, instead of the server ending the stream.
+TEST(RemoteSession, WithoutALimitOfItsOwnTheServersAdvertisedLimitHolds) {
+  FakeBehaviour b;
+  b.max_message_bytes = 2 << 20;
+  FakeDepthServer server(b);
+  ClientOptions o;
+  o.targets = server.address();
+  auto client = DepthClient::Create(o);
+  ASSERT_TRUE(client.ok());
+  auto session = (*client)->OpenSession(SessionOptions());
+  ASSERT_TRUE(session.ok());
+  DepthFrame big = SmallFrame(0);
+  big.image = cv::Mat(1000, 1000, CV_8UC3, cv::Scalar(1, 2, 3));  // 3 MB raw
+  auto sent = (*session)->Send(big);
+  ASSERT_FALSE(sent.ok());
+  EXPECT_TRUE(absl::IsResourceExhausted(sent.status())) << sent.status();
+  EXPECT_NE(sent.status().message().find("is over the server's 2097152-byte message limit"),
+            std::string::npos)
+      << sent.status();
+  DepthFrame fits = SmallFrame(1);
+  fits.image = cv::Mat(700, 900, CV_8UC3, cv::Scalar(1, 2, 3));  // 1.9 MB: over 1 MiB, fits
+  ASSERT_TRUE((*session)->Send(fits).ok());
+  std::optional<DepthResult> answer = (*session)->Next();
+  ASSERT_TRUE(answer.has_value());
+  EXPECT_TRUE(answer->ok()) << answer->status;
+  EXPECT_EQ(answer->index, 1);
+  EXPECT_TRUE((*session)->Close().ok());
+}
+
 TEST(RemoteSession, FrameOverTheMessageLimitIsRefusedAtSend) {
   FakeDepthServer server;
   ClientOptions o;

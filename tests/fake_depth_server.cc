@@ -68,6 +68,9 @@ class FakeDepthServer::Service final : public v1::DepthService::Service {
     info->set_variant("fake");
     info->set_random_weights(true);
     for (float b : {8.f, 24.f, 48.f, 80.f}) info->add_range_domain_upper_bounds_m(b);
+    if (behaviour_.max_message_bytes > 0) {
+      info->mutable_limits()->set_max_message_bytes(behaviour_.max_message_bytes);
+    }
     return grpc::Status::OK;
   }
 
@@ -116,7 +119,8 @@ FakeDepthServer::FakeDepthServer(FakeBehaviour behaviour)
   grpc::ServerBuilder builder;
   builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port_);
   builder.RegisterService(service_.get());
-  builder.SetMaxReceiveMessageSize(64 << 20);
+  builder.SetMaxReceiveMessageSize(behaviour.max_message_bytes > 0 ? behaviour.max_message_bytes
+                                                                   : 64 << 20);
   server_ = builder.BuildAndStart();
   SetServing(true);
 }

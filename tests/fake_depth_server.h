@@ -24,6 +24,8 @@ struct FakeBehaviour {
   int drain_first_stream_after = -1;
   // Answers wait for Release().
   bool hold = false;
+  // The message limit it takes and advertises in ModelInfo.limits (0: 64 MiB, not advertised).
+  int max_message_bytes = 0;
 };
 
 class FakeDepthServer {

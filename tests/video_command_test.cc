@@ -842,11 +842,12 @@ TEST(StreamingCommands, AVeryLongConnectTimeoutStillConnects) {
   EXPECT_EQ(r.code, 0) << r.output;
 }
 
-// A server run with a larger --max-message-bytes sends answers over the client's default 64 MiB
-// (a 24 MP photo's depth on its own grid in FLOAT32: 96 MB). The client's own limit refused
-// them as "server ... refused the stream"; it now says whose limit it is and how to raise it,
-// and --max-message-bytes raises it.
-TEST(ImageCommand, AnAnswerOverTheClientsMessageLimitSaysSoAndTheLimitCanBeRaised) {
+// A server run with a larger --max-message-bytes sends answers over the default 64 MiB (a 24 MP
+// photo's depth on its own grid in FLOAT32: 96 MB) and takes frames over it (the photo as raw
+// pixels: 72 MB). The client now takes the server's advertised limit as its own: it refused
+// both until --max-message-bytes was given here too. A client limit that is given holds, and
+// an answer over it says whose limit it is and how to raise it.
+TEST(ImageCommand, TheClientTakesTheServersMessageLimitAndOneGivenHolds) {
   testing::ServerProcess server({"--random-weights", kWeights, "--max-message-bytes",
                                  "268435456"},
                                 "big-answers");
@@ -854,16 +855,26 @@ TEST(ImageCommand, AnAnswerOverTheClientsMessageLimitSaysSoAndTheLimitCanBeRaise
   const std::string dir = testing::MakeTempDir("image-big-answer");
   ASSERT_TRUE(cv::imwrite(dir + "/photo.png", cv::Mat(4000, 6000, CV_8UC3, cv::Scalar(9, 9, 9))));
   const std::string cmd = "image " + dir + "/photo.png --fx 3000 --fy 3000 --server " +
-                          server.address() + " --transport png --depth-exr --out " + dir;
-  Result r = RunCli(cmd + "/default");
-  EXPECT_EQ(r.code, 2) << r.output;
-  EXPECT_NE(r.output.find("is over this client's message limit"), std::string::npos) << r.output;
-  EXPECT_NE(r.output.find("--max-message-bytes in the CLI"), std::string::npos) << r.output;
-  r = RunCli(cmd + "/raised --max-message-bytes 268435456");
+                          server.address() + " --depth-exr --out " + dir;
+  Result r = RunCli(cmd + "/default");  // raw pixels, FLOAT32 depth: both over 64 MiB
   ASSERT_EQ(r.code, 0) << r.output;
-  auto depth = ReadDepthFile(dir + "/raised/depth/photo.exr");
+  auto depth = ReadDepthFile(dir + "/default/depth/photo.exr");
   ASSERT_TRUE(depth.ok()) << depth.status();
   EXPECT_EQ(depth->size(), cv::Size(6000, 4000));
+
+  r = RunCli(cmd + "/small --transport png --max-message-bytes 67108864");
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("is over this client's message limit"), std::string::npos) << r.output;
+  EXPECT_NE(r.output.find("raise this client's --max-message-bytes to the server's (or leave "
+                          "it unset: the server's is then used)"),
+            std::string::npos)
+      << r.output;
+  r = RunCli(cmd + "/small-raw --max-message-bytes 67108864");
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("bytes is over the 67108864-byte message limit (send it PNG-encoded, "
+                          "or raise --max-message-bytes here and on the server)"),
+            std::string::npos)
+      << r.output;
   r = RunCli("image " + dir + "/photo.png --fx 3000 --fy 3000 --max-message-bytes 268435456 "
              "--random-weights tiny --out " + dir + "/x --depth-exr");
   EXPECT_EQ(r.code, 2) << "a client flag: " << r.output;

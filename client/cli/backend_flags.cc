@@ -53,11 +53,10 @@ void BackendFlags::Add(CLI::App* cmd) {
       ->check(NumberAbove(0))
       ->capture_default_str();
   cmd->add_option("--max-message-bytes", max_message_bytes,
-                  "largest gRPC message either way: as the server's --max-message-bytes, for "
-                  "frames or answers over the default 64 MiB")
+                  "largest gRPC message either way (1 MiB to 2 GiB); default: the server's "
+                  "own --max-message-bytes, as it advertises it")
       ->check(WholeNumber(int64_t{1} << 20, (int64_t{1} << 31) - 1))
-      ->needs(srv)
-      ->capture_default_str();
+      ->needs(srv);
   cmd->add_option("--window", window, "frames in flight (sent, not yet written)")
       ->check(WholeNumber(1, 256))
       ->capture_default_str();

@@ -32,7 +32,7 @@ struct BackendFlags {
   SecurityFlags security;
   std::string server;
   double connect_timeout_s = 20;
-  int64_t max_message_bytes = kDefaultMaxMessageBytes;  // the server's --max-message-bytes
+  int64_t max_message_bytes = 0;  // 0: the server's, as it advertises it
   int max_batch_size = 1;
   // Session
   int window = 4;

@@ -198,8 +198,12 @@ struct ClientOptions {
   std::chrono::milliseconds call_timeout{60000};     // each unary call (Estimate, info)
   std::chrono::milliseconds connect_timeout{20000};  // waiting for a SERVING server
   bool wait_for_serving = true;  // grpc.health.v1 SERVING before the first frame
-  // Both ways; the server's default (limits.h) unless told otherwise.
-  int64_t max_message_bytes = kDefaultMaxMessageBytes;
+  // The largest gRPC message either way. 0 (the default): the server's own limit, as its
+  // GetModelInfo advertises it, asked once (by Describe, or before the first frame is sent);
+  // kDefaultMaxMessageBytes when it cannot be asked. With several servers, the first one asked
+  // speaks for all (run them with one limit). Otherwise 1 MiB to 2 GiB - 1: this client's
+  // limit whatever the server's (an answer over it fails, saying whose limit it is).
+  int64_t max_message_bytes = 0;
   // Keepalive pings, matched to what the server permits (limits.h).
   int keepalive_time_ms = kClientKeepaliveTimeMs;
   int keepalive_timeout_ms = kKeepaliveTimeoutMs;
@@ -223,6 +227,7 @@ struct ClientOptions {
     std::string tls_cert = "--tls-cert";
     std::string tls_key = "--tls-key";
     std::string token_file = "--token-file";
+    std::string max_message_bytes = "--max-message-bytes";
   } names;
   // Channel credentials, instead of `tls` and `token_file` (tests, custom authentication).
   std::function<std::shared_ptr<grpc::ChannelCredentials>()> credentials;
