@@ -461,7 +461,8 @@ TEST(VideoCommand, SkipToLatestKeepsUpWithALiveStreamAndCountsWhatItSkips) {
   const int rc = RunCommand(
       "(" + Cli() + " video '" + url + "?listen=1' --skip-to-latest --window 1 --fx 700 "
           "--fy 700 --random-weights tiny --out " + dir + "/o --frames-csv " + dir +
-          "/o/f.csv > " + dir + "/latest.log 2>&1; echo $? > " + dir + "/latest.rc) & " +
+          "/o/f.csv --preview " + dir + "/o/p.mp4 > " + dir + "/latest.log 2>&1; echo $? > " +
+          dir + "/latest.rc) & " +
           WaitUntilListening(port) + "ffmpeg -nostdin -hide_banner -loglevel error -re -i " + dir +
           "/fast.mkv -c:v mpeg2video -q:v 3 -f mpegts " + url + "; wait",
       &out);
@@ -484,6 +485,15 @@ TEST(VideoCommand, SkipToLatestKeepsUpWithALiveStreamAndCountsWhatItSkips) {
   EXPECT_NE(log.find(absl::StrCat("wrote ", n, " frames")), std::string::npos) << log;
   EXPECT_NE(log.find(skipped), std::string::npos) << "every frame answered or skipped\n" << log;
   EXPECT_LT(n, 160) << "the network here is slower than 40 frames/s\n" << log;
+  // The preview keeps the source's time: each skipped frame shows the last one held. It played
+  // the n frames sent at 40 frames/s, 2-3 times too fast.
+  const int64_t first = std::stoll(csv[1][0]);
+  const int64_t slots = 159 - first + 1;
+  EXPECT_EQ(cv::VideoCapture(dir + "/o/p.mp4").get(cv::CAP_PROP_FRAME_COUNT), slots) << log;
+  EXPECT_NE(log.find(absl::StrCat("preview ", slots, " frames (", slots - n,
+                                  " of them held over skipped ones)")),
+            std::string::npos)
+      << log;
   // For live sources only, and without --start or --stride: one line, exit 2.
   const std::string flags = " --skip-to-latest --fx 700 --fy 700 --random-weights tiny --out " +
                             dir + "/bad --frames-csv " + dir + "/bad/f.csv";

@@ -4,6 +4,7 @@
 #include <sys/stat.h>
 #include <sys/statvfs.h>
 
+#include <algorithm>
 #include <cerrno>
 #include <cmath>
 #include <cstdio>
@@ -102,7 +103,8 @@ absl::Status OutputFlags::CreatePlaces() const {
 
 absl::StatusOr<std::unique_ptr<FrameOutputs>> FrameOutputs::Open(const OutputFlags& flags,
                                                                  double preview_fps,
-                                                                 std::vector<float> bounds) {
+                                                                 std::vector<float> bounds,
+                                                                 int64_t index_step) {
   if (absl::Status st = flags.Validate(); !st.ok()) return st;
   std::unique_ptr<FrameOutputs> o(new FrameOutputs());
   o->flags_ = flags;
@@ -111,6 +113,7 @@ absl::StatusOr<std::unique_ptr<FrameOutputs>> FrameOutputs::Open(const OutputFla
   o->max_m_ = range->second;
   o->fps_ = preview_fps > 0 && std::isfinite(preview_fps) ? preview_fps : 10.0;
   o->bounds_ = std::move(bounds);
+  o->index_step_ = std::max<int64_t>(1, index_step);
   if (absl::Status st = MakeDirectories(flags.out_dir); !st.ok()) return st;
   for (auto [wanted, sub] : {std::pair{!flags.depth_png16.empty() || flags.depth_exr, "depth"},
                              std::pair{flags.mask, "mask"},
@@ -179,8 +182,23 @@ absl::Status FrameOutputs::WritePreviewFrame(const DepthResult& r) {
     }
   }
   if (side.size() != preview_size_) cv::resize(side, side, preview_size_);
+  // Source frames that were skipped (--skip-to-latest sends only the newest) show the last
+  // frame held, so that the preview keeps the source's time: it played the frames sent one
+  // after the other, at the source's rate, and ran several times too fast. At most a minute
+  // is held (a source whose frame numbers jump).
+  if (preview_last_index_ >= 0 && r.index > preview_last_index_) {
+    const int64_t gap = (r.index - preview_last_index_) / index_step_ - 1;
+    const int64_t hold = std::min<int64_t>(gap, static_cast<int64_t>(std::ceil(fps_ * 60)));
+    for (int64_t k = 0; k < hold; ++k) {
+      preview_.write(preview_last_);
+      ++counts_.preview_frames;
+      ++counts_.preview_held;
+    }
+  }
   preview_.write(side);
   ++counts_.preview_frames;
+  preview_last_index_ = r.index;
+  preview_last_ = side;
   return absl::OkStatus();
 }
 
@@ -376,8 +394,12 @@ std::string FrameOutputs::Summary() const {
   if (flags_.pointcloud) parts.push_back(absl::StrCat(counts_.pointclouds, " point clouds"));
   // A preview or CSV that failed is not there: the summary says so rather than its count.
   if (!flags_.preview.empty()) {
-    parts.push_back(preview_failed_ ? std::string("no preview (not written)")
-                                    : absl::StrCat("preview ", counts_.preview_frames, " frames"));
+    parts.push_back(
+        preview_failed_ ? std::string("no preview (not written)")
+        : counts_.preview_held == 0
+            ? absl::StrCat("preview ", counts_.preview_frames, " frames")
+            : absl::StrCat("preview ", counts_.preview_frames, " frames (",
+                           counts_.preview_held, " of them held over skipped ones)"));
   }
   if (!flags_.frames_csv.empty()) {
     parts.push_back(csv_failed_ ? std::string("no CSV (not written)")

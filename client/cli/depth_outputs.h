@@ -47,14 +47,19 @@ struct OutputCounts {
   int64_t failed = 0;   // results without depth
   int64_t depth_png = 0, depth_exr = 0, masks = 0, pointclouds = 0;
   int64_t preview_frames = 0, csv_rows = 0;
+  int64_t preview_held = 0;  // of preview_frames: a frame held over skipped source frames
 };
 
 class FrameOutputs {
  public:
   // upper_bounds: the model's range-domain bounds (the CSV's probability columns).
+  // index_step: source frames between two frames sent (--stride), so that the preview, at
+  // preview_fps, holds a frame over source frames that were skipped (--skip-to-latest) and
+  // keeps the source's time.
   static absl::StatusOr<std::unique_ptr<FrameOutputs>> Open(const OutputFlags& flags,
                                                             double preview_fps,
-                                                            std::vector<float> upper_bounds);
+                                                            std::vector<float> upper_bounds,
+                                                            int64_t index_step = 1);
   ~FrameOutputs();
 
   // One result's files. name: the files' stem (NNNNNN, or an image's name).
@@ -76,6 +81,9 @@ class FrameOutputs {
   cv::VideoWriter preview_;
   std::string preview_tmp_;
   cv::Size preview_size_;
+  int64_t index_step_ = 1;
+  int64_t preview_last_index_ = -1;
+  cv::Mat preview_last_;  // the last frame written, held over the skipped ones
   std::ofstream csv_;
   std::string csv_tmp_;
   bool closed_ = false;

@@ -495,7 +495,8 @@ int RunVideo(const VideoFlags& f) {
   auto backend = StartBackend(f.backend);
   if (!backend.ok()) return Fail(backend.status());
   const double fps = (*source)->fps() > 0 ? (*source)->fps() / f.selection.selection.stride : 0;
-  auto outputs = FrameOutputs::Open(f.outputs, fps, backend->second.range_domain_upper_bounds_m);
+  auto outputs = FrameOutputs::Open(f.outputs, fps, backend->second.range_domain_upper_bounds_m,
+                                    f.selection.selection.stride);
   if (!outputs.ok()) return Fail(outputs.status());
 
   InstallInterruptHandlers();
@@ -855,7 +856,8 @@ int RunStereo(const StereoFlags& f) {
   auto backend = StartBackend(f.backend);
   if (!backend.ok()) return Fail(backend.status());
   const double fps = pairs->fps() > 0 ? pairs->fps() / f.selection.selection.stride : 0;
-  auto outputs = FrameOutputs::Open(f.outputs, fps, backend->second.range_domain_upper_bounds_m);
+  auto outputs = FrameOutputs::Open(f.outputs, fps, backend->second.range_domain_upper_bounds_m,
+                                    f.selection.selection.stride);
   if (!outputs.ok()) return Fail(outputs.status());
   const std::string dir = f.outputs.out_dir;
   if (reference) {
