@@ -132,6 +132,52 @@ absl::StatusOr<CameraCalibration> CameraCalibration::ForImageSize(cv::Size size)
   return c;
 }
 
+absl::StatusOr<CameraCalibration> CameraCalibration::Rotated(int degrees, cv::Size stored) const {
+  if (degrees % 90 != 0 || degrees < 0 || degrees >= 360) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("a calibration turns by 0, 90, 180 or 270 degrees, not ", degrees));
+  }
+  if (degrees == 0) return *this;
+  if (camera_matrix.at<double>(0, 1) != 0) {
+    return absl::InvalidArgumentError(
+        "the calibration's camera matrix is skewed and cannot be turned with the frames: "
+        "calibrate on the frames as they are displayed");
+  }
+  cv::Mat dist;
+  if (!distortion.empty()) distortion.reshape(1, 1).convertTo(dist, CV_64F);
+  if (dist.total() > 8 && cv::countNonZero(dist.colRange(8, dist.cols) != 0) > 0) {
+    return absl::InvalidArgumentError(
+        "the calibration has thin-prism or tilt terms, which are not turned with the frames: "
+        "calibrate on the frames as they are displayed");
+  }
+  CameraCalibration c = *this;
+  c.camera_matrix = camera_matrix.clone();
+  c.distortion = dist;
+  cv::Size size = image_size.area() > 0 ? image_size : stored;
+  // One quarter turn clockwise at a time: pixel (u, v) of a W x H image goes to (H-1-v, u), so
+  // in normalised coordinates x' = -y, y' = x. Then fx' = fy, fy' = fx, cx' = H-1-cy,
+  // cy' = cx; r is unchanged (radial terms stay) and Brown's tangential terms become
+  // p1' = p2, p2' = -p1. calibration_test checks each turn against projected points.
+  for (int turn = 0; turn < degrees / 90; ++turn) {
+    cv::Mat& k = c.camera_matrix;
+    const double fx = k.at<double>(0, 0), fy = k.at<double>(1, 1);
+    const double cx = k.at<double>(0, 2), cy = k.at<double>(1, 2);
+    k.at<double>(0, 0) = fy;
+    k.at<double>(1, 1) = fx;
+    k.at<double>(0, 2) = size.height - 1 - cy;
+    k.at<double>(1, 2) = cx;
+    if (c.distortion.total() >= 4) {
+      double* d = c.distortion.ptr<double>();
+      const double p1 = d[2], p2 = d[3];
+      d[2] = p2;
+      d[3] = -p1;
+    }
+    size = cv::Size(size.height, size.width);
+  }
+  if (image_size.area() > 0) c.image_size = size;
+  return c;
+}
+
 absl::StatusOr<CameraCalibration> ReadCameraCalibration(const std::string& path) {
   auto fs = OpenStorage(path);
   if (!fs.ok()) return fs.status();

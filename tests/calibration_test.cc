@@ -51,6 +51,60 @@ TEST(Calibration, ScalesToFramesOfAnotherResolutionWithTheSameAspect) {
   EXPECT_NE(bad.status().message().find("aspect"), std::string::npos);
 }
 
+// A calibration turned with the frames (a video's display rotation) projects each point where
+// cv::rotate takes the point's pixel: checked through cv::projectPoints with the full lens
+// model (radial and tangential terms, an off-centre principal point), for each quarter turn.
+TEST(Calibration, TurnedWithTheFramesItProjectsWhereTheTurnedPixelsAre) {
+  CameraCalibration c;
+  c.camera_matrix = (cv::Mat_<double>(3, 3) << 610, 0, 300.5, 0, 590, 251.25, 0, 0, 1);
+  c.distortion = (cv::Mat_<double>(1, 8) << -0.21, 0.09, 0.004, -0.0031, -0.02, 0.01, 0.002, 0);
+  c.image_size = cv::Size(640, 480);
+  std::vector<cv::Point3d> points;
+  for (double x : {-0.5, -0.1, 0.3, 0.55}) {
+    for (double y : {-0.4, 0.05, 0.35}) points.emplace_back(x, y, 1.3);
+  }
+  std::vector<cv::Point2d> stored;
+  cv::projectPoints(points, cv::Vec3d(0, 0, 0), cv::Vec3d(0, 0, 0), c.camera_matrix,
+                    c.distortion, stored);
+  for (int degrees : {90, 180, 270}) {
+    auto r = c.Rotated(degrees, cv::Size());
+    ASSERT_TRUE(r.ok()) << r.status();
+    EXPECT_EQ(r->image_size, degrees == 180 ? cv::Size(640, 480) : cv::Size(480, 640));
+    // The camera turned with its image: its axes turn the other way round the optical axis.
+    std::vector<cv::Point3d> turned;
+    for (const cv::Point3d& p : points) {
+      turned.push_back(degrees == 90    ? cv::Point3d(-p.y, p.x, p.z)
+                       : degrees == 180 ? cv::Point3d(-p.x, -p.y, p.z)
+                                        : cv::Point3d(p.y, -p.x, p.z));
+    }
+    std::vector<cv::Point2d> got;
+    cv::projectPoints(turned, cv::Vec3d(0, 0, 0), cv::Vec3d(0, 0, 0), r->camera_matrix,
+                      r->distortion, got);
+    for (size_t i = 0; i < points.size(); ++i) {
+      // Where cv::rotate moves pixel (u, v) of the 640 x 480 image.
+      const double u = stored[i].x, v = stored[i].y;
+      const cv::Point2d want = degrees == 90    ? cv::Point2d(479 - v, u)
+                               : degrees == 180 ? cv::Point2d(639 - u, 479 - v)
+                                                : cv::Point2d(v, 639 - u);
+      EXPECT_NEAR(got[i].x, want.x, 1e-9) << degrees << " point " << i;
+      EXPECT_NEAR(got[i].y, want.y, 1e-9) << degrees << " point " << i;
+    }
+  }
+  // The size the caller gives stands in for a file without one.
+  CameraCalibration unsized = c;
+  unsized.image_size = cv::Size();
+  auto r = unsized.Rotated(90, cv::Size(640, 480));
+  ASSERT_TRUE(r.ok());
+  EXPECT_EQ(r->intrinsics().cx, 479 - 251.25);
+  EXPECT_EQ(r->image_size, cv::Size());
+  EXPECT_EQ(c.Rotated(45, cv::Size()).status().message(),
+            "a calibration turns by 0, 90, 180 or 270 degrees, not 45");
+  CameraCalibration prism = c;
+  prism.distortion = cv::Mat::zeros(1, 12, CV_64F);
+  prism.distortion.at<double>(9) = 0.001;
+  EXPECT_FALSE(prism.Rotated(90, cv::Size()).ok());
+}
+
 TEST(Calibration, MissingOrBrokenFilesSayWhatIsWrong) {
   const std::string dir = testing::MakeTempDir("calib");
   testing::WriteFileBytes(dir + "/nomatrix.yml", "%YAML:1.0\nimage_width: 640\n");

@@ -18,6 +18,7 @@
 #include <regex>
 #include <thread>
 
+#include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/videoio.hpp>
 
@@ -25,6 +26,7 @@
 #include "absl/strings/str_cat.h"
 #include "fake_depth_server.h"
 #include "server_process.h"
+#include "sm4depth/calibration.h"
 #include "sm4depth/depth_encoding.h"
 #include "sm4depth/depth_model.h"
 #include "test_support.h"
@@ -581,6 +583,87 @@ TEST(VideoCommand, CalibrationFileIsScaledToTheFramesAndUndistorts) {
   EXPECT_NE(r.output.find("scaled to the 768x576 frames"), std::string::npos) << r.output;
   EXPECT_NE(r.output.find("undistorting"), std::string::npos) << r.output;
   EXPECT_EQ(List(dir + "/depth").size(), 2u);
+}
+
+// A phone's portrait video is stored sideways with a display rotation in its metadata. Its
+// frames are turned as FFmpeg (and players) turn them, and a calibration of the camera, made
+// for the frames as stored, is turned with them: the depth is that of the same frames stored
+// upright (FFmpeg's own turn, losslessly) with the calibration turned to match. Trap: OpenCV
+// 4.6 turns such frames the wrong way round (opencv/opencv#22088), so every portrait video
+// went to the network upside down; and the stored frames' calibration was refused.
+TEST(VideoCommand, ARotatedVideoIsTurnedAsFFmpegTurnsIt) {
+  REQUIRE_VTEST();
+  if (RunCommand("command -v ffmpeg", nullptr) != 0) GTEST_SKIP() << "ffmpeg is not installed";
+  const std::string dir = testing::MakeTempDir("video-rotated");
+  const std::string lossless = " -c:v libx264 -qp 0 -pix_fmt yuv444p ";
+  std::string out;
+  ASSERT_EQ(RunCommand("ffmpeg -nostdin -v error -i " + kVideo + " -frames:v 2" + lossless + dir +
+                           "/stored.mp4",
+                       &out),
+            0)
+      << out;
+  auto calib = ReadCameraCalibration(kData + "/left_intrinsics.yml");  // 640x480, lens model
+  ASSERT_TRUE(calib.ok()) << calib.status();
+  cv::VideoCapture stored_cap(dir + "/stored.mp4", cv::CAP_FFMPEG);
+  cv::Mat stored;
+  ASSERT_TRUE(stored_cap.read(stored));
+  for (int tag : {90, 180, 270}) {
+    const std::string turned = absl::StrCat(dir, "/turned", tag, ".mp4");
+    const std::string upright = absl::StrCat(dir, "/upright", tag, ".mp4");
+    ASSERT_EQ(RunCommand("ffmpeg -nostdin -v error -i " + dir + "/stored.mp4 -c copy "
+                             "-metadata:s:v:0 rotate=" + std::to_string(tag) + " " + turned +
+                             " && ffmpeg -nostdin -v error -i " + turned + lossless + upright,
+                         &out),
+              0)
+        << out;
+    // Which way FFmpeg turned it (clockwise degrees), from its pixels.
+    cv::VideoCapture upright_cap(upright, cv::CAP_FFMPEG);
+    cv::Mat first;
+    ASSERT_TRUE(upright_cap.read(first));
+    int degrees = -1;
+    for (auto [code, d] : {std::pair{cv::ROTATE_90_CLOCKWISE, 90}, std::pair{cv::ROTATE_180, 180},
+                           std::pair{cv::ROTATE_90_COUNTERCLOCKWISE, 270}}) {
+      cv::Mat t;
+      cv::rotate(stored, t, code);
+      if (t.size() == first.size() && cv::norm(t, first, cv::NORM_INF) == 0) degrees = d;
+    }
+    ASSERT_GT(degrees, 0) << "FFmpeg turned " << tag << " losslessly";
+    auto turned_calib = calib->Rotated(degrees, cv::Size());
+    ASSERT_TRUE(turned_calib.ok()) << turned_calib.status();
+    const std::string yml = absl::StrCat(dir, "/upright", tag, ".yml");
+    {
+      cv::FileStorage fs(yml, cv::FileStorage::WRITE);
+      fs << "camera_matrix" << turned_calib->camera_matrix << "distortion_coefficients"
+         << turned_calib->distortion << "image_width" << turned_calib->image_size.width
+         << "image_height" << turned_calib->image_size.height;
+    }
+    const std::string common = " --random-weights tiny:11 --depth-exr --out " + dir + "/";
+    Result a = RunCli("video " + turned + " --calib " + kData + "/left_intrinsics.yml" + common +
+                      "a" + std::to_string(tag));
+    ASSERT_EQ(a.code, 0) << a.output;
+    EXPECT_NE(a.output.find(absl::StrCat("calibration for 640x480 frames as stored, turned ",
+                                         degrees, " degrees with the video's display rotation")),
+              std::string::npos)
+        << a.output;
+    Result b = RunCli("video " + upright + " --calib " + yml + common + "b" +
+                      std::to_string(tag));
+    ASSERT_EQ(b.code, 0) << b.output;
+    for (const char* frame : {"/depth/000000.exr", "/depth/000001.exr"}) {
+      auto da = ReadDepthFile(absl::StrCat(dir, "/a", tag, frame));
+      auto db = ReadDepthFile(absl::StrCat(dir, "/b", tag, frame));
+      ASSERT_TRUE(da.ok() && db.ok()) << tag << frame;
+      ASSERT_EQ(da->size(), first.size()) << "depth on the frames as displayed";
+      EXPECT_EQ(testing::CompareRelative(*da, Floats(*db)).max, 0) << "rotate=" << tag << frame;
+    }
+  }
+  // Stereo rectification is for the views as the cameras deliver them: one line, exit 2.
+  Result st = RunCli("stereo --sbs " + dir + "/turned90.mp4 --calib " + kData +
+                     "/stereo_calib.xml --random-weights tiny --out " + dir + "/st --depth-exr");
+  EXPECT_EQ(st.code, 2) << st.output;
+  EXPECT_NE(st.output.find("turned90.mp4 is turned 270 degrees for display (its metadata); stereo "
+                           "needs the views as the cameras deliver them"),
+            std::string::npos)
+      << st.output;
 }
 
 // A write that fails part-way (here: a directory where frame 2's depth goes) stops the run with

@@ -7,6 +7,8 @@
 #include <cmath>
 #include <vector>
 
+#include <opencv2/core.hpp>
+#include <opencv2/core/version.hpp>
 #include <opencv2/videoio.hpp>
 
 #include "absl/strings/ascii.h"
@@ -72,6 +74,7 @@ class VideoSource : public FrameSource {
     s->fps_ = s->cap_.get(cv::CAP_PROP_FPS);
     const double n = s->cap_.get(cv::CAP_PROP_FRAME_COUNT);
     s->count_ = n > 0 ? static_cast<int64_t>(n) : -1;
+    s->ReadRotation();
     return std::unique_ptr<FrameSource>(std::move(s));
   }
 
@@ -121,6 +124,7 @@ class VideoSource : public FrameSource {
     const double n = s->cap_.get(cv::CAP_PROP_FRAME_COUNT);
     s->count_ = n > 0 ? static_cast<int64_t>(n) : -1;
     s->live_ = s->count_ < 0 && !piped;
+    s->ReadRotation();
     s->start_ = std::chrono::steady_clock::now();
     return std::unique_ptr<FrameSource>(std::move(s));
   }
@@ -157,6 +161,7 @@ class VideoSource : public FrameSource {
       return absl::InvalidArgumentError(
           absl::StrCat(name_, ": frame ", next_, " is not 8-bit colour"));
     }
+    Turn(f.image);
     f.index = next_++;
     const double ms = cap_.get(cv::CAP_PROP_POS_MSEC);
     if (live_) {
@@ -185,6 +190,7 @@ class VideoSource : public FrameSource {
   double fps() const override { return fps_; }
   int64_t frame_count() const override { return count_; }
   bool live() const override { return live_; }
+  int rotation() const override { return rotation_; }
   // TRAP: the count is exact where the container stores it (AVI, MP4) but OpenCV estimates it
   // from duration x frame rate elsewhere (Matroska, WebM; wrong for variable frame rates), so
   // a few frames short is no sign of damage; and it is a warning, not an error: every frame
@@ -198,6 +204,28 @@ class VideoSource : public FrameSource {
   }
 
  private:
+  // A video's display rotation (a phone's portrait video is stored sideways, with the turn in
+  // its metadata): its frames are turned here as FFmpeg and players turn them.
+  // TRAP (opencv/opencv#22088): OpenCV 4.6 turns them the wrong way round. Its
+  // CAP_PROP_ORIENTATION_META has the sign of FFmpeg's display matrix inverted, and its
+  // CAP_PROP_ORIENTATION_AUTO (on by default) follows it, so every portrait phone video came
+  // out upside down, to the network and in every output. 4.5 and 4.7 on read it right. So
+  // OpenCV's own turn is off and the turn is made here, from META with 4.6's sign undone;
+  // VideoCommand.ARotatedVideoIsTurnedAsFFmpegTurnsIt holds it to the ffmpeg tool's.
+  void ReadRotation() {
+    cap_.set(cv::CAP_PROP_ORIENTATION_AUTO, 0);
+    int r = static_cast<int>(std::lround(cap_.get(cv::CAP_PROP_ORIENTATION_META)));
+    r = ((r % 360) + 360) % 360;
+#if CV_VERSION_MAJOR == 4 && CV_VERSION_MINOR == 6
+    r = (360 - r) % 360;
+#endif
+    rotation_ = r == 90 || r == 180 || r == 270 ? r : 0;
+  }
+  void Turn(cv::Mat& image) const {
+    if (rotation_ == 90) cv::rotate(image, image, cv::ROTATE_90_CLOCKWISE);
+    if (rotation_ == 180) cv::rotate(image, image, cv::ROTATE_180);
+    if (rotation_ == 270) cv::rotate(image, image, cv::ROTATE_90_COUNTERCLOCKWISE);
+  }
   static std::string Seconds(int ms) { return absl::StrFormat("%g s", ms / 1000.0); }
 
   // The read or grab asked at `asked` failed. A camera never ends by itself; a stream whose
@@ -230,6 +258,7 @@ class VideoSource : public FrameSource {
   int64_t count_ = -1;
   int64_t next_ = 0;
   bool live_ = false;
+  int rotation_ = 0;
   bool camera_ = false;
   int timeout_ms_ = 0;   // streams: OpenCV's open and read timeout; 0 for files and cameras
   bool detect_stalls_ = false;  // network streams: their reads give up at the timeout

@@ -49,6 +49,10 @@ class FrameSource {
   virtual double fps() const = 0;            // 0 when unknown
   virtual int64_t frame_count() const = 0;   // -1 when unknown (cameras, live streams)
   virtual bool live() const { return false; }
+  // Degrees (0, 90, 180, 270) by which the frames were turned clockwise from how the video
+  // stores them, by its display rotation: the calibration of the camera is for the unturned
+  // frames unless its size says otherwise.
+  virtual int rotation() const { return 0; }
   // Once Read() has given the end: why it came before the length the file announces (a video
   // truncated or damaged past some frame), or "" when it did not.
   virtual std::string EndedEarly() const { return ""; }

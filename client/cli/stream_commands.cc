@@ -75,6 +75,13 @@ struct ResolvedCamera {
   }
 };
 
+// Sizes of one aspect ratio, within the 1 % CameraCalibration::ForImageSize allows.
+bool SameAspect(cv::Size a, cv::Size b) {
+  const double sx = static_cast<double>(b.width) / a.width;
+  const double sy = static_cast<double>(b.height) / a.height;
+  return std::abs(sx - sy) <= 0.01 * std::max(sx, sy);
+}
+
 struct IntrinsicsFlags {
   std::optional<double> fx, fy, cx, cy;
   std::string calib;
@@ -110,7 +117,9 @@ struct IntrinsicsFlags {
     return ReadCameraCalibration(calib).status();
   }
 
-  absl::StatusOr<ResolvedCamera> Resolve(cv::Size size) const {
+  // size: the frames as read; rotation: the clockwise turn the source gave them for display
+  // (FrameSource::rotation). --fx/--fy/--cx/--cy are in pixels of the frames as read.
+  absl::StatusOr<ResolvedCamera> Resolve(cv::Size size, int rotation = 0) const {
     ResolvedCamera c;
     if (fx) {
       c.intrinsics = Intrinsics(*fx, *fy);
@@ -121,14 +130,57 @@ struct IntrinsicsFlags {
     }
     auto cal = ReadCameraCalibration(calib);
     if (!cal.ok()) return cal.status();
-    auto sized = cal->ForImageSize(size);
+    CameraCalibration base = *cal;
+    std::string note;
+    // A video turned for display (a phone's portrait video, stored sideways): a calibration
+    // of the camera is for its frames as stored, and is turned with them. Trap: it was
+    // refused ("another aspect ratio: recalibrate") at a quarter turn, and applied unturned
+    // at a half turn or without a size in the file: a principal point on the wrong side and
+    // the lens model turned against the pixels. Only a size with the turned frames' aspect
+    // (and not the stored ones') says the calibration was made on the turned frames.
+    if (rotation != 0) {
+      const cv::Size stored = rotation == 180 ? size : cv::Size(size.height, size.width);
+      const cv::Size made = cal->image_size;
+      const bool sized_file = made.area() > 0;
+      if (sized_file && !SameAspect(made, size) && !SameAspect(made, stored)) {
+        return absl::InvalidArgumentError(absl::StrFormat(
+            "the calibration is for %dx%d images but the frames are %dx%d (turned %d degrees "
+            "for display from %dx%d as stored): another aspect ratio, recalibrate at this "
+            "resolution",
+            made.width, made.height, size.width, size.height, rotation, stored.width,
+            stored.height));
+      }
+      const bool for_turned = sized_file && rotation != 180 && SameAspect(made, size) &&
+                              !SameAspect(made, stored);
+      if (!for_turned) {
+        auto turned = cal->Rotated(rotation, stored);
+        if (!turned.ok()) {
+          return absl::Status(turned.status().code(),
+                              absl::StrFormat("%s: the video is turned %d degrees for display: "
+                                              "%s",
+                                              calib, rotation, turned.status().message()));
+        }
+        base = *turned;
+        note = sized_file ? absl::StrFormat("calibration for %dx%d frames as stored, turned %d "
+                                            "degrees with the video's display rotation",
+                                            made.width, made.height, rotation)
+                          : absl::StrFormat("calibration taken for the frames as stored and "
+                                            "turned %d degrees with the video's display "
+                                            "rotation",
+                                            rotation);
+      }
+    }
+    auto sized = base.ForImageSize(size);
     if (!sized.ok()) return sized.status();
     c.intrinsics = sized->intrinsics();
-    if (sized->image_size != cal->image_size) {
-      c.note = absl::StrFormat("calibration for %dx%d scaled to the %dx%d frames",
-                               cal->image_size.width, cal->image_size.height, size.width,
-                               size.height);
+    if (sized->image_size != base.image_size) {
+      note = note.empty() ? absl::StrFormat("calibration for %dx%d scaled to the %dx%d frames",
+                                            base.image_size.width, base.image_size.height,
+                                            size.width, size.height)
+                          : absl::StrFormat("%s, scaled to the %dx%d frames", note, size.width,
+                                            size.height);
     }
+    c.note = note;
     if (sized->has_distortion()) {
       cv::initUndistortRectifyMap(sized->camera_matrix, sized->distortion, cv::Mat(),
                                   sized->camera_matrix, size, CV_32FC1, c.map_x, c.map_y);
@@ -487,7 +539,7 @@ int RunVideo(const VideoFlags& f) {
   if (!first->has_value()) {
     return Fail(NoFrames(**source, f.selection.selection.start));
   }
-  auto camera = f.intrinsics.Resolve((*first)->image.size());
+  auto camera = f.intrinsics.Resolve((*first)->image.size(), (*source)->rotation());
   if (!camera.ok()) return Fail(camera.status());
   if (!camera->note.empty()) std::cerr << "sm4depth: " << camera->note << "\n";
   if (absl::Status st = f.outputs.CreatePlaces(); !st.ok()) return Fail(st);
@@ -831,6 +883,17 @@ int RunStereo(const StereoFlags& f) {
   }
   auto pairs = StereoPairs::Open(f);
   if (!pairs.ok()) return Fail(pairs.status());
+  // Rectification is for the views as the cameras deliver them; frames turned for display
+  // would be rectified with a calibration turned against them.
+  for (const FrameSource* source : pairs->sources()) {
+    if (source->rotation() != 0) {
+      return Fail(absl::InvalidArgumentError(absl::StrFormat(
+          "%s is turned %d degrees for display (its metadata); stereo needs the views as the "
+          "cameras deliver them: remove the rotation (ffmpeg -i IN -c copy -metadata:s:v:0 "
+          "rotate=0 OUT)",
+          source->name(), source->rotation())));
+    }
+  }
   if (f.skip_to_latest) {
     if (absl::Status st = CheckSkipToLatest(f.selection.selection, pairs->sources()); !st.ok()) {
       return Fail(st);

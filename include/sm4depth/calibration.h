@@ -24,6 +24,13 @@ struct CameraCalibration {
   // factor both ways (a camera recording at a lower resolution), an error when the aspect
   // differs. Unchanged when the file gives no size.
   absl::StatusOr<CameraCalibration> ForImageSize(cv::Size size) const;
+  // The same camera for its images turned `degrees` clockwise (90, 180 or 270; 0 is itself),
+  // as cv::rotate turns them and as a video's display rotation turns its frames: fx and fy
+  // swap at 90 and 270, the principal point moves with the pixels, radial terms stay and the
+  // tangential ones turn with the image. `stored` is the size of the unturned images, used when
+  // the calibration does not give its own. Errors: another angle, a skewed camera matrix, or
+  // thin-prism or tilt terms (beyond k1 k2 p1 p2 k3 k4 k5 k6), which are not turned here.
+  absl::StatusOr<CameraCalibration> Rotated(int degrees, cv::Size stored) const;
 };
 
 // A mono calibration: camera_matrix, K, M1 or K1 (the first found), with distortion from
