@@ -402,14 +402,16 @@ struct DepthClient::Shared {
     std::lock_guard<std::mutex> lock(limit_mu);
     if (limit_known) return;
     limit_known = true;
-    if (v >= (1u << 20) && v <= static_cast<uint64_t>(std::numeric_limits<int>::max())) {
+    if (v >= static_cast<uint64_t>(kMinMaxMessageBytes) &&
+        v <= static_cast<uint64_t>(kMaxMaxMessageBytes)) {
       server_limit = static_cast<int64_t>(v);
     }
   }
 
-  // The largest frame message to send: this client's limit when it has one, else the server's
-  // (asked once; the default when it cannot be asked, which the session then reports anyway).
-  int64_t MessageLimit() {
+  // The largest frame message to send: this client's limit when it has one, else the server's,
+  // asked once (waiting for a SERVING server as a session does, `stop` checked). When it cannot
+  // be asked: the default, and no new try for a connect timeout (each Send would wait again).
+  int64_t MessageLimit(const std::function<bool()>& stop) {
     if (options.max_message_bytes > 0) return options.max_message_bytes;
     {
       std::lock_guard<std::mutex> lock(limit_mu);
@@ -419,24 +421,29 @@ struct DepthClient::Shared {
     {
       std::lock_guard<std::mutex> lock(limit_mu);
       if (limit_known) return server_limit;
+      if (limit_failed_at && Clock::now() - *limit_failed_at < options.connect_timeout) {
+        return kDefaultMaxMessageBytes;
+      }
     }
-    v1::ModelInfo info;
-    Endpoint* e = EnsureServing().ok()
-                      ? WaitForEndpoint(Clock::now() + options.connect_timeout, nullptr)
+    Endpoint* e = EnsureServing(stop).ok()
+                      ? WaitForEndpoint(Clock::now() + options.connect_timeout, stop)
                       : nullptr;
     if (e != nullptr) {
       grpc::ClientContext ctx;
-      Prepare(&ctx, call_timeout_or_connect());
-      if (!e->stub->GetModelInfo(&ctx, v1::GetModelInfoRequest(), &info).ok()) info.Clear();
+      Prepare(&ctx, std::min(options.call_timeout, options.connect_timeout));
+      v1::ModelInfo info;
+      if (e->stub->GetModelInfo(&ctx, v1::GetModelInfoRequest(), &info).ok()) {
+        LearnLimit(info);
+        std::lock_guard<std::mutex> lock(limit_mu);
+        return server_limit;
+      }
     }
-    LearnLimit(info);
     std::lock_guard<std::mutex> lock(limit_mu);
-    return server_limit;
+    if (!(stop && stop())) limit_failed_at = Clock::now();
+    return kDefaultMaxMessageBytes;
   }
   std::mutex ask_limit_mu;
-  std::chrono::milliseconds call_timeout_or_connect() const {
-    return std::min(options.call_timeout, options.connect_timeout);
-  }
+  std::optional<Clock::time_point> limit_failed_at;  // under limit_mu
 
   // Before the first stream or call: a server is SERVING, and the others have had their chance
   // to connect (so that streams opened together at start-up spread over every server).
@@ -482,7 +489,17 @@ class RemoteSession final : public OrderedSession {
 
   absl::Status CheckRequest(const v1::DepthRequest& request) override {
     const size_t bytes = request.ByteSizeLong();
-    const int64_t limit = client_->MessageLimit();
+    // No server takes less than 1 MiB: a frame within it needs no asking (and no wait).
+    if (client_->options.max_message_bytes == 0 &&
+        bytes <= static_cast<size_t>(kMinMaxMessageBytes)) {
+      return absl::OkStatus();
+    }
+    // Stopped by a Cancel only: a session that failed (no server) still finds out, so that the
+    // next frames are not held up asking again.
+    const int64_t limit = client_->MessageLimit([this] {
+      std::lock_guard<std::mutex> lock(mu_);
+      return cancelled_;
+    });
     if (bytes > static_cast<size_t>(limit)) {
       const ClientOptions::SettingNames& n = client_->options.names;
       if (client_->options.max_message_bytes == 0) {
@@ -751,8 +768,8 @@ void DropGrpcLogLinesUnlessAsked() {
 absl::StatusOr<std::unique_ptr<DepthClient>> DepthClient::Create(const ClientOptions& options) {
   auto targets = ChannelTargets(options.targets);
   if (!targets.ok()) return targets.status();
-  if (options.max_message_bytes != 0 && (options.max_message_bytes < (1 << 20) ||
-                                         options.max_message_bytes > (int64_t{1} << 31) - 1)) {
+  if (options.max_message_bytes != 0 && (options.max_message_bytes < kMinMaxMessageBytes ||
+                                         options.max_message_bytes > kMaxMaxMessageBytes)) {
     return absl::InvalidArgumentError(
         "max message bytes must be 0 (the server's) or between 1 MiB and 2 GiB");
   }

@@ -274,6 +274,39 @@ TEST(RemoteSession, WithoutALimitOfItsOwnTheServersAdvertisedLimitHolds) {
   EXPECT_TRUE((*session)->Close().ok());
 }
 
+// Asking the server for its limit never holds up a frame that fits any server's (1 MiB), and
+// with no server to ask, a larger frame waits at most the connect timeout, once: the next one
+// is checked against the default at once rather than waiting again.
+TEST(RemoteSession, AskingForTheServersLimitWaitsOnlyForLargeFramesAndOnlyOnce) {
+  ClientOptions o;
+  o.targets = "127.0.0.1:1";  // nothing listens
+  o.connect_timeout = std::chrono::milliseconds(3000);
+  auto client = DepthClient::Create(o);
+  ASSERT_TRUE(client.ok());
+  auto session = (*client)->OpenSession(SessionOptions());
+  ASSERT_TRUE(session.ok());
+  using Clock = std::chrono::steady_clock;
+  auto seconds = [](Clock::time_point t) {
+    return std::chrono::duration<double>(Clock::now() - t).count();
+  };
+  auto t = Clock::now();
+  (void)(*session)->Send(SmallFrame(0));
+  EXPECT_LT(seconds(t), 1.0) << "a small frame is not held up";
+  DepthFrame big = SmallFrame(1);
+  big.image = cv::Mat(1000, 1000, CV_8UC3, cv::Scalar(1, 2, 3));  // 3 MB raw
+  t = Clock::now();
+  (void)(*session)->Send(big);
+  EXPECT_LT(seconds(t), 6.0) << "bounded by the connect timeout";
+  auto again = (*client)->OpenSession(SessionOptions());
+  ASSERT_TRUE(again.ok());
+  big.index = 0;
+  t = Clock::now();
+  (void)(*again)->Send(big);
+  EXPECT_LT(seconds(t), 1.0) << "not asked again within a connect timeout";
+  (*session)->Cancel();
+  (*again)->Cancel();
+}
+
 TEST(RemoteSession, FrameOverTheMessageLimitIsRefusedAtSend) {
   FakeDepthServer server;
   ClientOptions o;

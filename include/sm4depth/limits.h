@@ -16,6 +16,9 @@ inline constexpr int64_t kMaxImageFileBytes = int64_t{1} << 30;
 // Default gRPC message limit, both ways, for the server and the client library alike. A 4K
 // float32 depth map is 33.2 MB; 64 MiB leaves room for it and for a 4K raw frame.
 inline constexpr int64_t kDefaultMaxMessageBytes = 64 << 20;
+// The range --max-message-bytes (server and client) takes: 1 MiB to 2 GiB - 1.
+inline constexpr int64_t kMinMaxMessageBytes = int64_t{1} << 20;
+inline constexpr int64_t kMaxMaxMessageBytes = (int64_t{1} << 31) - 1;
 
 // Keepalive, matched between the two sides. Clients ping every kClientKeepaliveTimeMs (also
 // without calls, so a dead server is noticed between videos) and give up after
