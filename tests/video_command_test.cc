@@ -722,6 +722,9 @@ TEST(VideoCommand, AFullDiskOrSizeLimitIsARuntimeErrorAndLeavesNoTruncatedFile) 
   exr.code = RunCommand(limited + " --max-frames 12 --depth-exr", &exr.output);
   EXPECT_EQ(exr.code, 1) << exr.output;
   EXPECT_NE(exr.output.find(": File too large"), std::string::npos) << exr.output;
+  // The frames cancelled after the failed write are not the network's failures: the progress
+  // line counted them ("video: 8/12 frames, ..., 4 failed").
+  EXPECT_EQ(exr.output.find(" failed"), std::string::npos) << exr.output;
 
   Result csv = RunCli("video " + kVideo + " --fx 700 --fy 700 --max-frames 3 --random-weights "
                       "tiny:11 --out " + dir + "/c --depth-exr --frames-csv /dev/full");
