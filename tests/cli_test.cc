@@ -7,6 +7,7 @@
 
 #include <algorithm>
 #include <chrono>
+#include <fstream>
 
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
@@ -306,6 +307,15 @@ TEST(CliOutputs, LinksAndDevicesAreWrittenThroughNotReplaced) {
 TEST(CliCheckpoint, ConvertThenInfo) {
   SM4DEPTH_REQUIRE_FIXTURE(dir);
   const std::string out = Tmp() + "/converted.safetensors";
+  // A file size limit (or a full disk) part-way: a failure while running, exit 1 (it was 2,
+  // "bad input"), and nothing under the name.
+  Result limited;
+  limited.code = RunCommand("trap '' XFSZ; ulimit -f 100; exec env -u SM4DEPTH_CHECKPOINT " +
+                                Cli() + " convert " + dir + "/checkpoint.pth " + out,
+                            &limited.output);
+  EXPECT_EQ(limited.code, 1) << limited.output;
+  EXPECT_EQ(limited.output, "sm4depth: cannot write " + out + ": File too large\n");
+  EXPECT_FALSE(std::ifstream(out).good());
   Result r = RunCli("convert " + dir + "/checkpoint.pth " + out);
   ASSERT_EQ(r.code, 0) << r.output;
   EXPECT_NE(r.output.find("tiny, 451 tensors"), std::string::npos) << r.output;
