@@ -918,7 +918,9 @@ TEST(ImageCommand, AStillTooLargeToSendFailsAloneThroughAServer) {
   EXPECT_NE(r.output.find("sm4depth: " + dir + "/photo.png: frame message of "),
             std::string::npos)
       << r.output;
-  EXPECT_NE(r.output.find("; --transport png sends it compressed\n"), std::string::npos)
+  EXPECT_NE(r.output.find("(send it PNG-encoded with --transport png, or raise "
+                          "--max-message-bytes on the server)\n"),
+            std::string::npos)
       << r.output;
   EXPECT_NE(r.output.find("1 of 3 images could not be read or sent"), std::string::npos)
       << r.output;

@@ -20,6 +20,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
+#include "absl/strings/str_replace.h"
 #include "backend_flags.h"
 #include "depth_outputs.h"
 #include "exit_codes.h"
@@ -691,12 +692,14 @@ int RunImage(const ImageFlags& f) {
   // A still the session cannot send (its message over the limit: a large photo as raw pixels)
   // fails alone like one that cannot be read; it stopped every image after it.
   Refused refused = [&](const DepthFrame& frame, const absl::Status& why) {
-    absl::Status bad(why.code(), absl::StrCat(f.images[static_cast<size_t>(frame.index)], ": ",
-                                              why.message(),
-                                              absl::IsResourceExhausted(why) &&
-                                                      f.backend.transport == "raw"
-                                                  ? "; --transport png sends it compressed"
-                                                  : ""));
+    // The library's advice, with the flag that follows it.
+    std::string message(why.message());
+    if (absl::IsResourceExhausted(why) && f.backend.transport == "raw") {
+      message = absl::StrReplaceAll(
+          message, {{"send it PNG-encoded", "send it PNG-encoded with --transport png"}});
+    }
+    absl::Status bad(why.code(),
+                     absl::StrCat(f.images[static_cast<size_t>(frame.index)], ": ", message));
     std::cerr << "sm4depth: " << bad.message() << "\n";
     if (bad_inputs++ == 0) first_bad = bad;
     return true;
