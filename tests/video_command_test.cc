@@ -648,12 +648,22 @@ TEST(VideoCommand, ARotatedVideoIsTurnedAsFFmpegTurnsIt) {
     Result b = RunCli("video " + upright + " --calib " + yml + common + "b" +
                       std::to_string(tag));
     ASSERT_EQ(b.code, 0) << b.output;
+    // A calibration whose size has only the turned frames' aspect was made on them: as is.
+    std::string as_is = "a" + std::to_string(tag);
+    if (degrees != 180) {
+      as_is = "c" + std::to_string(tag);
+      Result c = RunCli("video " + turned + " --calib " + yml + common + as_is);
+      ASSERT_EQ(c.code, 0) << c.output;
+      EXPECT_EQ(c.output.find("turned"), std::string::npos) << c.output;
+    }
     for (const char* frame : {"/depth/000000.exr", "/depth/000001.exr"}) {
       auto da = ReadDepthFile(absl::StrCat(dir, "/a", tag, frame));
       auto db = ReadDepthFile(absl::StrCat(dir, "/b", tag, frame));
-      ASSERT_TRUE(da.ok() && db.ok()) << tag << frame;
+      auto dc = ReadDepthFile(absl::StrCat(dir, "/", as_is, frame));
+      ASSERT_TRUE(da.ok() && db.ok() && dc.ok()) << tag << frame;
       ASSERT_EQ(da->size(), first.size()) << "depth on the frames as displayed";
       EXPECT_EQ(testing::CompareRelative(*da, Floats(*db)).max, 0) << "rotate=" << tag << frame;
+      EXPECT_EQ(testing::CompareRelative(*dc, Floats(*db)).max, 0) << "rotate=" << tag << frame;
     }
   }
   // Stereo rectification is for the views as the cameras deliver them: one line, exit 2.
