@@ -209,7 +209,8 @@ class VideoSource : public FrameSource {
   // TRAP (opencv/opencv#22088): OpenCV 4.6 turns them the wrong way round. Its
   // CAP_PROP_ORIENTATION_META has the sign of FFmpeg's display matrix inverted, and its
   // CAP_PROP_ORIENTATION_AUTO (on by default) follows it, so every portrait phone video came
-  // out upside down, to the network and in every output. 4.5 and 4.7 on read it right. So
+  // out upside down, to the network and in every output (4.5 read it right; the issue is closed
+  // upstream, so later versions are taken to read it right too: the test would tell). So
   // OpenCV's own turn is off and the turn is made here, from META with 4.6's sign undone;
   // VideoCommand.ARotatedVideoIsTurnedAsFFmpegTurnsIt holds it to the ffmpeg tool's.
   void ReadRotation() {
