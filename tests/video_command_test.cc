@@ -979,8 +979,9 @@ TEST(ImageCommand, TheClientTakesTheServersMessageLimitAndOneGivenHolds) {
       << r.output;
   r = RunCli(cmd + "/small-raw --max-message-bytes 67108864");
   EXPECT_EQ(r.code, 2) << r.output;
-  EXPECT_NE(r.output.find("bytes is over the 67108864-byte message limit (send it PNG-encoded, "
-                          "or raise --max-message-bytes here and on the server)"),
+  EXPECT_NE(r.output.find("bytes is over the 67108864-byte message limit (send it PNG-encoded "
+                          "with --transport png, or raise --max-message-bytes here and on the "
+                          "server)"),
             std::string::npos)
       << r.output;
   r = RunCli("image " + dir + "/photo.png --fx 3000 --fy 3000 --max-message-bytes 268435456 "
