@@ -112,11 +112,17 @@ bool CameraCalibration::has_distortion() const {
   return !distortion.empty() && cv::countNonZero(distortion != 0) > 0;
 }
 
+bool SameAspect(cv::Size a, cv::Size b) {
+  const double sx = static_cast<double>(b.width) / a.width;
+  const double sy = static_cast<double>(b.height) / a.height;
+  return std::abs(sx - sy) <= 0.01 * std::max(sx, sy);
+}
+
 absl::StatusOr<CameraCalibration> CameraCalibration::ForImageSize(cv::Size size) const {
   if (image_size.area() == 0 || image_size == size) return *this;
   const double sx = static_cast<double>(size.width) / image_size.width;
   const double sy = static_cast<double>(size.height) / image_size.height;
-  if (std::abs(sx - sy) > 0.01 * std::max(sx, sy)) {
+  if (!SameAspect(image_size, size)) {
     return absl::InvalidArgumentError(absl::StrCat(
         "the calibration is for ", image_size.width, "x", image_size.height,
         " images but the frames are ", size.width, "x", size.height,

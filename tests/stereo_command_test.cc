@@ -40,6 +40,15 @@ std::vector<std::string> Lines(const std::string& path) {
   return lines;
 }
 
+// An OpenCV stereo file for a rectified pair of one camera matrix, no lens distortion, the
+// right camera `baseline` along x (in the file's unit).
+void WriteRectifiedPair(const std::string& path, const cv::Mat& k, double baseline) {
+  cv::FileStorage fs(path, cv::FileStorage::WRITE);
+  fs << "M1" << k << "D1" << cv::Mat::zeros(1, 5, CV_64F) << "M2" << k << "D2"
+     << cv::Mat::zeros(1, 5, CV_64F) << "R" << cv::Mat::eye(3, 3, CV_64F) << "T"
+     << (cv::Mat_<double>(3, 1) << -baseline, 0, 0);
+}
+
 // The reference depth is finite wherever it is valid; returns the valid fraction.
 double CheckReference(const std::string& path) {
   auto depth = ReadDepthFile(path);
@@ -81,14 +90,9 @@ void CheckMetrics(const std::string& dir, size_t frames) {
 TEST(StereoCommand, AloePairWithAnSgbmReference) {
   REQUIRE_OPENCV_DOC();
   const std::string dir = testing::MakeTempDir("stereo-aloe");
-  {
-    // Middlebury 2006 full size: rectified already, f = 3740 px, baseline 160 mm.
-    cv::FileStorage fs(dir + "/aloe.yml", cv::FileStorage::WRITE);
-    cv::Mat k = (cv::Mat_<double>(3, 3) << 3740, 0, 641, 0, 3740, 555, 0, 0, 1);
-    fs << "M1" << k << "D1" << cv::Mat::zeros(1, 5, CV_64F) << "M2" << k << "D2"
-       << cv::Mat::zeros(1, 5, CV_64F) << "R" << cv::Mat::eye(3, 3, CV_64F) << "T"
-       << (cv::Mat_<double>(3, 1) << -160, 0, 0);
-  }
+  // Middlebury 2006 full size: rectified already, f = 3740 px, baseline 160 mm.
+  WriteRectifiedPair(dir + "/aloe.yml",
+                     (cv::Mat_<double>(3, 3) << 3740, 0, 641, 0, 3740, 555, 0, 0, 1), 160);
   std::string out;
   ASSERT_EQ(RunCli("stereo --left " + kData + "/aloeL.jpg --right " + kData +
                     "/aloeR.jpg --calib " + dir + "/aloe.yml --t-unit mm --reference sgbm "
@@ -252,13 +256,8 @@ TEST(StereoCommand, SideBySideVideoWithCalibrationFromTheChessboardPairs) {
 // refused before anything runs; a frame with nothing to compare has empty metrics, not zeros.
 TEST(StereoCommand, AnEmptySideIsNamedAndSgbmSettingsAreCheckedFirst) {
   const std::string dir = testing::MakeTempDir("stereo-checks");
-  {
-    cv::FileStorage fs(dir + "/calib.yml", cv::FileStorage::WRITE);
-    cv::Mat k = (cv::Mat_<double>(3, 3) << 80, 0, 48, 0, 80, 32, 0, 0, 1);
-    fs << "M1" << k << "D1" << cv::Mat::zeros(1, 5, CV_64F) << "M2" << k << "D2"
-       << cv::Mat::zeros(1, 5, CV_64F) << "R" << cv::Mat::eye(3, 3, CV_64F) << "T"
-       << (cv::Mat_<double>(3, 1) << -0.1, 0, 0);
-  }
+  WriteRectifiedPair(dir + "/calib.yml",
+                     (cv::Mat_<double>(3, 3) << 80, 0, 48, 0, 80, 32, 0, 0, 1), 0.1);
   const std::string grey = dir + "/grey.avi", empty = dir + "/empty.avi";
   {
     cv::VideoWriter w(grey, cv::CAP_FFMPEG, cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 2,
@@ -310,13 +309,8 @@ TEST(StereoCommand, SkipToLatestKeepsUpWithALiveSideBySideCamera) {
   if (!std::ifstream(video).good()) GTEST_SKIP() << video << " not found (opencv-doc)";
   if (testing::RunCommand("command -v ffmpeg", nullptr) != 0) GTEST_SKIP() << "no ffmpeg";
   const std::string dir = testing::MakeTempDir("stereo-latest");
-  {
-    cv::FileStorage fs(dir + "/calib.yml", cv::FileStorage::WRITE);
-    cv::Mat k = (cv::Mat_<double>(3, 3) << 700, 0, 384, 0, 700, 288, 0, 0, 1);
-    fs << "M1" << k << "D1" << cv::Mat::zeros(1, 5, CV_64F) << "M2" << k << "D2"
-       << cv::Mat::zeros(1, 5, CV_64F) << "R" << cv::Mat::eye(3, 3, CV_64F) << "T"
-       << (cv::Mat_<double>(3, 1) << -0.1, 0, 0);
-  }
+  WriteRectifiedPair(dir + "/calib.yml",
+                     (cv::Mat_<double>(3, 3) << 700, 0, 384, 0, 700, 288, 0, 0, 1), 0.1);
   std::string out;
   ASSERT_EQ(testing::RunCommand("ffmpeg -nostdin -hide_banner -loglevel error -i " + video +
                                     " -frames:v 160 -filter_complex "

@@ -378,8 +378,6 @@ absl::Status FrameOutputs::Close() {
       csv_failed_ = true;
     }
     status.Update(st);
-  } else if (csv_failed_) {
-    std::remove(csv_tmp_.c_str());
   }
   return status;
 }

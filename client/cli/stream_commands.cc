@@ -76,13 +76,6 @@ struct ResolvedCamera {
   }
 };
 
-// Sizes of one aspect ratio, within the 1 % CameraCalibration::ForImageSize allows.
-bool SameAspect(cv::Size a, cv::Size b) {
-  const double sx = static_cast<double>(b.width) / a.width;
-  const double sy = static_cast<double>(b.height) / a.height;
-  return std::abs(sx - sy) <= 0.01 * std::max(sx, sy);
-}
-
 struct IntrinsicsFlags {
   std::optional<double> fx, fy, cx, cy;
   std::string calib;
@@ -289,6 +282,12 @@ class LatestFrameReader {
 constexpr char kSkipToLatestHelp[] =
     "live sources: each time the window has room, send the newest frame and skip those that "
     "came in between (counted), so that depth keeps up with the source";
+
+// The summary's words for --skip-to-latest's skipped frames (n counts the one read for its
+// size, before the network was ready).
+std::string SkippedFrames(int64_t n) {
+  return absl::StrFormat("skipped %d frame%s to keep up with the source", n, n == 1 ? "" : "s");
+}
 
 // --skip-to-latest applies to live sources only, and not with --start or --stride.
 absl::Status CheckSkipToLatest(const FrameSelection& selection,
@@ -526,8 +525,8 @@ int RunVideo(const VideoFlags& f) {
   if (absl::Status st = f.backend.Validate(); !st.ok()) return Fail(st);
   if (absl::Status st = f.intrinsics.Validate(); !st.ok()) return Fail(st);
   const FrameSelection& selection = f.selection.selection;
-  if (f.skip_to_latest && (selection.start != 0 || selection.stride != 1)) {
-    return Fail(CheckSkipToLatest(selection, {}));
+  if (f.skip_to_latest) {
+    if (absl::Status st = CheckSkipToLatest(selection, {}); !st.ok()) return Fail(st);
   }
   auto source = FrameSource::Open(f.input, f.selection.source);
   if (!source.ok()) return Fail(source.status());
@@ -603,8 +602,7 @@ int RunVideo(const VideoFlags& f) {
                               f.skip_to_latest);
   std::string skipped;
   if (latest) {
-    const int64_t n = latest->skipped() + 1;  // and the one read for its size
-    skipped = absl::StrFormat("skipped %d frame%s to keep up with the source", n, n == 1 ? "" : "s");
+    skipped = SkippedFrames(latest->skipped() + 1);
     latest.reset();  // its thread reads the source: done before the source is asked below
   }
   WarnIfEndedEarly({(*source)->EndedEarly()}, run);
@@ -776,10 +774,7 @@ class StereoPairs {
     const int64_t r = right_latest_ ? right_latest_->skipped() + 1 : 0;
     left_latest_.reset();
     right_latest_.reset();
-    if (sbs_) {
-      return absl::StrFormat("skipped %d frame%s to keep up with the source", l,
-                             l == 1 ? "" : "s");
-    }
+    if (sbs_) return SkippedFrames(l);
     return absl::StrFormat("skipped %d left and %d right frames to keep up with the sources", l,
                            r);
   }

@@ -13,6 +13,10 @@
 
 namespace sm4depth {
 
+// Whether images of sizes a and b have one aspect ratio (within 1 %): a calibration made at one
+// is scaled to the other.
+bool SameAspect(cv::Size a, cv::Size b);
+
 struct CameraCalibration {
   cv::Mat camera_matrix;  // 3x3 CV_64F
   cv::Mat distortion;     // 1xN CV_64F, OpenCV's order (k1 k2 p1 p2 [k3 ...]); may be empty
