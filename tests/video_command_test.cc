@@ -923,7 +923,7 @@ TEST(ImageCommand, AStillTooLargeToSendFailsAloneThroughAServer) {
   ASSERT_TRUE(cv::imwrite(dir + "/c.png", small));
   Result r = RunCli("image " + dir + "/a.png " + dir + "/photo.png " + dir +
                     "/c.png --fx 300 --fy 300 --server " + server.address() + " --out " + dir +
-                    "/o --depth-exr");
+                    "/o --depth-exr --frames-csv " + dir + "/f.csv");
   EXPECT_EQ(r.code, 2) << r.output;
   EXPECT_NE(r.output.find("sm4depth: " + dir + "/photo.png: frame message of "),
             std::string::npos)
@@ -935,6 +935,13 @@ TEST(ImageCommand, AStillTooLargeToSendFailsAloneThroughAServer) {
   EXPECT_NE(r.output.find("1 of 3 images could not be read or sent"), std::string::npos)
       << r.output;
   EXPECT_EQ(List(dir + "/o/depth"), (std::vector<std::string>{"a.exr", "c.exr"}));
+  auto csv = ReadCsv(dir + "/f.csv");
+  ASSERT_EQ(csv.size(), 4u);
+  EXPECT_EQ(csv[1][1], "a");
+  EXPECT_EQ(csv[2][1], "photo");
+  EXPECT_EQ(csv[2][3], "resource_exhausted");
+  EXPECT_EQ(csv[3][1], "c");
+  EXPECT_EQ(csv[3][3], "ok");
 }
 
 // A very long wait is a long wait: --connect-timeout 1e10 put the deadline (now + 1e13 ms) past
@@ -1016,10 +1023,18 @@ TEST(ImageCommand, StillsNamedByTheirStemAndABadOneFailsAlone) {
   EXPECT_NE(none.output.find(" 0.00 fps"), std::string::npos) << none.output;
   EXPECT_EQ(List(dir + "/o/depth"), (std::vector<std::string>{"first.exr", "second.exr"}));
   EXPECT_EQ(List(dir + "/o/pointcloud").size(), 2u);
+  // Every input has its row, in order: the one that could not be read says why. It had none.
   auto csv = ReadCsv(dir + "/o/f.csv");
-  ASSERT_EQ(csv.size(), 3u);
+  ASSERT_EQ(csv.size(), 4u);
   EXPECT_EQ(csv[1][1], "first");
-  EXPECT_EQ(csv[2][1], "second");
+  EXPECT_EQ(csv[2][0], "1");
+  EXPECT_EQ(csv[2][1], "broken");
+  EXPECT_EQ(csv[2][3], "invalid_argument");
+  EXPECT_NE(csv[2].back().find("broken.png: corrupt or truncated PNG"), std::string::npos)
+      << csv[2].back();
+  EXPECT_EQ(csv[3][1], "second");
+  EXPECT_EQ(csv[3][3], "ok");
+  EXPECT_NE(r.output.find("CSV 3 rows"), std::string::npos) << r.output;
   ASSERT_EQ(RunCli("infer --random-weights tiny --image " + dir + "/second.jpg --fx 300 --fy 300 "
                 "--out " + dir + "/second.exr").code, 0);
   auto x = ReadDepthFile(dir + "/o/depth/second.exr"), y = ReadDepthFile(dir + "/second.exr");

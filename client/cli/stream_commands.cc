@@ -5,6 +5,7 @@
 #include <cmath>
 #include <condition_variable>
 #include <iostream>
+#include <limits>
 #include <map>
 #include <mutex>
 #include <optional>
@@ -649,9 +650,38 @@ int RunImage(const ImageFlags& f) {
   if (!outputs.ok()) return Fail(outputs.status());
 
   InstallInterruptHandlers();
+  FrameOutputs& out = **outputs;
   size_t at = 0;
   int64_t bad_inputs = 0;
   absl::Status first_bad;
+  // An image that could not be read or sent still gets its CSV row (status and error), in its
+  // place among the others: the CSV has a row for every input. It had none, and a script that
+  // joined the CSV to its inputs lost track of them. Noted when the image fails (before any
+  // later one is sent), written before the first answer that comes after it.
+  std::mutex unsent_mu;
+  std::map<int64_t, absl::Status> unsent;
+  auto fail_alone = [&](size_t i, absl::Status bad) {
+    std::cerr << "sm4depth: " << bad.message() << "\n";
+    std::lock_guard<std::mutex> lock(unsent_mu);
+    if (bad_inputs++ == 0) first_bad = bad;
+    unsent.emplace(static_cast<int64_t>(i), std::move(bad));
+  };
+  auto write_unsent_before = [&](int64_t index) -> absl::Status {
+    std::map<int64_t, absl::Status> due;
+    {
+      std::lock_guard<std::mutex> lock(unsent_mu);
+      due.insert(unsent.begin(), unsent.lower_bound(index));
+      unsent.erase(unsent.begin(), unsent.lower_bound(index));
+    }
+    for (auto& [i, why] : due) {
+      DepthResult r;
+      r.index = i;
+      r.sequence = static_cast<uint64_t>(i);
+      r.status = std::move(why);
+      if (absl::Status st = out.Write(r, names[static_cast<size_t>(i)]); !st.ok()) return st;
+    }
+    return absl::OkStatus();
+  };
   Producer next = [&]() -> absl::StatusOr<std::optional<FrameToSend>> {
     while (at < f.images.size()) {
       const size_t i = at++;
@@ -671,8 +701,7 @@ int RunImage(const ImageFlags& f) {
         if (image.ok()) {
           bad = absl::Status(bad.code(), absl::StrCat(f.images[i], ": ", bad.message()));
         }
-        std::cerr << "sm4depth: " << bad.message() << "\n";
-        if (bad_inputs++ == 0) first_bad = bad;
+        fail_alone(i, std::move(bad));
         continue;
       }
       FrameToSend s;
@@ -683,8 +712,8 @@ int RunImage(const ImageFlags& f) {
     }
     return std::optional<FrameToSend>();
   };
-  FrameOutputs& out = **outputs;
   Consumer consume = [&](const DepthResult& r) {
+    if (absl::Status st = write_unsent_before(r.index); !st.ok()) return st;
     return out.Write(r, names[static_cast<size_t>(r.index)]);
   };
   // A still the session cannot send (its message over the limit: a large photo as raw pixels)
@@ -696,15 +725,19 @@ int RunImage(const ImageFlags& f) {
       message = absl::StrReplaceAll(
           message, {{"send it PNG-encoded", "send it PNG-encoded with --transport png"}});
     }
-    absl::Status bad(why.code(),
-                     absl::StrCat(f.images[static_cast<size_t>(frame.index)], ": ", message));
-    std::cerr << "sm4depth: " << bad.message() << "\n";
-    if (bad_inputs++ == 0) first_bad = bad;
+    const size_t i = static_cast<size_t>(frame.index);
+    fail_alone(i, absl::Status(why.code(), absl::StrCat(f.images[i], ": ", message)));
     return true;
   };
   ProgressReporter progress("image", static_cast<int64_t>(f.images.size()));
   RunOutcome run = RunSession(*backend->first, f.backend.Session(), next, consume, progress,
                               nullptr, refused);
+  // The rows of those after the last answer (after a failed write, the CSV is not kept).
+  if (run.write_status.ok()) {
+    if (absl::Status st = write_unsent_before(std::numeric_limits<int64_t>::max()); !st.ok()) {
+      run.write_status = st;
+    }
+  }
   const int code = Conclude(run, out, "", f.outputs.out_dir, backend->second.where);
   if (code != kExitOk) return code;
   if (bad_inputs > 0) {
