@@ -87,6 +87,30 @@ void CheckMetrics(const std::string& dir, size_t frames) {
   EXPECT_EQ(plot.size(), cv::Size(800, 480));
 }
 
+// Image sequences' outputs carry the left side's file numbers (from 1 here), as video's do.
+TEST(StereoCommand, SequencesAreNamedByTheLeftSidesNumbers) {
+  const std::string dir = testing::MakeTempDir("stereo-numbers");
+  for (int i : {1, 2}) {
+    cv::Mat frame(72, 96, CV_8UC3);
+    cv::randu(frame, 0, 255);
+    ASSERT_TRUE(cv::imwrite(dir + "/l" + std::to_string(i) + ".png", frame));
+    ASSERT_TRUE(cv::imwrite(dir + "/r" + std::to_string(i - 1) + ".png", frame));
+  }
+  WriteRectifiedPair(dir + "/pair.yml",
+                     (cv::Mat_<double>(3, 3) << 90, 0, 48, 0, 90, 36, 0, 0, 1), 0.1);
+  std::string out;
+  ASSERT_EQ(RunCli("stereo --left " + dir + "/l%d.png --right " + dir + "/r%d.png --calib " +
+                       dir + "/pair.yml --random-weights tiny --out " + dir +
+                       "/o --depth-exr --reference sgbm --sgbm-disparities 16",
+                   &out),
+            0)
+      << out;
+  for (const char* name : {"000001.exr", "000002.exr"}) {
+    EXPECT_TRUE(std::ifstream(dir + "/o/depth/" + name).good()) << name << "\n" << out;
+    EXPECT_TRUE(std::ifstream(dir + "/o/reference/" + name).good()) << name << "\n" << out;
+  }
+}
+
 TEST(StereoCommand, AloePairWithAnSgbmReference) {
   REQUIRE_OPENCV_DOC();
   const std::string dir = testing::MakeTempDir("stereo-aloe");

@@ -556,6 +556,33 @@ TEST(VideoCommand, AnImageSequenceWithAGapStopsThereAndSaysSo) {
       << r.output;
 }
 
+// An image sequence's outputs carry its files' numbers: FFmpeg numbers the frames it extracts
+// from 1, and depth/000000.exr was the depth of 0001.png, one off from its image.
+TEST(VideoCommand, AnImageSequencesOutputsCarryItsFilesNumbers) {
+  const std::string dir = testing::MakeTempDir("video-numbers");
+  for (int i : {1, 2}) {
+    cv::Mat frame(72, 96, CV_8UC3);
+    cv::randu(frame, 0, 255);
+    ASSERT_TRUE(cv::imwrite(dir + "/" + std::to_string(i) + ".png", frame));
+  }
+  Result r = RunCli("video " + dir + "/%d.png --fx 90 --fy 90 --random-weights tiny --out " +
+                    dir + "/o --depth-exr --frames-csv " + dir + "/o/f.csv");
+  ASSERT_EQ(r.code, 0) << r.output;
+  EXPECT_EQ(List(dir + "/o/depth"), (std::vector<std::string>{"000001.exr", "000002.exr"}));
+  auto csv = ReadCsv(dir + "/o/f.csv");
+  ASSERT_EQ(csv.size(), 3u);
+  EXPECT_EQ(csv[1][0], "0") << "the frame column counts frames from 0";
+  EXPECT_EQ(csv[1][1], "000001");
+  EXPECT_EQ(csv[2][1], "000002");
+  // A sequence from 0, and a video, keep their positions.
+  ASSERT_TRUE(cv::imwrite(dir + "/0.png", cv::Mat(72, 96, CV_8UC3, cv::Scalar(5, 6, 7))));
+  r = RunCli("video " + dir + "/%d.png --fx 90 --fy 90 --random-weights tiny --out " + dir +
+             "/zero --depth-exr");
+  ASSERT_EQ(r.code, 0) << r.output;
+  EXPECT_EQ(List(dir + "/zero/depth"),
+            (std::vector<std::string>{"000000.exr", "000001.exr", "000002.exr"}));
+}
+
 TEST(VideoCommand, JpegOnTheWireIsAnExplicitOptIn) {
   REQUIRE_VTEST();
   const std::string dir = testing::MakeTempDir("video-jpeg");

@@ -312,6 +312,7 @@ class ImageSource : public FrameSource {
       return std::string(buf);
     };
     int i = Exists(at(0)) ? 0 : 1;
+    s->first_number_ = i;
     for (; Exists(at(i)); ++i) s->paths_.push_back(at(i));
     if (s->paths_.empty()) {
       return absl::NotFoundError(
@@ -346,14 +347,22 @@ class ImageSource : public FrameSource {
   std::string EndedEarly() const override {
     return next_ >= static_cast<int64_t>(paths_.size()) ? gap_ : "";
   }
+  std::string FrameName(int64_t index) const override {
+    return FrameSource::FrameName(first_number_ + index);
+  }
 
  private:
   std::vector<std::string> paths_;
+  int64_t first_number_ = 0;  // a sequence's first file: number 0 or 1
   int64_t next_ = 0;
   std::string gap_;  // a numbered file after the one that is missing
 };
 
 }  // namespace
+
+std::string FrameSource::FrameName(int64_t index) const {
+  return absl::StrFormat("%06d", index);
+}
 
 absl::StatusOr<std::unique_ptr<FrameSource>> FrameSource::Open(const std::string& spec,
                                                                const SourceOptions& options) {

@@ -56,6 +56,11 @@ class FrameSource {
   // Once Read() has given the end: why it came before the length the file announces (a video
   // truncated or damaged past some frame), or "" when it did not.
   virtual std::string EndedEarly() const { return ""; }
+  // The name of the outputs of the frame at `index` (its position in the source): six digits
+  // of the source's own number for it. For an image sequence that is the files' number, so
+  // that depth/000001.exr is the depth of 0001.png (FFmpeg numbers extracted frames from 1);
+  // for everything else, the position.
+  virtual std::string FrameName(int64_t index) const;
   // The spec as messages show it (a URL's password replaced by ***).
   const std::string& name() const { return name_; }
 

@@ -45,8 +45,6 @@ double SecondsSince(SteadyClock::time_point t0) {
   return std::chrono::duration<double>(SteadyClock::now() - t0).count();
 }
 
-std::string FrameName(int64_t index) { return absl::StrFormat("%06d", index); }
-
 // A source that gave no frame at all: past its end with --start (saying how many it has), or
 // empty.
 absl::Status NoFrames(const FrameSource& source, int64_t start) {
@@ -595,7 +593,9 @@ int RunVideo(const VideoFlags& f) {
     return std::optional<FrameToSend>(std::move(s));
   };
   FrameOutputs& out = **outputs;
-  Consumer consume = [&](const DepthResult& r) { return out.Write(r, FrameName(r.index)); };
+  Consumer consume = [&](const DepthResult& r) {
+    return out.Write(r, (*source)->FrameName(r.index));
+  };
   ProgressReporter progress("video", frames.expected());
   SessionOptions session = f.backend.Session();
   session.request.stabilize = f.stabilize.Options();
@@ -1023,8 +1023,10 @@ int RunStereo(const StereoFlags& f) {
   };
   std::vector<MetricsRow> rows;
   FrameOutputs& out = **outputs;
+  const FrameSource& named_by = *pairs->sources().front();  // the left side's numbers
   Consumer consume = [&](const DepthResult& r) -> absl::Status {
-    if (absl::Status st = out.Write(r, FrameName(r.index)); !st.ok()) return st;
+    const std::string name = named_by.FrameName(r.index);
+    if (absl::Status st = out.Write(r, name); !st.ok()) return st;
     if (!reference) return absl::OkStatus();
     absl::StatusOr<cv::Mat> ref = absl::UnknownError("");
     {
@@ -1034,8 +1036,7 @@ int RunStereo(const StereoFlags& f) {
       references.erase(r.index);
     }
     if (!ref.ok()) return ref.status();
-    if (absl::Status st = WriteDepthFile(absl::StrCat(dir, "/reference/", FrameName(r.index),
-                                                      ".exr"),
+    if (absl::Status st = WriteDepthFile(absl::StrCat(dir, "/reference/", name, ".exr"),
                                          *ref, DepthFileFormat::kExr);
         !st.ok()) {
       return st;
