@@ -125,6 +125,21 @@ std::vector<float> VideoStabilizer::StabilizeCenters(
   return StabilizeCentersOnGrey(raw, domains, grey, timestamp_us, report);
 }
 
+// TRAP: a gap was any step over max_gap_us, and a stream whose frames are meant to be far apart
+// (every 15th frame of a 10 fps video: --stride; the newest of a live camera each time a slow
+// network is ready: --skip-to-latest; a time-lapse) reset at every frame, so that
+// stabilisation did nothing at all. A gap is a step that is also far longer than the stream's
+// usual one (the median of its recent steps); the first step sets the usual one.
+bool VideoStabilizer::IsGap(int64_t timestamp_us) const {
+  if (options_.max_gap_us <= 0 || timestamp_us <= 0 || last_timestamp_us_ <= 0) return false;
+  if (recent_steps_us_.empty()) return false;
+  const int64_t step = std::llabs(timestamp_us - last_timestamp_us_);
+  std::vector<int64_t> steps(recent_steps_us_.begin(), recent_steps_us_.end());
+  std::nth_element(steps.begin(), steps.begin() + steps.size() / 2, steps.end());
+  const double usual = static_cast<double>(steps[steps.size() / 2]);
+  return step > options_.max_gap_us && step > kGapStepFactor * usual;
+}
+
 std::vector<float> VideoStabilizer::StabilizeCentersOnGrey(
     const std::vector<float>& raw, const std::vector<float>& domains, const cv::Mat& grey,
     int64_t timestamp_us, StabilizerReport* report) {
@@ -142,8 +157,7 @@ std::vector<float> VideoStabilizer::StabilizeCentersOnGrey(
   const auto& o = options_;
   if (!have_state_ || log_centers_.size() != raw.size()) {
     reason = "first frame";
-  } else if (o.max_gap_us > 0 && timestamp_us > 0 && last_timestamp_us_ > 0 &&
-             std::llabs(timestamp_us - last_timestamp_us_) > o.max_gap_us) {
+  } else if (IsGap(timestamp_us)) {
     reason = "gap";
   } else if (o.max_domain_divergence > 0 && domains.size() == last_domains_.size() &&
              JensenShannon(domains, last_domains_) > o.max_domain_divergence) {
@@ -172,6 +186,10 @@ std::vector<float> VideoStabilizer::StabilizeCentersOnGrey(
   last_domains_ = domains;
   last_raw_median_ = r.raw_median_m;
   last_histogram_ = histogram;
+  if (timestamp_us > 0 && last_timestamp_us_ > 0) {
+    recent_steps_us_.push_back(std::llabs(timestamp_us - last_timestamp_us_));
+    if (recent_steps_us_.size() > kRecentSteps) recent_steps_us_.pop_front();
+  }
   last_timestamp_us_ = timestamp_us;
 
   pending_.push_back(std::move(frame));

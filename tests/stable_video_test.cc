@@ -323,6 +323,27 @@ TEST(StableVideo, VideoCommandInProcessAndThroughAServerAgree) {
   EXPECT_GT(differing, 0);
 }
 
+// Every 15th frame of a 10 fps video is 1.5 s from the last: each one reset ("gap").
+TEST(StableVideo, AStrideIsNotAGap) {
+  REQUIRE_VIDEOS();
+  const std::string dir = testing::MakeTempDir("stable_stride");
+  std::string out;
+  ASSERT_EQ(testing::RunCommand(Cli() + " video " + kVideo +
+                                    " --fx 700 --fy 700 --stride 15 --max-frames 5 --stabilize"
+                                    " --random-weights " + kWeights + " --frames-csv " + dir +
+                                    "/f.csv --out " + dir + " 2>&1",
+                                &out),
+            0)
+      << out;
+  auto csv = ReadCsv(dir + "/f.csv");
+  ASSERT_EQ(csv.size(), 6u);
+  const int reset = Column(csv[0], "reset"), why = Column(csv[0], "reset_reason");
+  ASSERT_GE(why, 0);
+  for (size_t i = 1; i < csv.size(); ++i) {
+    EXPECT_EQ(csv[i][reset], i == 1 ? "1" : "0") << i << ": " << csv[i][why];
+  }
+}
+
 TEST(StableVideo, BadStabilizeFlagsGiveOneLineAndExitCode2) {
   REQUIRE_VIDEOS();
   const std::string dir = testing::MakeTempDir("stable_flags");

@@ -135,6 +135,31 @@ TEST(VideoStabilizer, CutsAndGapsResetAndTheFrameAfterIsTheRawOne) {
   EXPECT_NE(used5, Scaled(BaseCenters(), 2.5));
 }
 
+// Frames meant to be far apart (--stride 15 at 10 fps: 1.5 s; the newest frame of a live camera
+// whenever a slow network is ready) are not gaps: every one of them reset, and stabilisation
+// did nothing. A step far longer than the stream's usual one still is.
+TEST(VideoStabilizer, FramesMeantToBeFarApartAreNotGapsButAPauseIs) {
+  VideoStabilizer s(StabilizerOptions{});
+  const cv::Mat img = StaticImage();
+  int64_t ts = 1'000'000;
+  StabilizerReport r;
+  for (int t = 0; t < 10; ++t) {
+    s.StabilizeCenters(Scaled(BaseCenters(), 1.0 + 0.01 * (t % 2)), kDomains, img,
+                       ts += 1'500'000 + 100'000 * (t % 3), &r);  // 1.5 to 1.7 s apart
+    EXPECT_EQ(r.reset, t == 0) << t << ": " << r.reset_reason;
+  }
+  EXPECT_TRUE(r.scale_applied);
+  s.StabilizeCenters(BaseCenters(), kDomains, img, ts += 7'000'000, &r);  // over 4x the usual
+  EXPECT_TRUE(r.reset);
+  EXPECT_EQ(r.reset_reason, "gap");
+  // Under max_gap_us, a step 4x the usual one is not a gap (a 30 fps stream dropping frames).
+  VideoStabilizer fast(StabilizerOptions{});
+  ts = 1'000'000;
+  for (int t = 0; t < 5; ++t) fast.StabilizeCenters(BaseCenters(), kDomains, img, ts += 33'000, &r);
+  fast.StabilizeCenters(BaseCenters(), kDomains, img, ts += 500'000, &r);
+  EXPECT_FALSE(r.reset) << r.reset_reason;
+}
+
 TEST(VideoStabilizer, StaticPixelsAreFilteredAndMovingOnesPassThrough) {
   VideoStabilizer s(StabilizerOptions{});
   std::mt19937 rng(5);

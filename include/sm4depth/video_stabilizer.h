@@ -13,7 +13,8 @@
 //    and a moving camera pass through unfiltered.
 // A scene cut or gap resets both (the frame is then passed through as it came): a jump of the
 // range-domain distribution (Jensen-Shannon divergence), of the raw centres' median (|log
-// ratio|), of the image's grey histogram (Hellinger distance), or of the timestamp.
+// ratio|), of the image's grey histogram (Hellinger distance), or of the timestamp (a step far
+// longer than the stream's usual one).
 // Frames must be given in stream order; one object per stream; not thread-safe. Every
 // StabilizeCenters (or StabilizeCentersOnGrey) is followed by one FilterDepth (or
 // AbandonPending), and several frames may be in between the two steps (a batch holding more
@@ -43,7 +44,10 @@ struct StabilizerOptions {
   double max_domain_divergence = 0.15;  // Jensen-Shannon divergence, nats (at most ln 2)
   double max_median_jump = 0.5;         // |ln(median_t / median_{t-1})| of the raw centres
   double max_histogram_distance = 0.3;  // Hellinger distance of 32-bin grey histograms
-  int64_t max_gap_us = 1'000'000;       // timestamp gap (timestamps <= 0: not checked)
+  // A timestamp step over this and over 4x the stream's usual step (the median of its last 8;
+  // the first step is never a gap), so that frames meant to be far apart (a stride, the
+  // newest frame of a live camera, a time-lapse) are not. Timestamps <= 0: not checked.
+  int64_t max_gap_us = 1'000'000;
 };
 
 struct StabilizerReport {
@@ -102,6 +106,10 @@ class VideoStabilizer {
   double last_raw_median_ = 0;
   std::optional<std::array<double, kHistogramBins>> last_histogram_;  // sums to 1
   int64_t last_timestamp_us_ = 0;
+  static constexpr size_t kRecentSteps = 8;
+  static constexpr double kGapStepFactor = 4;
+  std::deque<int64_t> recent_steps_us_;  // the last steps between timestamps (both > 0)
+  bool IsGap(int64_t timestamp_us) const;
   cv::Mat last_grey_;   // CV_32F, 0..255, at the image's own size
   cv::Mat last_depth_;  // the previous stabilised depth (when have_last_depth_)
   bool have_last_depth_ = false;
