@@ -62,7 +62,7 @@ constexpr ParamSpec kParams[] = {
     {"stabilize", F0R_PARAM_BOOL,
      "stable video depth (default off, or $SM4DEPTH_FREI0R_STABILIZE): the scene scale and "
      "static pixels smoothed over the frames this instance renders, in order; reset at a cut "
-     "or a jump of over 1 s"},
+     "or a jump of over 1 s (and 4x the usual step)"},
 };
 constexpr int kParamCount = sizeof(kParams) / sizeof(kParams[0]);
 
