@@ -162,7 +162,7 @@ TEST(CliErrors, EveryBadArgumentOrInputIsOneLineAndExitCodeTwo) {
   ExpectBadInput("infer --checkpoint " + Tmp() + "/junk.pth" + img + " --fx 1000 --fy 1000" + out,
                  "not a checkpoint");
   ExpectBadInput("infer --random-weights tiny --image /etc/hostname --fx 1000 --fy 1000" + out,
-                 "neither JPEG nor PNG");
+                 "neither JPEG nor PNG, and FFmpeg cannot decode it");
   ExpectBadInput("infer --random-weights tiny --image " + Tmp() + "/none.png --fx 9 --fy 9" + out,
                  "cannot read image");
   ExpectBadInput("infer --random-weights tiny --image " + Tmp() + " --fx 9 --fy 9" + out,

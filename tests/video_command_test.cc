@@ -16,6 +16,7 @@
 #include <unistd.h>
 
 #include <regex>
+#include <sstream>
 #include <thread>
 
 #include <opencv2/core.hpp>
@@ -1021,6 +1022,69 @@ TEST(ImageCommand, TheClientTakesTheServersMessageLimitAndOneGivenHolds) {
   r = RunCli("image " + dir + "/photo.png --fx 3000 --fy 3000 --max-message-bytes 268435456 "
              "--random-weights tiny --out " + dir + "/x --depth-exr");
   EXPECT_EQ(r.code, 2) << "a client flag: " << r.output;
+}
+
+// WebP, TIFF, BMP stills were refused by image ("neither JPEG nor PNG") while video read them
+// through FFmpeg; now image reads them as video does, the same pixels give the same depth as a
+// PNG, and a TIFF sequence runs too. A broken one, or a video, fails alone in one line.
+TEST(ImageCommand, OtherFormatsFFmpegReadsGiveThePngsDepth) {
+  const std::string dir = testing::MakeTempDir("image-formats");
+  cv::Mat img(120, 160, CV_8UC3);
+  cv::randu(img, 0, 255);
+  ASSERT_TRUE(cv::imwrite(dir + "/a.png", img));
+  ASSERT_TRUE(cv::imwrite(dir + "/b.tiff", img));
+  ASSERT_TRUE(cv::imwrite(dir + "/c.webp", img, {cv::IMWRITE_WEBP_QUALITY, 101}));
+  ASSERT_TRUE(cv::imwrite(dir + "/d.bmp", img));
+  Result r = RunCli("image " + dir + "/a.png " + dir + "/b.tiff " + dir + "/c.webp " + dir +
+                    "/d.bmp --fx 150 --fy 150 --random-weights tiny --out " + dir +
+                    "/o --depth-exr");
+  ASSERT_EQ(r.code, 0) << r.output;
+  auto png = ReadDepthFile(dir + "/o/depth/a.exr");
+  ASSERT_TRUE(png.ok()) << png.status();
+  for (const char* name : {"b", "c", "d"}) {
+    auto other = ReadDepthFile(dir + "/o/depth/" + name + ".exr");
+    ASSERT_TRUE(other.ok()) << name << ": " << other.status();
+    EXPECT_EQ(cv::norm(*other, *png, cv::NORM_INF), 0.0) << name;
+  }
+  // A truncated BMP (OpenCV's own decoder printed a line of its own for it), a video.
+  const std::string bmp = testing::ReadFileBytes(dir + "/d.bmp");
+  testing::WriteFileBytes(dir + "/cut.bmp", bmp.substr(0, bmp.size() / 3));
+  REQUIRE_VTEST();
+  r = RunCli("image " + dir + "/cut.bmp " + kVideo + " " + dir + "/a.png --fx 150 --fy 150 " +
+             "--random-weights tiny --out " + dir + "/bad --depth-exr");
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("\nsm4depth: " + dir + "/cut.bmp: neither JPEG nor PNG, and FFmpeg "
+                          "cannot decode it (unknown format, corrupt or truncated; first bytes: "
+                          "424d"),
+            std::string::npos)
+      << r.output;
+  EXPECT_NE(r.output.find("\nsm4depth: " + kVideo + ": a video or animation, not a still (give "
+                          "it to sm4depth video)\n"),
+            std::string::npos)
+      << r.output;
+  // Every line is this program's: none from a decoder.
+  std::stringstream lines(r.output);
+  for (std::string line; std::getline(lines, line);) {
+    EXPECT_TRUE(absl::StartsWith(line, "sm4depth") || absl::StartsWith(line, "image:") ||
+                absl::StartsWith(line, "wrote "))
+        << line;
+  }
+  EXPECT_EQ(List(dir + "/bad/depth"), (std::vector<std::string>{"a.exr"}));
+  // A still given to video is named once ("cut.jpg: cut.jpg: truncated JPEG" before).
+  testing::WriteFileBytes(dir + "/cut.jpg", "\xff\xd8\xff\xe0 not much more");
+  r = RunCli("video " + dir + "/cut.jpg --fx 150 --fy 150 --random-weights tiny --out " + dir +
+             "/cut --depth-exr");
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("sm4depth: " + dir + "/cut.jpg: corrupt"), std::string::npos)
+      << r.output;
+  EXPECT_EQ(r.output.find(dir + "/cut.jpg: " + dir + "/cut.jpg"), std::string::npos) << r.output;
+  ASSERT_TRUE(cv::imwrite(dir + "/s1.tiff", img));
+  r = RunCli("video " + dir + "/s%d.tiff --fx 150 --fy 150 --random-weights tiny --out " + dir +
+             "/seq --depth-exr");
+  ASSERT_EQ(r.code, 0) << r.output;
+  auto seq = ReadDepthFile(dir + "/seq/depth/000001.exr");
+  ASSERT_TRUE(seq.ok()) << seq.status();
+  EXPECT_EQ(cv::norm(*seq, *png, cv::NORM_INF), 0.0);
 }
 
 TEST(ImageCommand, StillsNamedByTheirStemAndABadOneFailsAlone) {

@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <fstream>
 #include <vector>
 
 #include <opencv2/core.hpp>
@@ -12,6 +13,7 @@
 #include <opencv2/videoio.hpp>
 
 #include "absl/strings/ascii.h"
+#include "absl/strings/escaping.h"
 #include "absl/strings/match.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
@@ -331,11 +333,9 @@ class ImageSource : public FrameSource {
 
   absl::StatusOr<std::optional<SourceFrame>> Read() override {
     if (next_ >= static_cast<int64_t>(paths_.size())) return std::optional<SourceFrame>();
-    auto image = ReadImageFile(paths_[next_], kDefaultMaxFramePixels);
-    if (!image.ok()) {
-      return absl::Status(image.status().code(),
-                          absl::StrCat(paths_[next_], ": ", image.status().message()));
-    }
+    // Its messages name the file (it was named twice: "a.jpg: a.jpg: truncated JPEG").
+    auto image = ReadStill(paths_[next_], kDefaultMaxFramePixels);
+    if (!image.ok()) return image.status();
     SourceFrame f;
     f.image = std::move(*image);
     f.index = next_++;
@@ -359,6 +359,47 @@ class ImageSource : public FrameSource {
 };
 
 }  // namespace
+
+absl::StatusOr<cv::Mat> ReadStill(const std::string& path, int64_t max_pixels) {
+  std::string head(8, '\0');
+  {
+    std::ifstream in(path, std::ios::binary);
+    in.read(head.data(), static_cast<std::streamsize>(head.size()));
+    head.resize(in ? head.size() : static_cast<size_t>(std::max<std::streamsize>(in.gcount(), 0)));
+  }
+  // JPEG and PNG (and what cannot be read at all, for its message): the one decode path.
+  if (head.empty() || SniffImageCodec(head) != ImageCodec::kUnknown) {
+    return ReadImageFile(path, max_pixels);
+  }
+  // Another format: FFmpeg's decoders, as `video` reads such a still (OpenCV's imread printed
+  // its own lines on stderr for a truncated BMP, PPM, JPEG 2000 or HDR, and wrote temporary
+  // files for some formats). Exact for formats that store RGB (BMP, PPM, lossless WebP,
+  // RGB TIFF); those that store YCbCr (lossy WebP, some TIFF) go through FFmpeg's conversion.
+  cv::VideoCapture cap;
+  cv::Mat image, second;
+  bool read = false, more = false;
+  try {
+    read = cap.open(path, cv::CAP_FFMPEG) && cap.read(image) && !image.empty();
+    more = read && cap.read(second);
+  } catch (const cv::Exception&) {
+    read = false;
+  }
+  if (!read) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        path, ": neither JPEG nor PNG, and FFmpeg cannot decode it (unknown format, corrupt or "
+        "truncated; first bytes: ", absl::BytesToHexString(head), ")"));
+  }
+  if (more) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(path, ": a video or animation, not a still (give it to sm4depth video)"));
+  }
+  if (static_cast<int64_t>(image.total()) > max_pixels) {
+    return absl::ResourceExhaustedError(absl::StrCat(path, ": ", image.cols, "x", image.rows,
+                                                     " = ", image.total(), " pixels, over the ",
+                                                     max_pixels, "-pixel limit"));
+  }
+  return image;
+}
 
 std::string FrameSource::FrameName(int64_t index) const {
   return absl::StrFormat("%06d", index);

@@ -1,7 +1,8 @@
 // Where the streaming commands read frames: video files (anything OpenCV's FFmpeg backend
 // opens), network streams (a URL FFmpeg opens: rtsp://, http://, tcp://, udp://, srt://...),
-// cameras (a device index), still images (JPEG/PNG, through the project's one decode path) and
-// image sequences (a printf pattern such as left%02d.jpg).
+// cameras (a device index), still images (ReadStill: JPEG/PNG through the project's one decode
+// path, other formats through FFmpeg) and image sequences (a printf pattern such as
+// left%02d.jpg or %04d.tif).
 #ifndef SM4DEPTH_CLIENT_CLI_FRAME_SOURCE_H_
 #define SM4DEPTH_CLIENT_CLI_FRAME_SOURCE_H_
 
@@ -67,6 +68,13 @@ class FrameSource {
  protected:
   std::string name_;
 };
+
+// One still image: JPEG and PNG through the project's one decode path (ReadImageFile, as a
+// server decodes them), any other image format FFmpeg reads (WebP, TIFF, BMP, PPM, JPEG 2000,
+// ...) through FFmpeg, as `video` reads it. 8-bit BGR, as stored (no EXIF orientation).
+// Messages name the file. InvalidArgument: unreadable, corrupt, a video or animation;
+// ResourceExhausted: over max_pixels; NotFound: no such file.
+absl::StatusOr<cv::Mat> ReadStill(const std::string& path, int64_t max_pixels);
 
 // --start, --stride, --max-frames over a source: the first frame is source frame `start`, then
 // every stride-th; at most max_frames of them (-1: all).

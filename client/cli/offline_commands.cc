@@ -22,6 +22,7 @@
 #include "depth_outputs.h"
 #include "exit_codes.h"
 #include "flag_checks.h"
+#include "frame_source.h"
 #include "json_output.h"
 #include "weights_flags.h"
 #include "sm4depth/atomic_file.h"
@@ -109,7 +110,7 @@ int RunInfer(const InferFlags& f) {
   }
 
   auto t0 = std::chrono::steady_clock::now();
-  auto image = ReadImageFile(f.image, f.max_frame_pixels);
+  auto image = ReadStill(f.image, f.max_frame_pixels);
   if (!image.ok()) return Fail(image.status());
   const double decode_s = SecondsSince(t0);
 
@@ -244,7 +245,9 @@ std::function<int()> AddInferCommand(CLI::App& app) {
   CLI::App* cmd = app.add_subcommand(
       "infer", "run the network on one image, offline (no server), and write its depth map");
   flags->weights.Add(cmd);
-  cmd->add_option("--image", flags->image, "input image (JPEG or PNG)")->required();
+  cmd->add_option("--image", flags->image,
+                  "input image: JPEG, PNG, or another format FFmpeg reads (WebP, TIFF, BMP, ...)")
+      ->required();
   cmd->add_option("--fx", flags->fx, "focal length in pixels of the image")->required();
   cmd->add_option("--fy", flags->fy, "focal length in pixels of the image")->required();
   auto* cx = cmd->add_option("--cx", flags->cx, "principal point x in pixels (default: centre)");

@@ -687,7 +687,7 @@ int RunImage(const ImageFlags& f) {
       const size_t i = at++;
       // A bad image fails alone: reported, and the others go on.
       absl::Status bad;
-      auto image = ReadImageFile(f.images[i], kDefaultMaxFramePixels);
+      auto image = ReadStill(f.images[i], kDefaultMaxFramePixels);
       std::optional<ResolvedCamera> camera;
       if (!image.ok()) {
         bad = image.status();
@@ -697,7 +697,7 @@ int RunImage(const ImageFlags& f) {
         camera = std::move(*c);
       }
       if (!bad.ok()) {
-        // ReadImageFile's messages name the file; the camera's do not.
+        // ReadStill's messages name the file; the camera's do not.
         if (image.ok()) {
           bad = absl::Status(bad.code(), absl::StrCat(f.images[i], ": ", bad.message()));
         }
@@ -1104,7 +1104,9 @@ std::function<int()> AddImageCommand(CLI::App& app) {
   auto f = std::make_shared<ImageFlags>();
   CLI::App* cmd =
       app.add_subcommand("image", "metric depth for many still images through one session");
-  cmd->add_option("IMG", f->images, "JPEG or PNG images")->required();
+  cmd->add_option("IMG", f->images,
+                  "images: JPEG, PNG, or another format FFmpeg reads (WebP, TIFF, BMP, ...)")
+      ->required();
   f->intrinsics.Add(cmd);
   f->outputs.Add(cmd, /*with_preview=*/false);
   f->backend.Add(cmd);
