@@ -58,6 +58,19 @@ TEST(Progress, ALogShowsTheFinalLineWhenItDiffersFromTheLastOneWritten) {
   EXPECT_TRUE(absl::StrContains(again.Text(), "stereo: 4/5 frames")) << again.Text();
 }
 
+TEST(Progress, InputsThatCouldNotBeSentCountAsDoneAndFailedButNotInTheRate) {
+  CapturedStderr err;
+  ProgressReporter progress("image", 4, std::chrono::milliseconds(0));
+  progress.Print("sm4depth: b.png: corrupt");
+  progress.CountUnsent(1);
+  progress.Update(3, 0);
+  progress.Finish(3, 0);
+  const std::string text = err.Text();
+  EXPECT_TRUE(absl::StartsWith(text, "sm4depth: b.png: corrupt\n")) << text;
+  EXPECT_TRUE(absl::StrContains(text, "image: 4/4 frames, ")) << text;
+  EXPECT_TRUE(absl::StrContains(text, ", 1 failed, ")) << text;
+}
+
 TEST(Progress, NothingIsWrittenForAStreamThatGaveNoFrame) {
   CapturedStderr err;
   ProgressReporter progress("video", -1, std::chrono::milliseconds(0));

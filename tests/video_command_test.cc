@@ -794,6 +794,37 @@ TEST(VideoCommand, ProgressIsABarOnATerminalAndPlainLinesOtherwise) {
   EXPECT_NE(plain.find("video: 8/8 frames"), std::string::npos) << plain;
 }
 
+// On a terminal a still that cannot be read was reported at the end of the bar's line
+// ("... 0:00 elapsedsm4depth: b.png: ..."), and the bar stopped short of its total.
+TEST(ImageCommand, ABadStillsLineClearsTheBarFirstAndTheBarCountsIt) {
+  if (RunCommand("command -v script", nullptr) != 0) GTEST_SKIP() << "no script(1) for a tty";
+  const std::string dir = testing::MakeTempDir("image-progress");
+  std::string args;
+  for (int i = 0; i < 8; ++i) {  // the bar is drawn by the time the bad one is read
+    const std::string path = dir + "/" + std::to_string(i) + ".png";
+    if (i == 6) {
+      testing::WriteFileBytes(path, "junk");
+    } else {
+      ASSERT_TRUE(cv::imwrite(path, cv::Mat(60, 80, CV_8UC3, cv::Scalar(i, 50, 90))));
+    }
+    args += " " + path;
+  }
+  std::string tty;
+  EXPECT_EQ(RunCommand("script -qec '" + testing::BinaryDir() + "/sm4depth image" + args +
+                           " --fx 80 --fy 80 --window 1 --random-weights tiny --out " + dir +
+                           "/o --depth-exr' /dev/null",
+                       &tty),
+            2)
+      << tty;
+  const std::string bad = "sm4depth: " + dir + "/6.png: neither JPEG nor PNG";
+  const size_t at = tty.find(bad);
+  ASSERT_NE(at, std::string::npos) << tty;
+  EXPECT_TRUE(at == 0 || tty[at - 1] == '\n' || absl::EndsWith(tty.substr(0, at), "\r\033[K"))
+      << "the line starts a line of its own: " << tty;
+  EXPECT_NE(tty.find("] image: 8/8 frames, "), std::string::npos) << tty;
+  EXPECT_NE(tty.find(", 1 failed, "), std::string::npos) << tty;
+}
+
 TEST(VideoCommand, SigintFinishesTheFramesInFlightAndClosesEveryFile) {
   REQUIRE_VTEST();
   const std::string dir = testing::MakeTempDir("video-sigint");
@@ -1085,6 +1116,43 @@ TEST(ImageCommand, OtherFormatsFFmpegReadsGiveThePngsDepth) {
   auto seq = ReadDepthFile(dir + "/seq/depth/000001.exr");
   ASSERT_TRUE(seq.ok()) << seq.status();
   EXPECT_EQ(cv::norm(*seq, *png, cv::NORM_INF), 0.0);
+}
+
+// A directory stands for the images in it, by name; it was refused ("Is a directory").
+TEST(ImageCommand, ADirectoryStandsForTheImagesInIt) {
+  const std::string dir = testing::MakeTempDir("image-dir");
+  ASSERT_EQ(::mkdir((dir + "/photos").c_str(), 0755), 0);
+  ASSERT_EQ(::mkdir((dir + "/photos/sub").c_str(), 0755), 0);
+  ASSERT_EQ(::mkdir((dir + "/empty").c_str(), 0755), 0);
+  const cv::Mat img(60, 80, CV_8UC3, cv::Scalar(10, 120, 200));
+  for (const char* name : {"b.JPG", "a.png", "c.tiff", "sub/d.png", ".hidden.png"}) {
+    ASSERT_TRUE(cv::imwrite(dir + "/photos/" + name, img)) << name;
+  }
+  testing::WriteFileBytes(dir + "/photos/notes.txt", "not an image");
+  testing::WriteFileBytes(dir + "/empty/notes.txt", "not an image");
+  Result r = RunCli("image " + dir + "/photos/ " + dir + "/sub.png --fx 80 --fy 80 "
+                    "--random-weights tiny --out " + dir + "/o --depth-exr --frames-csv " + dir +
+                    "/f.csv");
+  EXPECT_EQ(r.code, 2) << "sub.png does not exist: " << r.output;
+  ASSERT_TRUE(cv::imwrite(dir + "/sub.png", img));
+  r = RunCli("image " + dir + "/photos/ " + dir + "/sub.png --fx 80 --fy 80 "
+             "--random-weights tiny --out " + dir + "/o --depth-exr --frames-csv " + dir +
+             "/f.csv");
+  ASSERT_EQ(r.code, 0) << r.output;
+  EXPECT_EQ(List(dir + "/o/depth"),
+            (std::vector<std::string>{"a.exr", "b.exr", "c.exr", "sub.exr"}));
+  auto csv = ReadCsv(dir + "/f.csv");
+  ASSERT_EQ(csv.size(), 5u);
+  EXPECT_EQ(csv[1][1], "a");
+  EXPECT_EQ(csv[2][1], "b");
+  EXPECT_EQ(csv[3][1], "c");
+  EXPECT_EQ(csv[4][1], "sub");
+  r = RunCli("image " + dir + "/empty --fx 80 --fy 80 --random-weights tiny --out " + dir +
+             "/e --depth-exr");
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("sm4depth: " + dir + "/empty is a directory without images in it"),
+            std::string::npos)
+      << r.output;
 }
 
 TEST(ImageCommand, StillsNamedByTheirStemAndABadOneFailsAlone) {

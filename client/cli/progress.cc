@@ -28,6 +28,8 @@ ProgressReporter::ProgressReporter(std::string what, int64_t total,
 std::string ProgressReporter::Line(int64_t done, int64_t failed, double seconds,
                                    bool finished) const {
   const double fps = seconds > 0 ? done / seconds : 0;
+  done += unsent_;
+  failed += unsent_;
   std::string counts = total_ > 0 ? absl::StrCat(done, "/", total_) : absl::StrCat(done);
   std::string s = absl::StrFormat("%s: %s frames, %.2f fps", what_, counts, fps);
   if (failed > 0) absl::StrAppend(&s, ", ", failed, " failed");
@@ -55,9 +57,21 @@ void ProgressReporter::Update(int64_t done, int64_t failed) {
     drawn_ = true;
   } else {
     std::cerr << Line(done, failed, seconds) << "\n";
-    logged_done_ = done;
-    logged_failed_ = failed;
+    logged_done_ = done + unsent_;
+    logged_failed_ = failed + unsent_;
   }
+}
+
+void ProgressReporter::Print(const std::string& line) {
+  std::lock_guard<std::mutex> lock(mu_);
+  if (tty_ && drawn_) std::cerr << "\r\033[K";
+  std::cerr << line << "\n" << std::flush;
+  drawn_ = false;
+}
+
+void ProgressReporter::CountUnsent(int64_t n) {
+  std::lock_guard<std::mutex> lock(mu_);
+  unsent_ += n;
 }
 
 void ProgressReporter::Finish(int64_t done, int64_t failed) {
@@ -66,7 +80,8 @@ void ProgressReporter::Finish(int64_t done, int64_t failed) {
       std::chrono::duration<double>(std::chrono::steady_clock::now() - start_).count();
   if (tty_) {
     std::cerr << "\r\033[K" << Line(done, failed, seconds, /*finished=*/true) << "\n";
-  } else if (done > 0 && (done != logged_done_ || failed != logged_failed_)) {
+  } else if (done + unsent_ > 0 &&
+             (done + unsent_ != logged_done_ || failed + unsent_ != logged_failed_)) {
     std::cerr << Line(done, failed, seconds, /*finished=*/true) << "\n";
   }
 }

@@ -17,6 +17,12 @@ class ProgressReporter {
   ProgressReporter(std::string what, int64_t total,
                    std::chrono::milliseconds log_period = std::chrono::milliseconds(5000));
   void Update(int64_t done, int64_t failed);
+  // A line for stderr while the run goes on: on a terminal the bar is cleared first (the line
+  // was glued to the end of the bar) and drawn again at the next update.
+  void Print(const std::string& line);
+  // Inputs that failed before they could be sent (a still that cannot be read): counted as
+  // done and failed, so that the bar reaches its total, but not in the rate.
+  void CountUnsent(int64_t n);
   // The final state (a newline after the bar).
   void Finish(int64_t done, int64_t failed);
 
@@ -32,6 +38,7 @@ class ProgressReporter {
   std::chrono::steady_clock::time_point last_;
   std::mutex mu_;
   bool drawn_ = false;
+  int64_t unsent_ = 0;  // under mu_
   // The counts of the last plain line written: Finish does not repeat it (a log would show the
   // final line twice when the last update came with the last frame).
   int64_t logged_done_ = -1;

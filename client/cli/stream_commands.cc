@@ -4,6 +4,7 @@
 #include <chrono>
 #include <cmath>
 #include <condition_variable>
+#include <filesystem>
 #include <iostream>
 #include <limits>
 #include <map>
@@ -22,6 +23,7 @@
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_replace.h"
+#include "absl/strings/strip.h"
 #include "backend_flags.h"
 #include "depth_outputs.h"
 #include "exit_codes.h"
@@ -625,7 +627,45 @@ std::string Stem(const std::string& path) {
   return dot == std::string::npos || dot == 0 ? name : name.substr(0, dot);
 }
 
-int RunImage(const ImageFlags& f) {
+// A directory stands for the images in it (not in its subdirectories), by name: the files
+// with an image extension, hidden ones left out. It was refused ("Is a directory").
+absl::StatusOr<std::vector<std::string>> ExpandDirectories(const std::vector<std::string>& args) {
+  static const std::set<std::string> kImageExtensions = {
+      ".jpg", ".jpeg", ".png", ".webp", ".tif", ".tiff", ".bmp", ".ppm", ".pgm", ".pnm", ".jp2"};
+  std::vector<std::string> paths;
+  for (const std::string& arg : args) {
+    std::error_code ec;
+    if (!std::filesystem::is_directory(arg, ec)) {
+      paths.push_back(arg);
+      continue;
+    }
+    std::vector<std::string> found;
+    for (std::filesystem::directory_iterator it(arg, ec), end; !ec && it != end; it.increment(ec)) {
+      const std::filesystem::path& p = it->path();
+      const std::string name = p.filename().string();
+      std::error_code file_ec;
+      if (name.empty() || name[0] == '.' || !std::filesystem::is_regular_file(p, file_ec)) continue;
+      if (kImageExtensions.count(absl::AsciiStrToLower(p.extension().string())) == 0) continue;
+      found.push_back(absl::StrCat(absl::StripSuffix(arg, "/"), "/", name));
+    }
+    if (ec) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("cannot list the images in ", arg, ": ", ec.message()));
+    }
+    if (found.empty()) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          arg, " is a directory without images in it (.jpg, .png, .webp, .tif, .bmp, ...)"));
+    }
+    std::sort(found.begin(), found.end());
+    paths.insert(paths.end(), found.begin(), found.end());
+  }
+  return paths;
+}
+
+int RunImage(ImageFlags f) {
+  auto expanded = ExpandDirectories(f.images);
+  if (!expanded.ok()) return Fail(expanded.status());
+  f.images = std::move(*expanded);
   std::vector<FileFlag> inputs = {{"the calibration (--calib)", f.intrinsics.calib}};
   for (const std::string& image : f.images) inputs.push_back({"an input image", image});
   if (absl::Status st = f.outputs.Validate(InputFiles(std::move(inputs), f.backend)); !st.ok()) {
@@ -660,8 +700,10 @@ int RunImage(const ImageFlags& f) {
   // later one is sent), written before the first answer that comes after it.
   std::mutex unsent_mu;
   std::map<int64_t, absl::Status> unsent;
+  ProgressReporter progress("image", static_cast<int64_t>(f.images.size()));
   auto fail_alone = [&](size_t i, absl::Status bad) {
-    std::cerr << "sm4depth: " << bad.message() << "\n";
+    progress.Print(absl::StrCat("sm4depth: ", bad.message()));
+    progress.CountUnsent(1);
     std::lock_guard<std::mutex> lock(unsent_mu);
     if (bad_inputs++ == 0) first_bad = bad;
     unsent.emplace(static_cast<int64_t>(i), std::move(bad));
@@ -729,7 +771,6 @@ int RunImage(const ImageFlags& f) {
     fail_alone(i, absl::Status(why.code(), absl::StrCat(f.images[i], ": ", message)));
     return true;
   };
-  ProgressReporter progress("image", static_cast<int64_t>(f.images.size()));
   RunOutcome run = RunSession(*backend->first, f.backend.Session(), next, consume, progress,
                               nullptr, refused);
   // The rows of those after the last answer (after a failed write, the CSV is not kept).
@@ -1105,7 +1146,8 @@ std::function<int()> AddImageCommand(CLI::App& app) {
   CLI::App* cmd =
       app.add_subcommand("image", "metric depth for many still images through one session");
   cmd->add_option("IMG", f->images,
-                  "images: JPEG, PNG, or another format FFmpeg reads (WebP, TIFF, BMP, ...)")
+                  "images (JPEG, PNG, or another format FFmpeg reads: WebP, TIFF, BMP, ...), or "
+                  "directories of them")
       ->required();
   f->intrinsics.Add(cmd);
   f->outputs.Add(cmd, /*with_preview=*/false);
