@@ -946,9 +946,10 @@ TEST(StreamingCommands, BadArgumentsAndInputsGiveOneLineAndTheirExitCode) {
            "--random-weights tiny" + out,
        2, kVideo + ": --start 900 is past its end (it has 795 frames, numbered from 0)"},
       {"image /nonexistent.png --fx 5 --fy 5 --random-weights tiny" + out, 2, "cannot read"},
-      // A directory given for a file is one line, not an abort (std::ifstream opens it).
+      // A directory given for a file is one line, not an abort (std::ifstream opens it); for
+      // image it stands for the images in it, and this one has none.
       {"image " + dir + " --fx 5 --fy 5 --random-weights tiny" + out, 2,
-       "cannot read image " + dir + ": Is a directory"},
+       dir + " is a directory without images in it"},
       {v + " --calib " + dir + " --random-weights tiny" + out, 2,
        "cannot read calibration " + dir + ": Is a directory"},
       {"video 7 --fx 500 --fy 500 --random-weights tiny" + out, 2, "cannot open camera 7"},
