@@ -201,6 +201,31 @@ TEST(Health, NoServerIsExitOneInTimeAndABadAddressExitTwo) {
   EXPECT_EQ(RunCommand(Cli() + " health " + addr + " --timeout 0 2>&1", &out), 2) << out;
 }
 
+// A list is checked server by server: "a,b: SERVING" was printed when only a was.
+TEST(Health, EachServerOfAListIsCheckedAndAllMustServe) {
+  ServerProcess server({"--random-weights", kWeights, "--threads", "1"});
+  ASSERT_TRUE(server.ok()) << server.log();
+  const std::string down = "127.0.0.1:" + std::to_string(FreePort());
+  std::string out;
+  EXPECT_EQ(RunCommand(Cli() + " health " + server.address() + "," + down +
+                           " --timeout 1 2>&1",
+                       &out),
+            1)
+      << out;
+  EXPECT_NE(out.find(server.address() + ": SERVING\n"), std::string::npos) << out;
+  EXPECT_NE(out.find("sm4depth: no sm4depth-server at " + down + " was reachable"),
+            std::string::npos)
+      << out;
+  EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 2) << out;
+  out.clear();
+  EXPECT_EQ(RunCommand(Cli() + " health " + server.address() + "," + server.address() +
+                           " 2>&1",
+                       &out),
+            0)
+      << out;
+  EXPECT_EQ(out, server.address() + ": SERVING\n" + server.address() + ": SERVING\n");
+}
+
 // The container image sets SM4DEPTH_LISTEN / SM4DEPTH_METRICS_LISTEN instead of flags.
 TEST(Health, TheServerListensWhereItsEnvironmentSays) {
   const int port = FreePort();
