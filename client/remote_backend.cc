@@ -32,6 +32,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
+#include "absl/strings/strip.h"
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "ordered_session.h"
 #include "sm4depth/client.h"
@@ -396,6 +397,21 @@ struct DepthClient::Shared {
     return absl::OkStatus();
   }
 
+  // The limit this client's channels take (the same both ways).
+  int64_t ChannelLimit() const {
+    return options.max_message_bytes > 0 ? options.max_message_bytes
+                                         : std::numeric_limits<int>::max();
+  }
+
+  // A server refused a frame over its limit (one of several servers that take less than the
+  // one asked): later frames are checked against it.
+  void LowerLimit(int64_t limit) {
+    std::lock_guard<std::mutex> lock(limit_mu);
+    if (limit < kMinMaxMessageBytes) return;
+    server_limit = limit_known ? std::min(server_limit, limit) : limit;
+    limit_known = true;
+  }
+
   // From a ModelInfo: the limit its server takes (0 from a server that does not say).
   void LearnLimit(const v1::ModelInfo& info) {
     const uint64_t v = info.limits().max_message_bytes();
@@ -470,6 +486,18 @@ struct DepthClient::Shared {
 
 namespace {
 
+// "Received message larger than max (SIZE vs. LIMIT)", gRPC's words (1.51) for a message over
+// the receiving side's limit.
+bool ParseOverLimit(absl::string_view message, int64_t* size, int64_t* limit) {
+  constexpr absl::string_view kPrefix = "Received message larger than max (";
+  if (!absl::ConsumePrefix(&message, kPrefix)) return false;
+  const size_t vs = message.find(" vs. ");
+  const size_t close = message.find(')');
+  if (vs == absl::string_view::npos || close == absl::string_view::npos || close < vs) return false;
+  return absl::SimpleAtoi(message.substr(0, vs), size) &&
+         absl::SimpleAtoi(message.substr(vs + 5, close - vs - 5), limit);
+}
+
 class RemoteSession final : public OrderedSession {
  public:
   RemoteSession(std::shared_ptr<DepthClient::Shared> client, SessionOptions options)
@@ -528,6 +556,9 @@ class RemoteSession final : public OrderedSession {
 
   void Drive();
   AttemptOutcome RunAttempt(Clock::time_point connect_deadline);
+  // The oldest unanswered frame whose message has `size` bytes is answered RESOURCE_EXHAUSTED:
+  // over the server's `limit`. False when none has that size.
+  bool FailOversizedFrame(int64_t size, int64_t limit);
 
   std::shared_ptr<DepthClient::Shared> client_;
   std::condition_variable cv_;  // with mu_: frames to send, closing, cancelled, reader done
@@ -577,8 +608,17 @@ void RemoteSession::Drive() {
     if (outcome.status.ok()) continue;
     last = outcome.status;
     if (!Retriable(last)) {
-      // gRPC's own words when an answer is over this client's receive limit: not a refusal by
-      // the server (one run with a larger --max-message-bytes sends such answers).
+      // gRPC's own words when a message is over the receiving side's limit: "Received message
+      // larger than max (SIZE vs. LIMIT)". From the server's limit (a client whose own limit is
+      // larger, or servers that take different limits): that frame alone fails and a new
+      // stream carries the others. The whole session failed, and every frame with it.
+      int64_t size = 0, limit = 0;
+      if (absl::IsResourceExhausted(last) && ParseOverLimit(last.message(), &size, &limit) &&
+          limit != client_->ChannelLimit() && FailOversizedFrame(size, limit)) {
+        continue;
+      }
+      // An answer over this client's receive limit: not a refusal by the server (one run with
+      // a larger --max-message-bytes sends such answers).
       if (absl::IsResourceExhausted(last) &&
           absl::StartsWith(last.message(), "Received message larger than max")) {
         Fail(absl::ResourceExhaustedError(absl::StrCat(
@@ -609,6 +649,36 @@ void RemoteSession::Drive() {
     ++stats_.reconnects;
     cv_.wait_for(lock, Backoff(client_->options.retry, failures), [&] { return EndedLocked(); });
   }
+}
+
+bool RemoteSession::FailOversizedFrame(int64_t size, int64_t limit) {
+  uint64_t sequence = 0;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = FirstUnansweredLocked();
+    while (it != slots_.end() &&
+           (it->second.result || static_cast<int64_t>(it->second.request->ByteSizeLong()) != size)) {
+      ++it;
+    }
+    if (it == slots_.end()) return false;
+    sequence = it->first;
+  }
+  const ClientOptions& o = client_->options;
+  const std::string why =
+      o.max_message_bytes > 0
+          ? absl::StrCat("this client's ", o.names.max_message_bytes, " (", o.max_message_bytes,
+                         ") is over the server's: leave it unset and the server's is used")
+          : absl::StrCat("the servers of ", o.targets, " take different --max-message-bytes: "
+                         "give them one");
+  v1::DepthResponse response;
+  response.set_frame_id(sequence);
+  response.mutable_status()->set_code(static_cast<int>(grpc::StatusCode::RESOURCE_EXHAUSTED));
+  response.mutable_status()->set_message(absl::StrCat(
+      "frame message of ", size, " bytes is over the server's ", limit,
+      "-byte message limit (send it PNG-encoded, or raise --max-message-bytes on the server; ",
+      why, ")"));
+  client_->LowerLimit(limit);
+  return Answer(sequence, std::move(response));
 }
 
 RemoteSession::AttemptOutcome RemoteSession::RunAttempt(Clock::time_point connect_deadline) {

@@ -274,6 +274,46 @@ TEST(RemoteSession, WithoutALimitOfItsOwnTheServersAdvertisedLimitHolds) {
   EXPECT_TRUE((*session)->Close().ok());
 }
 
+// A frame over the server's limit that this client sent (its own limit larger) fails alone, and
+// says whose limit it is; the frames before and after it are answered on a new stream. The
+// session failed, every frame with it, blaming this client's limit.
+TEST(RemoteSession, AFrameOverTheServersLimitFailsAloneAndTheOthersGoOn) {
+  FakeBehaviour b;
+  b.max_message_bytes = 2 << 20;
+  FakeDepthServer server(b);
+  ClientOptions o;
+  o.targets = server.address();
+  o.max_message_bytes = 64 << 20;
+  auto client = DepthClient::Create(o);
+  ASSERT_TRUE(client.ok());
+  SessionOptions so;
+  so.window = 3;
+  auto session = (*client)->OpenSession(so);
+  ASSERT_TRUE(session.ok());
+  DepthFrame big = SmallFrame(1);
+  big.image = cv::Mat(1000, 1000, CV_8UC3, cv::Scalar(1, 2, 3));  // 3 MB raw
+  ASSERT_TRUE((*session)->Send(SmallFrame(0)).ok());
+  ASSERT_TRUE((*session)->Send(big).ok());
+  ASSERT_TRUE((*session)->Send(SmallFrame(2)).ok());
+  std::vector<DepthResult> results;
+  for (int i = 0; i < 3; ++i) {
+    std::optional<DepthResult> r = (*session)->Next();
+    ASSERT_TRUE(r.has_value()) << i;
+    results.push_back(std::move(*r));
+  }
+  EXPECT_TRUE((*session)->Close().ok());
+  EXPECT_TRUE(results[0].ok()) << results[0].status;
+  EXPECT_TRUE(results[2].ok()) << results[2].status;
+  EXPECT_EQ(results[2].index, 2);
+  EXPECT_TRUE(absl::IsResourceExhausted(results[1].status)) << results[1].status;
+  EXPECT_NE(results[1].status.message().find(
+                "bytes is over the server's 2097152-byte message limit (send it PNG-encoded, or "
+                "raise --max-message-bytes on the server; this client's --max-message-bytes "
+                "(67108864) is over the server's"),
+            std::string::npos)
+      << results[1].status;
+}
+
 // Asking the server for its limit never holds up a frame that fits any server's (1 MiB), and
 // with no server to ask, a larger frame waits at most the connect timeout, once: the next one
 // is checked against the default at once rather than waiting again.
