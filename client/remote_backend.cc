@@ -849,9 +849,7 @@ absl::StatusOr<std::unique_ptr<DepthClient>> DepthClient::Create(const ClientOpt
   // 0: the server's limit, which it keeps itself (its answers are checked against it before
   // they are made); frames are checked against it in CheckRequest. The channel takes anything
   // protobuf can hold.
-  const int channel_limit = options.max_message_bytes > 0
-                                ? static_cast<int>(options.max_message_bytes)
-                                : std::numeric_limits<int>::max();
+  const int channel_limit = static_cast<int>(shared->ChannelLimit());
   args.SetMaxReceiveMessageSize(channel_limit);
   args.SetMaxSendMessageSize(channel_limit);
   args.SetInt(GRPC_ARG_KEEPALIVE_TIME_MS, options.keepalive_time_ms);
