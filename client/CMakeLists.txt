@@ -46,7 +46,12 @@ set_target_properties(sm4depth_frei0r PROPERTIES
   CXX_VISIBILITY_PRESET hidden VISIBILITY_INLINES_HIDDEN ON)
 target_include_directories(sm4depth_frei0r PRIVATE ${FREI0R_INCLUDE_DIR})
 target_link_libraries(sm4depth_frei0r PRIVATE sm4depth_embedded)
-target_link_options(sm4depth_frei0r PRIVATE -Wl,--no-undefined -Wl,--exclude-libs,ALL)
+# TRAP: -z nodelete. FFmpeg unloads and loads the plugin again (any -filter_complex, and a
+# -vf graph rebuilt at a resolution change); the second load registered the generated protobuf
+# descriptors again in the process's libprotobuf, which aborts ("File already exists in
+# database: sm4depth/v1/depth_service.proto"), losing the render. Kept loaded, it is found again.
+target_link_options(sm4depth_frei0r PRIVATE -Wl,--no-undefined -Wl,--exclude-libs,ALL
+                    -Wl,-z,nodelete)
 # The matte mapping on its own, for the tests.
 add_library(sm4depth_depth_matte STATIC frei0r/depth_matte.cc)
 target_include_directories(sm4depth_depth_matte PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/frei0r)

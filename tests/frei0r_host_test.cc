@@ -195,6 +195,55 @@ TEST(Frei0rMelt, RendersNFramesToAFile) {
   EXPECT_EQ(frames, 8) << "out=7: frames 0..7";
 }
 
+// FFmpeg unloads and loads the plugin again for -filter_complex (and for a -vf graph rebuilt
+// at a resolution change): it aborted there ("File already exists in database" from protobuf)
+// and the render was lost.
+TEST(Frei0rFFmpeg, RendersInAFilterComplexAndAcrossAResolutionChange) {
+  REQUIRE_HOST("ffmpeg");
+  const std::string dir = testing::MakeTempDir("ffmpeg-complex");
+  const std::string filter = FilterParams("", "random:tiny:11");
+  std::string out;
+  ASSERT_EQ(testing::RunCommand(Ffmpeg("-i " + kVideo + " -frames:v 2 -filter_complex '" +
+                                       filter + "' -fps_mode passthrough -pix_fmt rgba " + dir +
+                                       "/c%03d.png"),
+                                &out),
+            0)
+      << out;
+  EXPECT_EQ(Pngs(dir).size(), 2u);
+  // Two sizes one after the other through a pipe: the graph is rebuilt between them.
+  ASSERT_EQ(testing::RunCommand(
+                "cd " + dir + " && for s in 160x120 320x240; do ffmpeg -nostdin -hide_banner "
+                "-loglevel error -y -i " + kVideo + " -frames:v 2 -s $s -c:v mpeg2video -f "
+                "mpegts $s.ts || exit 1; done",
+                nullptr),
+            0);
+  out.clear();
+  const int code = testing::RunCommand(
+      "cat " + dir + "/160x120.ts " + dir + "/320x240.ts | " +
+          Ffmpeg("-f mpegts -i - -vf '" + filter + "' -fps_mode passthrough -f null -"),
+      &out);
+  EXPECT_EQ(code, 0) << out;
+  EXPECT_EQ(out.find("already exists"), std::string::npos) << out;
+}
+
+// FFmpeg passes milliseconds where frei0r says seconds: the plugin's times are seconds (it
+// logged t=7000 s for 7 s, and the stabiliser's 1 s gap was 1 ms). A double outside frei0r's
+// 0..1 is named in one line (60 meant as degrees was clamped to 160 degrees without a word).
+TEST(Frei0rFFmpeg, TimesAreSecondsAndParametersOutOfRangeAreNamed) {
+  REQUIRE_HOST("ffmpeg");
+  std::string out;
+  const int code = testing::RunCommand(
+      Ffmpeg("-i " + kVideo + " -frames:v 3 -vf 'setpts=PTS+7/TB,"
+             "frei0r=filter_name=sm4depth:filter_params=|random\\\\\\:tiny\\\\\\:11|60|0.05|0.4|"
+             "grey|n' -f null -"),
+      &out);
+  EXPECT_EQ(code, 0) << out;
+  EXPECT_NE(out.find("sm4depth frei0r: no depth from t=7.000 s on: hfov must be in frei0r's "
+                     "[0, 1], got 60 ("),
+            std::string::npos)
+      << out;
+}
+
 // A host passes no flags: TLS and the token come from the environment, and an error names the
 // variable to set, not the CLI's flag, on the plugin's one line per burst with no gRPC lines.
 TEST(Frei0rFFmpeg, TakesTlsFromTheEnvironmentAndNamesItsVariablesInErrors) {

@@ -67,6 +67,14 @@ TEST(DepthMatte, SideBySideKeepsTheFrameSizeWithTheInputOnTheLeft) {
   EXPECT_EQ(out.at<cv::Vec4b>(20, 10), cv::Vec4b(200, 10, 10, 255));
   EXPECT_NE(out.at<cv::Vec4b>(20, 45), cv::Vec4b(200, 10, 10, 255));
   EXPECT_EQ(out.at<cv::Vec4b>(20, 45)[3], 255);
+  // Opaque everywhere: an input with alpha 76 kept it in the left half, and the colour half
+  // had alpha 128 where valid and invalid pixels met.
+  in.setTo(cv::Scalar(200, 10, 10, 76));
+  depth(cv::Rect(0, 0, 60, 20)).setTo(0.0f);  // no depth in the top half
+  frei0r_plugin::RenderMatte(depth, in, MatteStyle::kSideBySide, 0.5, 80, &out);
+  std::vector<cv::Mat> channels;
+  cv::split(out, channels);
+  EXPECT_EQ(cv::countNonZero(channels[3] != 255), 0);
 }
 
 // The plugin, through its C entry points.

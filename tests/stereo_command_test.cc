@@ -14,6 +14,7 @@
 #include <opencv2/imgproc.hpp>
 #include <opencv2/videoio.hpp>
 
+#include "absl/strings/match.h"
 #include "sm4depth/depth_encoding.h"
 #include "test_support.h"
 
@@ -70,17 +71,17 @@ double CheckReference(const std::string& path) {
 void CheckMetrics(const std::string& dir, size_t frames) {
   auto lines = Lines(dir + "/metrics.csv");
   ASSERT_EQ(lines.size(), frames + 1) << testing::ReadFileBytes(dir + "/metrics.csv");
-  EXPECT_EQ(lines[0], "frame,delta1,abs_rel,rmse,scale_ratio,valid_fraction");
+  EXPECT_EQ(lines[0], "frame,name,delta1,abs_rel,rmse,scale_ratio,valid_fraction");
   for (size_t i = 1; i < lines.size(); ++i) {
     std::stringstream ls(lines[i]);
     std::string cell;
     std::vector<double> v;
     while (std::getline(ls, cell, ',')) v.push_back(std::stod(cell));
-    ASSERT_EQ(v.size(), 6u) << lines[i];
+    ASSERT_EQ(v.size(), 7u) << lines[i];
     for (double x : v) EXPECT_TRUE(std::isfinite(x)) << lines[i];
-    EXPECT_GE(v[1], 0);
-    EXPECT_LE(v[1], 1);
-    EXPECT_GT(v[5], 0) << "some pixels compared";
+    EXPECT_GE(v[2], 0);
+    EXPECT_LE(v[2], 1);
+    EXPECT_GT(v[6], 0) << "some pixels compared";
   }
   cv::Mat plot = cv::imread(dir + "/rmse.png");
   ASSERT_FALSE(plot.empty());
@@ -109,6 +110,11 @@ TEST(StereoCommand, SequencesAreNamedByTheLeftSidesNumbers) {
     EXPECT_TRUE(std::ifstream(dir + "/o/depth/" + name).good()) << name << "\n" << out;
     EXPECT_TRUE(std::ifstream(dir + "/o/reference/" + name).good()) << name << "\n" << out;
   }
+  // metrics.csv names them too (it had only the position: frame 0 for 000001.exr).
+  const std::vector<std::string> rows = Lines(dir + "/o/metrics.csv");
+  ASSERT_EQ(rows.size(), 3u);
+  EXPECT_TRUE(absl::StartsWith(rows[1], "0,000001,")) << rows[1];
+  EXPECT_TRUE(absl::StartsWith(rows[2], "1,000002,")) << rows[2];
 }
 
 TEST(StereoCommand, AloePairWithAnSgbmReference) {
@@ -319,8 +325,8 @@ TEST(StereoCommand, AnEmptySideIsNamedAndSgbmSettingsAreCheckedFirst) {
       << out;
   const std::vector<std::string> rows = Lines(dir + "/flat/metrics.csv");
   ASSERT_EQ(rows.size(), 3u);
-  EXPECT_EQ(rows[1], "0,,,,,0.000000");
-  EXPECT_EQ(rows[2], "1,,,,,0.000000");
+  EXPECT_EQ(rows[1], "0,000000,,,,,0.000000");
+  EXPECT_EQ(rows[2], "1,000001,,,,,0.000000");
 }
 
 // A live side-by-side camera faster than the network (here vtest.avi beside itself, 160 frames

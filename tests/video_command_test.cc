@@ -23,8 +23,11 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/videoio.hpp>
 
+#include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_split.h"
+#include "absl/strings/strip.h"
 #include "fake_depth_server.h"
 #include "server_process.h"
 #include "sm4depth/calibration.h"
@@ -528,7 +531,8 @@ TEST(VideoCommand, AnImageSequenceThatChangesSizeStopsThereAndSaysSo) {
   Result r = RunCli("video " + dir + "/s%02d.png --fx 90 --fy 90 --random-weights tiny --out " +
                     dir + "/o --depth-exr --frames-csv " + dir + "/o/f.csv");
   EXPECT_EQ(r.code, 2) << r.output;
-  EXPECT_NE(r.output.find("sm4depth: " + dir + "/s%02d.png: frame 2 is 120x90, the frames "
+  // The file by its name (it said "s%02d.png: frame 2").
+  EXPECT_NE(r.output.find("sm4depth: " + dir + "/s02.png is 120x90, the frames "
                           "before it 96x72: the intrinsics hold for one size (give one size "
                           "per run)\n"),
             std::string::npos)
@@ -825,9 +829,8 @@ TEST(ImageCommand, ABadStillsLineClearsTheBarFirstAndTheBarCountsIt) {
   EXPECT_NE(tty.find(", 1 failed, "), std::string::npos) << tty;
 }
 
-TEST(VideoCommand, SigintFinishesTheFramesInFlightAndClosesEveryFile) {
-  REQUIRE_VTEST();
-  const std::string dir = testing::MakeTempDir("video-sigint");
+void InterruptFinishesTheFramesInFlightAndClosesEveryFile(int signal) {
+  const std::string dir = testing::MakeTempDir("video-signal-" + std::to_string(signal));
   const std::string log = dir + "/log.txt";
   const std::string binary = testing::BinaryDir() + "/sm4depth";
   std::vector<std::string> args = {binary, "video", kVideo, "--fx", "700", "--fy", "700",
@@ -839,7 +842,7 @@ TEST(VideoCommand, SigintFinishesTheFramesInFlightAndClosesEveryFile) {
   ASSERT_TRUE(testing::WaitForCondition([&] { return List(dir + "/depth").size() >= 4; },
                                         std::chrono::seconds(120)))
       << testing::ReadFileBytes(log);
-  ::kill(pid, SIGINT);
+  ::kill(pid, signal);
   int status = 0;
   ASSERT_EQ(::waitpid(pid, &status, 0), pid);
   ASSERT_TRUE(WIFEXITED(status)) << "killed by signal " << WTERMSIG(status);
@@ -858,6 +861,133 @@ TEST(VideoCommand, SigintFinishesTheFramesInFlightAndClosesEveryFile) {
     cv::Mat png = cv::imread(dir + "/depth/" + f, cv::IMREAD_UNCHANGED);
     EXPECT_EQ(png.type(), CV_16U) << f;
   }
+}
+
+TEST(VideoCommand, SigintFinishesTheFramesInFlightAndClosesEveryFile) {
+  REQUIRE_VTEST();
+  InterruptFinishesTheFramesInFlightAndClosesEveryFile(SIGINT);
+}
+
+// A closed terminal or ssh session (SIGHUP) is heard as SIGTERM is: it killed the run, its CSV
+// and preview unwritten and their temporary files left behind.
+TEST(VideoCommand, SighupFinishesTheFramesInFlightAndClosesEveryFile) {
+  REQUIRE_VTEST();
+  InterruptFinishesTheFramesInFlightAndClosesEveryFile(SIGHUP);
+}
+
+// Ctrl-C is heard while the reader waits for a source that sends nothing: standard input held
+// open by its writer (a pipe from a camera or an encoder that paused). The read ran on the
+// command's thread inside FFmpeg, and Ctrl-C, even twice, waited for the writer to close.
+TEST(VideoCommand, CtrlCIsHeardWhileStandardInputSendsNothing) {
+  REQUIRE_VTEST();
+  const std::string dir = testing::MakeTempDir("video-stdin-sigint");
+  ASSERT_EQ(RunCommand("ffmpeg -nostdin -hide_banner -loglevel error -i " + kVideo +
+                           " -frames:v 12 -c:v mpeg2video -q:v 4 -f matroska " + dir +
+                           "/clip.mkv",
+                       nullptr),
+            0);
+  const std::string fifo = dir + "/fifo";
+  ASSERT_EQ(::mkfifo(fifo.c_str(), 0600), 0);
+  const std::string log = dir + "/log.txt";
+  const pid_t pid = testing::SpawnLogging(
+      {"/bin/sh", "-c",
+       "exec " + testing::BinaryDir() + "/sm4depth video - --fx 500 --fy 500 --random-weights "
+       "tiny --out " + dir + "/o --depth-exr --frames-csv " + dir + "/o/f.csv < " + fifo},
+      log);
+  ASSERT_GT(pid, 0);
+  const int writer = ::open(fifo.c_str(), O_WRONLY);  // held open: the pipe does not end
+  ASSERT_GE(writer, 0);
+  const std::string clip = testing::ReadFileBytes(dir + "/clip.mkv");
+  ASSERT_EQ(::write(writer, clip.data(), clip.size()), static_cast<ssize_t>(clip.size()));
+  // The frames FFmpeg has whole are done; then it waits for more.
+  ASSERT_TRUE(testing::WaitForCondition([&] { return List(dir + "/o/depth").size() >= 8; },
+                                        std::chrono::seconds(60)))
+      << testing::ReadFileBytes(log);
+  std::this_thread::sleep_for(std::chrono::milliseconds(500));
+  ::kill(pid, SIGINT);
+  int status = 0;
+  const bool ended = testing::WaitForCondition(
+      [&] { return ::waitpid(pid, &status, WNOHANG) == pid; }, std::chrono::seconds(10));
+  ::close(writer);
+  if (!ended) {
+    ::kill(pid, SIGKILL);
+    ::waitpid(pid, &status, 0);
+  }
+  ASSERT_TRUE(ended) << "still waiting for standard input 10 s after Ctrl-C:\n"
+                     << testing::ReadFileBytes(log);
+  ASSERT_TRUE(WIFEXITED(status)) << "killed by signal " << WTERMSIG(status);
+  EXPECT_EQ(WEXITSTATUS(status), 130) << testing::ReadFileBytes(log);
+  const size_t written = List(dir + "/o/depth").size();
+  EXPECT_EQ(ReadCsv(dir + "/o/f.csv").size(), written + 1) << "every file closed";
+  EXPECT_NE(testing::ReadFileBytes(log).find(absl::StrCat("interrupted: wrote ", written)),
+            std::string::npos)
+      << testing::ReadFileBytes(log);
+}
+
+// Standard output carries only the data when it is asked for it (--frames-csv -, infer --json
+// -): the summary goes to standard error with the progress. It was the CSV's last row, and it
+// made infer's JSON invalid ("Extra data").
+TEST(VideoCommand, StandardOutputCarriesOnlyTheDataAskedOf) {
+  REQUIRE_VTEST();
+  const std::string dir = testing::MakeTempDir("video-stdout");
+  std::string out;
+  ASSERT_EQ(RunCommand("(" + Cli() + " video " + kVideo + " --max-frames 2 --fx 500 --fy 500 "
+                           "--random-weights tiny --out " + dir + "/o --frames-csv - 2>" + dir +
+                           "/err.txt)",
+                       &out),
+            0)
+      << out << testing::ReadFileBytes(dir + "/err.txt");
+  std::vector<std::string> lines = absl::StrSplit(absl::StripSuffix(out, "\n"), '\n');
+  ASSERT_EQ(lines.size(), 3u) << out;
+  EXPECT_TRUE(absl::StartsWith(lines[0], "frame,name,timestamp_s,")) << lines[0];
+  for (const std::string& line : lines) {
+    EXPECT_EQ(std::count(line.begin(), line.end(), ','),
+              std::count(lines[0].begin(), lines[0].end(), ','))
+        << line;
+  }
+  EXPECT_FALSE(std::ifstream("-").good()) << "no file named -";
+  EXPECT_NE(testing::ReadFileBytes(dir + "/err.txt").find("wrote 2 frames to"),
+            std::string::npos);
+
+  cv::Mat image(60, 80, CV_8UC3, cv::Scalar(40, 80, 120));
+  ASSERT_TRUE(cv::imwrite(dir + "/a.png", image));
+  for (const char* json : {"-", "/dev/stdout"}) {
+    out.clear();
+    ASSERT_EQ(RunCommand("(" + Cli() + " infer --image " + dir + "/a.png --fx 60 --fy 60 "
+                             "--random-weights tiny --out " + dir + "/a.pfm --json " + json +
+                             " 2>/dev/null)",
+                         &out),
+              0)
+        << out;
+    EXPECT_TRUE(absl::StartsWith(out, "{")) << out;
+    EXPECT_TRUE(absl::EndsWith(absl::StripTrailingAsciiWhitespace(out), "}")) << out;
+    EXPECT_EQ(out.find("wrote"), std::string::npos) << out;
+  }
+}
+
+// A file whose name has a '%' (my%20clip.mp4, as browsers save it) is that file, not a pattern;
+// a sequence may start at any number from 0 to 4, as FFmpeg's image2 reads it (from 3 here).
+TEST(VideoCommand, APercentInAFilesNameAndSequencesFromTwoToFour) {
+  REQUIRE_VTEST();
+  const std::string dir = testing::MakeTempDir("video-percent");
+  ASSERT_EQ(RunCommand("cp " + kVideo + " '" + dir + "/my%20clip.avi'", nullptr), 0);
+  Result r = RunCli("video '" + dir + "/my%20clip.avi' --max-frames 2 --fx 500 --fy 500 "
+                    "--random-weights tiny --out " + dir + "/o --depth-exr");
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_EQ(List(dir + "/o/depth"), (std::vector<std::string>{"000000.exr", "000001.exr"}));
+  for (int i : {3, 4}) {
+    cv::Mat frame(72, 96, CV_8UC3, cv::Scalar(10 * i, 90, 150));
+    ASSERT_TRUE(cv::imwrite(dir + "/s" + std::to_string(i) + ".png", frame));
+  }
+  r = RunCli("video " + dir + "/s%d.png --fx 90 --fy 90 --random-weights tiny --out " + dir +
+             "/seq --depth-exr");
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_EQ(List(dir + "/seq/depth"), (std::vector<std::string>{"000003.exr", "000004.exr"}));
+  r = RunCli("video " + dir + "/t%d.png --fx 90 --fy 90 --random-weights tiny --out " + dir +
+             "/none --depth-exr");
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("no file for any first number from 0 to 4"), std::string::npos)
+      << r.output;
 }
 
 // A second Ctrl-C cancels at once also while the reading thread waits in Send for room in the
@@ -933,6 +1063,18 @@ TEST(StreamingCommands, BadArgumentsAndInputsGiveOneLineAndTheirExitCode) {
       {v + " --fx 500 --fy 500 --server 127.0.0.1:1 --connect-timeout 5 --out " + dir +
            "/o --frames-csv /proc/sm4depth/f.csv",
        2, "cannot write /proc/sm4depth/f.csv: No such file or directory"},
+      // An unset variable (--out "$OUT") wrote depth/ into the root directory.
+      {v + " --fx 500 --fy 500 --random-weights tiny --out '' --depth-exr", 2,
+       "--out: must not be empty"},
+      // An existing directory where no file can be made, found before the network loads (it
+      // was at the first frame's depth).
+      {v + " --fx 500 --fy 500 --server 127.0.0.1:1 --connect-timeout 5 --out /proc/self "
+           "--depth-exr",
+       2, "cannot write in /proc/self: "},
+      // A principal point whose window misses the frames: refused at once, as infer refuses
+      // it (every one of the 795 frames was sent and failed alone).
+      {v + " --fx 700 --fy 700 --cx 5000 --cy 10 --server 127.0.0.1:1 --connect-timeout 5" + out,
+       2, "puts the field-of-view window outside the 768x576 image"},
       {v + " --fx 500 --fy 500 --random-weights tiny --colorize-range 5:1" + out, 2,
        "--colorize-range"},
       {v + " --fx -5 --fy 500 --random-weights tiny" + out, 2, "focal lengths"},
@@ -1175,8 +1317,10 @@ TEST(ImageCommand, StillsNamedByTheirStemAndABadOneFailsAlone) {
   EXPECT_EQ(r.output.find(named_twice), std::string::npos) << r.output;
   EXPECT_NE(r.output.find("wrote 2 frames to"), std::string::npos) << r.output;
   // The summary's rate counts frames written: failed frames are answered but write nothing.
-  Result none = RunCli("image " + dir + "/first.png --fx 1 --fy 1 --random-weights tiny --out " +
-                       dir + "/none --depth-exr");
+  // (A window over the network's pixel limit: the backend's to refuse. --fx 1, an empty window,
+  // is refused before sending now, as a bad input.)
+  Result none = RunCli("image " + dir + "/first.png --fx 20000 --fy 20000 --random-weights tiny "
+                       "--out " + dir + "/none --depth-exr");
   EXPECT_EQ(none.code, 2) << none.output;
   EXPECT_NE(none.output.find("1 of 1 frames have no depth"), std::string::npos) << none.output;
   EXPECT_NE(none.output.find("wrote 0 frames"), std::string::npos) << none.output;

@@ -3,11 +3,14 @@
 #include <sys/resource.h>
 #include <sys/stat.h>
 #include <sys/statvfs.h>
+#include <unistd.h>
 
 #include <algorithm>
 #include <cerrno>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
+#include <cstring>
 
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
@@ -22,6 +25,7 @@
 #include "sm4depth/atomic_file.h"
 #include "sm4depth/depth_encoding.h"
 #include "sm4depth/point_cloud.h"
+#include "flag_checks.h"
 
 namespace sm4depth::cli {
 
@@ -48,7 +52,9 @@ std::string CsvField(const std::string& s) {
 }
 
 void OutputFlags::Add(CLI::App* cmd, bool with_preview) {
-  cmd->add_option("--out", out_dir, "output directory (created if missing)")->required();
+  cmd->add_option("--out", out_dir, "output directory (created if missing)")
+      ->required()
+      ->check(NotEmpty());
   cmd->add_option("--depth-png16", depth_png16,
                   "16-bit PNG depth in DIR/depth/: mm (millimetres, to 65.5 m) or x256 (metres "
                   "x 256, the KITTI convention, to 256 m); 0 = invalid")
@@ -64,7 +70,8 @@ void OutputFlags::Add(CLI::App* cmd, bool with_preview) {
       ->capture_default_str();
   cmd->add_option("--frames-csv", frames_csv,
                   "one row per frame: index, timestamp, range-domain probabilities, median depth, "
-                  "timings, status");
+                  "timings, status (- for standard output)")
+      ->transform(DashIsStdout());
   cmd->add_flag("--mask", mask, "validity masks as PNG in DIR/mask/ (255 = depth from the image)");
   cmd->add_flag("--pointcloud", pointcloud,
                 "a coloured point cloud per frame (binary PLY, metres) in DIR/pointcloud/");
@@ -94,6 +101,21 @@ absl::Status OutputFlags::Validate(const std::vector<FileFlag>& inputs) const {
 
 absl::Status OutputFlags::CreatePlaces() const {
   if (absl::Status st = MakeDirectories(out_dir); !st.ok()) return st;
+  // Whether files can be made in it, before the network loads: a read-only directory that
+  // existed was found at the first frame's depth, after the model loaded and a frame ran.
+  if (!depth_png16.empty() || depth_exr || mask || pointcloud) {
+    std::string probe = absl::StrCat(out_dir, "/.sm4depth-write-check-XXXXXX");
+    const int fd = ::mkstemp(probe.data());
+    if (fd < 0) {
+      const int err = errno;
+      const std::string what =
+          absl::StrCat("cannot write in ", out_dir, ": ", std::strerror(err));
+      return err == ENOSPC || err == EDQUOT || err == EIO ? absl::UnavailableError(what)
+                                                            : absl::InvalidArgumentError(what);
+    }
+    ::close(fd);
+    ::unlink(probe.c_str());
+  }
   for (const std::string* file : {&frames_csv, &preview}) {
     if (file->empty()) continue;
     if (absl::Status st = CheckWritable(*file); !st.ok()) return st;

@@ -103,6 +103,27 @@ inline CLI::Validator NumberIn(double min, double max) {
       });
 }
 
+// A file to write, where "-" stands for standard output (as for `bench --json -`): it was a
+// file named "-" in the working directory.
+inline CLI::Validator DashIsStdout() {
+  return CLI::Validator(
+      [](std::string& s) -> std::string {
+        if (s == "-") s = "/dev/stdout";
+        return std::string();
+      },
+      "");
+}
+
+// A path that must not be empty: an unset variable in a script (--out "$OUT") made the outputs
+// land in / (depth/000000.exr under the root).
+inline CLI::Validator NotEmpty() {
+  return CLI::Validator(
+      [](std::string& s) -> std::string {
+        return s.empty() ? std::string("must not be empty (an unset variable?)") : std::string();
+      },
+      "");
+}
+
 // CLI11's own parse errors, said plainly where it has a poor sentence for them (the rest are
 // kept as they are):
 //   "--fx: At Most 1 required but received 2"      -> "--fx is given 2 times; give it once"

@@ -5,7 +5,11 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <condition_variable>
 #include <fstream>
+#include <memory>
+#include <mutex>
+#include <thread>
 #include <vector>
 
 #include <opencv2/core.hpp>
@@ -19,6 +23,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "sm4depth/image_decode.h"
+#include "interrupt.h"
 
 namespace sm4depth::cli {
 namespace {
@@ -307,18 +312,21 @@ class ImageSource : public FrameSource {
     }
     auto s = std::unique_ptr<ImageSource>(new ImageSource());
     s->name_ = pattern;
-    // Numbering starts at 0 or 1 and ends at the first missing number.
+    // Numbering starts at any of 0 to 4, as FFmpeg's image2 looks for it (start_number_range;
+    // one starting at 2 was refused), and ends at the first missing number.
     auto at = [&](int i) {
       char buf[4096];
       std::snprintf(buf, sizeof(buf), pattern.c_str(), i);
       return std::string(buf);
     };
-    int i = Exists(at(0)) ? 0 : 1;
+    int i = 0;
+    while (i < 4 && !Exists(at(i))) ++i;
     s->first_number_ = i;
     for (; Exists(at(i)); ++i) s->paths_.push_back(at(i));
     if (s->paths_.empty()) {
-      return absl::NotFoundError(
-          absl::StrCat("image sequence ", pattern, ": no file for number 0 or 1"));
+      return absl::NotFoundError(absl::StrCat("image sequence ", pattern,
+                                              ": no file for any first number from 0 to 4 (",
+                                              at(0), " ... ", at(4), ")"));
     }
     // As FFmpeg's image2 does, the sequence stops at a gap; files a little past it are named.
     for (int j = i + 1; j <= i + 100; ++j) {
@@ -350,15 +358,137 @@ class ImageSource : public FrameSource {
   std::string FrameName(int64_t index) const override {
     return FrameSource::FrameName(first_number_ + index);
   }
+  std::string FrameWhere(int64_t index) const override {
+    return index >= 0 && index < static_cast<int64_t>(paths_.size())
+               ? paths_[static_cast<size_t>(index)]
+               : FrameSource::FrameWhere(index);
+  }
 
  private:
   std::vector<std::string> paths_;
-  int64_t first_number_ = 0;  // a sequence's first file: number 0 or 1
+  int64_t first_number_ = 0;  // a sequence's first file's number: 0 to 4
   int64_t next_ = 0;
   std::string gap_;  // a numbered file after the one that is missing
 };
 
+// A source whose reads can block without end (a network stream, standard input, a camera),
+// read on a thread of its own so that Ctrl-C is heard while it waits.
+// TRAP: the read ran on the command's thread, inside FFmpeg, which only gives up at the stream's
+// read timeout (and never on a pipe): Ctrl-C, even twice, did nothing until the sender sent
+// again or the timeout passed (61 s with --stream-timeout 60; a pipe held open, for ever).
+// Now an interrupt ends the wait at once (CANCELLED): the read in progress is abandoned, its
+// thread left to finish with the source it owns (the process is about to exit), and every later
+// read is CANCELLED too.
+class InterruptibleReads : public FrameSource {
+ public:
+  explicit InterruptibleReads(std::unique_ptr<FrameSource> inner)
+      : state_(std::make_shared<State>()) {
+    name_ = inner->name();
+    state_->inner = std::move(inner);
+    worker_ = std::thread([state = state_] { Work(*state); });
+  }
+  ~InterruptibleReads() override {
+    {
+      std::lock_guard<std::mutex> lock(state_->mu);
+      state_->stop = true;
+    }
+    state_->cv.notify_all();
+    // A read still blocked keeps the thread; it owns the state (and the source) through its
+    // own reference.
+    if (abandoned_) {
+      worker_.detach();
+    } else {
+      worker_.join();
+    }
+  }
+
+  absl::StatusOr<std::optional<SourceFrame>> Read() override {
+    if (!Run(Job::kRead, 0)) return Interrupted();
+    std::lock_guard<std::mutex> lock(state_->mu);
+    return std::move(state_->result);
+  }
+  void Skip(int64_t n) override {
+    if (n > 0) (void)Run(Job::kSkip, n);
+  }
+  double fps() const override { return state_->inner->fps(); }
+  int64_t frame_count() const override { return state_->inner->frame_count(); }
+  bool live() const override { return state_->inner->live(); }
+  int rotation() const override { return state_->inner->rotation(); }
+  std::string EndedEarly() const override {
+    return abandoned_ ? std::string() : state_->inner->EndedEarly();
+  }
+  std::string FrameName(int64_t index) const override {
+    return state_->inner->FrameName(index);
+  }
+  std::string FrameWhere(int64_t index) const override {
+    return state_->inner->FrameWhere(index);
+  }
+
+ private:
+  enum class Job { kNone, kRead, kSkip };
+  struct State {
+    std::unique_ptr<FrameSource> inner;
+    std::mutex mu;
+    std::condition_variable cv;
+    Job job = Job::kNone;
+    int64_t skip = 0;
+    bool stop = false;
+    absl::StatusOr<std::optional<SourceFrame>> result;
+  };
+
+  static void Work(State& s) {
+    std::unique_lock<std::mutex> lock(s.mu);
+    while (true) {
+      s.cv.wait(lock, [&] { return s.stop || s.job != Job::kNone; });
+      if (s.stop) return;
+      const Job job = s.job;
+      const int64_t n = s.skip;
+      lock.unlock();
+      absl::StatusOr<std::optional<SourceFrame>> r = std::optional<SourceFrame>();
+      if (job == Job::kRead) {
+        r = s.inner->Read();
+      } else {
+        s.inner->Skip(n);
+      }
+      lock.lock();
+      s.result = std::move(r);
+      s.job = Job::kNone;
+      s.cv.notify_all();
+    }
+  }
+
+  // Has the worker do `job` and waits for it: false if an interrupt came first.
+  bool Run(Job job, int64_t n) {
+    if (abandoned_ || InterruptCount() > 0) return false;  // the worker is idle (or lost)
+    std::unique_lock<std::mutex> lock(state_->mu);
+    state_->job = job;
+    state_->skip = n;
+    state_->cv.notify_all();
+    while (!state_->cv.wait_for(lock, std::chrono::milliseconds(50),
+                                [&] { return state_->job == Job::kNone; })) {
+      if (InterruptCount() > 0) {
+        abandoned_ = true;
+        return false;
+      }
+    }
+    return true;
+  }
+  absl::Status Interrupted() const {
+    return absl::CancelledError(absl::StrCat("interrupted while waiting for ", name_));
+  }
+
+  std::shared_ptr<State> state_;
+  std::thread worker_;
+  bool abandoned_ = false;  // a read was left blocked: later reads are CANCELLED
+};
+
 }  // namespace
+
+absl::StatusOr<std::unique_ptr<FrameSource>> Interruptible(
+    absl::StatusOr<std::unique_ptr<FrameSource>> source) {
+  if (!source.ok()) return source;
+  return std::unique_ptr<FrameSource>(new InterruptibleReads(std::move(*source)));
+}
 
 absl::StatusOr<cv::Mat> ReadStill(const std::string& path, int64_t max_pixels) {
   std::string head(8, '\0');
@@ -405,17 +535,23 @@ std::string FrameSource::FrameName(int64_t index) const {
   return absl::StrFormat("%06d", index);
 }
 
+std::string FrameSource::FrameWhere(int64_t index) const {
+  return absl::StrCat(name_, ": frame ", index);
+}
+
 absl::StatusOr<std::unique_ptr<FrameSource>> FrameSource::Open(const std::string& spec,
                                                                const SourceOptions& options) {
   if (spec.empty()) return absl::InvalidArgumentError("no input given");
   int camera = 0;
   if (std::all_of(spec.begin(), spec.end(), [](char c) { return absl::ascii_isdigit(c); }) &&
       absl::SimpleAtoi(spec, &camera)) {
-    return VideoSource::OpenCamera(camera);
+    return Interruptible(VideoSource::OpenCamera(camera));
   }
-  if (IsUrl(spec)) return VideoSource::OpenStream(spec, options);
-  if (spec == "-") return VideoSource::OpenStream("pipe:0", options);
-  if (absl::StrContains(spec, '%')) return ImageSource::OpenSequence(spec);
+  if (IsUrl(spec)) return Interruptible(VideoSource::OpenStream(spec, options));
+  if (spec == "-") return Interruptible(VideoSource::OpenStream("pipe:0", options));
+  // A file that is there is that file, '%' in its name or not (my%20clip.mp4, as browsers save
+  // it, was taken for a pattern and refused).
+  if (absl::StrContains(spec, '%') && !Exists(spec)) return ImageSource::OpenSequence(spec);
   const std::string lower = absl::AsciiStrToLower(spec);
   if (absl::EndsWith(lower, ".jpg") || absl::EndsWith(lower, ".jpeg") ||
       absl::EndsWith(lower, ".png")) {

@@ -34,8 +34,8 @@ struct SourceOptions {
 class FrameSource {
  public:
   // By the spec's form: all digits, a camera; SCHEME://..., a network stream; "-", a video on
-  // standard input; with '%', an image sequence; .jpg/.jpeg/.png, one still; anything else, a
-  // video file. Errors (exit 2): missing, unreadable, not a video; (exit 1) a stream that does
+  // standard input; with '%' (and no file of that name), an image sequence; .jpg/.jpeg/.png,
+  // one still; anything else, a video file. Errors (exit 2): missing, unreadable, not a video; (exit 1) a stream that does
   // not open within options.stream_timeout_s.
   static absl::StatusOr<std::unique_ptr<FrameSource>> Open(const std::string& spec,
                                                            const SourceOptions& options = {});
@@ -62,6 +62,9 @@ class FrameSource {
   // that depth/000001.exr is the depth of 0001.png (FFmpeg numbers extracted frames from 1);
   // for everything else, the position.
   virtual std::string FrameName(int64_t index) const;
+  // The frame at `index` as messages name it: "clip.mp4: frame 4", or an image sequence's
+  // file ("seq/f5.jpg").
+  virtual std::string FrameWhere(int64_t index) const;
   // The spec as messages show it (a URL's password replaced by ***).
   const std::string& name() const { return name_; }
 

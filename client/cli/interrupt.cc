@@ -32,6 +32,9 @@ void InstallInterruptHandlers() {
   sa.sa_flags = SA_RESTART;  // reads, writes and waits go on; the loops poll the count
   sigaction(SIGINT, &sa, nullptr);
   sigaction(SIGTERM, &sa, nullptr);
+  // A closed terminal or ssh session: as SIGTERM (it killed the run with its CSV and preview
+  // unwritten, and their temporary files left behind).
+  sigaction(SIGHUP, &sa, nullptr);
 }
 
 int InterruptCount() { return g_interrupts.load(); }

@@ -1,6 +1,6 @@
-// Ctrl-C for the streaming commands. The first SIGINT (or SIGTERM) asks to stop reading and to
-// finish the frames in flight; a second one, to cancel those too. Either way every file is closed
-// properly before the command exits 130.
+// Ctrl-C for the streaming commands. The first SIGINT (or SIGTERM, or SIGHUP) asks to stop
+// reading and to finish the frames in flight; a second one, to cancel those too. Either way
+// every file is closed properly before the command exits 130.
 #ifndef SM4DEPTH_CLIENT_CLI_INTERRUPT_H_
 #define SM4DEPTH_CLIENT_CLI_INTERRUPT_H_
 

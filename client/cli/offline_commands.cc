@@ -230,7 +230,8 @@ int RunInfer(const InferFlags& f) {
     domains.push_back(absl::StrFormat("<=%.0fm %.2f", info.range_domain_upper_bounds_m[i],
                                       p.range_domain_probabilities[i]));
   }
-  std::cout << absl::StrFormat(
+  // On stderr: stdout may be the data (--json /dev/stdout, which this line made invalid JSON).
+  std::cerr << absl::StrFormat(
       "wrote %s: %dx%d %s frame, %s network%s, %.2f s (network %.2f s); range domains: %s\n",
       f.out, depth.cols, depth.rows, f.frame, info.variant,
       info.random_weights ? " (RANDOM WEIGHTS)" : "", SecondsSince(t_start), network_s,
@@ -264,7 +265,9 @@ std::function<int()> AddInferCommand(CLI::App& app) {
                   "depth file: .pfm (float32 m), .png (16-bit, m x 256), .exr (float32 m)")
       ->required();
   cmd->add_option("--json", flags->json,
-                  "also write range-domain probabilities, bin centres, alignment and timings");
+                  "also write range-domain probabilities, bin centres, alignment and timings "
+                  "(- for standard output)")
+      ->transform(DashIsStdout());
   cmd->add_option("--colorize", flags->colorize, "also write a colour-mapped preview PNG");
   cmd->add_option("--mask", flags->mask,
                   "also write the validity mask as PNG (255 where depth comes from the image)");

@@ -34,6 +34,7 @@
 #include "sm4depth/atomic_file.h"
 #include "sm4depth/calibration.h"
 #include "sm4depth/depth_encoding.h"
+#include "sm4depth/fov_alignment.h"
 #include "sm4depth/image_decode.h"
 #include "sm4depth/readable_file.h"
 #include "sm4depth/stereo.h"
@@ -121,7 +122,7 @@ struct IntrinsicsFlags {
       c.intrinsics.cx = cx;
       c.intrinsics.cy = cy;
       if (absl::Status st = ValidateIntrinsics(c.intrinsics); !st.ok()) return st;
-      return c;
+      return FieldOfViewChecked(std::move(c), size);
     }
     auto cal = ReadCameraCalibration(calib);
     if (!cal.ok()) return cal.status();
@@ -182,6 +183,15 @@ struct IntrinsicsFlags {
       c.note = c.note.empty() ? "undistorting the frames with the calibration's lens model"
                               : absl::StrCat(c.note, "; undistorting the frames");
     }
+    return FieldOfViewChecked(std::move(c), size);
+  }
+
+  // Intrinsics whose field-of-view window misses the frames (--cx 5000 on a 768-wide video)
+  // are refused at once, as `infer` refuses them: every frame of the video was read, sent and
+  // failed on its own. The pixel limit is the backend's to apply (a server's may be higher).
+  static absl::StatusOr<ResolvedCamera> FieldOfViewChecked(ResolvedCamera c, cv::Size size) {
+    auto a = ComputeFovAlignment(size.width, size.height, c.intrinsics, int64_t{1} << 40);
+    if (!a.ok() && absl::IsInvalidArgument(a.status())) return a.status();
     return c;
   }
 };
@@ -443,9 +453,10 @@ int Conclude(const RunOutcome& run, FrameOutputs& outputs, const std::string& ex
   // Frames written per second: failed frames are answered too, but write nothing.
   const int64_t written = run.written;
   const double fps = run.seconds > 0 ? written / run.seconds : 0;
-  std::cout << absl::StrFormat("wrote %d frame%s to %s: %s; %.1f s, %.2f fps (%s)\n", written,
+  // On stderr, with the progress line: stdout may be the data (--frames-csv - or /dev/stdout),
+  // and a summary after it was read as its last row.
+  std::cerr << absl::StrFormat("wrote %d frame%s to %s: %s; %.1f s, %.2f fps (%s)\n", written,
                                written == 1 ? "" : "s", dir, summary, run.seconds, fps, backend);
-  std::cout.flush();
   if (!run.write_status.ok()) return Fail(run.write_status);
   if (!close.ok()) return Fail(close);
   if (!run.session_status.ok()) return Fail(run.session_status);
@@ -581,10 +592,11 @@ int RunVideo(const VideoFlags& f) {
     // Trap: only undistorting calibrations checked this, so an image sequence or stream that
     // changed size went on with the first size's intrinsics and silently wrong metric depth.
     if (frame->image.size() != first_size) {
+      // A sequence's file by its name (it said "frame 4" for f5.jpg).
       return absl::InvalidArgumentError(absl::StrFormat(
-          "%s: frame %d is %dx%d, the frames before it %dx%d: the intrinsics hold for one size "
+          "%s is %dx%d, the frames before it %dx%d: the intrinsics hold for one size "
           "(give one size per run)",
-          (*source)->name(), frame->index, frame->image.cols, frame->image.rows,
+          (*source)->FrameWhere(frame->index), frame->image.cols, frame->image.rows,
           first_size.width, first_size.height));
     }
     FrameToSend s;
@@ -1060,6 +1072,7 @@ int RunStereo(const StereoFlags& f) {
 
   struct MetricsRow {
     int64_t index;
+    std::string name;  // of the frame's files (an image sequence's number), as frames.csv has it
     DepthAgreement a;
   };
   std::vector<MetricsRow> rows;
@@ -1082,7 +1095,7 @@ int RunStereo(const StereoFlags& f) {
         !st.ok()) {
       return st;
     }
-    if (r.ok()) rows.push_back({r.index, CompareDepth(r.depth, *ref, f.sgbm.max_depth_m)});
+    if (r.ok()) rows.push_back({r.index, name, CompareDepth(r.depth, *ref, f.sgbm.max_depth_m)});
     return absl::OkStatus();
   };
   ProgressReporter progress("stereo", pairs->expected());
@@ -1094,17 +1107,20 @@ int RunStereo(const StereoFlags& f) {
   WarnIfEndedEarly(pairs->EndedEarly(), run);
 
   if (reference) {
-    std::string csv = "frame,delta1,abs_rel,rmse,scale_ratio,valid_fraction\n";
+    // frame: the position in the source; name: its files' (it was only the position, while a
+    // sequence from 1 wrote depth/000001.exr for frame 0).
+    std::string csv = "frame,name,delta1,abs_rel,rmse,scale_ratio,valid_fraction\n";
     std::vector<int64_t> xs;
     std::vector<double> ys;
     for (const MetricsRow& m : rows) {
       // No pixel to compare (no stereo depth, or none of the network's): the metrics are empty,
       // not 0 (a delta1 of 0 would read as a total disagreement).
       if (m.a.valid_pixels == 0) {
-        absl::StrAppendFormat(&csv, "%d,,,,,%.6f\n", m.index, m.a.valid_fraction);
+        absl::StrAppendFormat(&csv, "%d,%s,,,,,%.6f\n", m.index, m.name, m.a.valid_fraction);
       } else {
-        absl::StrAppendFormat(&csv, "%d,%.6f,%.6f,%.6f,%.6f,%.6f\n", m.index, m.a.delta1,
-                              m.a.abs_rel, m.a.rmse, m.a.scale_ratio, m.a.valid_fraction);
+        absl::StrAppendFormat(&csv, "%d,%s,%.6f,%.6f,%.6f,%.6f,%.6f\n", m.index, m.name,
+                              m.a.delta1, m.a.abs_rel, m.a.rmse, m.a.scale_ratio,
+                              m.a.valid_fraction);
       }
       xs.push_back(m.index);
       ys.push_back(m.a.valid_pixels > 0 ? m.a.rmse : NAN);

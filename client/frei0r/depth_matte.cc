@@ -79,9 +79,9 @@ void RenderMatte(const cv::Mat& depth_m, const cv::Mat& input_rgba, MatteStyle s
       cv::Mat colour = ColourRgba(depth_m, near_m, far_m);
       cv::Mat half = (*out)(cv::Rect(left, 0, right, out->rows));
       cv::resize(colour, half, half.size(), 0, 0, cv::INTER_AREA);
-      cv::Mat alpha;
-      cv::extractChannel(half, alpha, 3);
-      half.setTo(cv::Scalar(0, 0, 0, 255), alpha == 0);
+      // Opaque everywhere: the left half kept the input's alpha, and the resized colour half
+      // had partial alpha where valid and invalid pixels met (its invalid ones are black).
+      cv::insertChannel(cv::Mat(out->size(), CV_8U, cv::Scalar(255)), *out, 3);
       return;
     }
   }

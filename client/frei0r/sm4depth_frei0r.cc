@@ -7,6 +7,8 @@
 //
 // frei0r's update is synchronous (the depth of this frame goes into this call's output), so a
 // session keeps one frame in flight: more would return depth for an earlier frame.
+#include <dlfcn.h>
+
 extern "C" {
 #include <frei0r.h>
 }
@@ -219,9 +221,11 @@ class DepthFilter {
         }
         return;
       }
-      case 2: hfov_ = Clamp01(*static_cast<f0r_param_double*>(param)); return;
-      case 3: near_ = Clamp01(*static_cast<f0r_param_double*>(param)); return;
-      case 4: far_ = Clamp01(*static_cast<f0r_param_double*>(param)); return;
+      // As given: a value outside [0, 1] is an error Render names (60 for 60 degrees was
+      // clamped to 1, 160 degrees, without a word).
+      case 2: hfov_ = *static_cast<f0r_param_double*>(param); return;
+      case 3: near_ = *static_cast<f0r_param_double*>(param); return;
+      case 4: far_ = *static_cast<f0r_param_double*>(param); return;
       case 6: {
         const bool on = *static_cast<f0r_param_bool*>(param) > 0.5;
         env_error_ = absl::OkStatus();  // the host's value, not the environment's
@@ -276,11 +280,17 @@ class DepthFilter {
   }
 
  private:
-  static double Clamp01(double x) { return std::isfinite(x) ? std::clamp(x, 0.0, 1.0) : 0.0; }
-
   absl::Status Render(double time, const cv::Mat& input, cv::Mat* output) {
     if (width_ == 0 || height_ == 0) return absl::InvalidArgumentError("empty frame");
     if (!env_error_.ok()) return env_error_;
+    for (int i : {2, 3, 4}) {
+      const double v = i == 2 ? hfov_ : i == 3 ? near_ : far_;
+      if (!(v >= 0 && v <= 1)) {
+        return absl::InvalidArgumentError(absl::StrFormat(
+            "%s must be in frei0r's [0, 1], got %g (%s)", kParams[i].name, v,
+            kParams[i].explanation));
+      }
+    }
     auto style = ParseMatteStyle(output_);
     if (!style.ok()) return style.status();
     const double near_m = 10.0 * near_, far_m = 200.0 * far_;
@@ -325,7 +335,12 @@ class DepthFilter {
     cv::cvtColor(input, frame.image, cv::COLOR_RGBA2BGR);  // lossless: raw pixels on the wire
     frame.intrinsics = Intrinsics(f, f);
     frame.index = frames_++;
-    frame.timestamp_us = static_cast<int64_t>(std::llround(time * 1e6));
+    // A time the host could not give (FFmpeg 5.1 passes garbage for frames it had to copy,
+    // about -1.8e21) is the previous frame's: a step of 0, never a gap.
+    if (std::isfinite(time) && std::abs(time) < 1e9) {
+      last_timestamp_us_ = static_cast<int64_t>(std::llround(time * 1e6));
+    }
+    frame.timestamp_us = last_timestamp_us_;
     auto sent = session_->Send(frame, SendMode::kNoWait);
     if (!sent.ok()) {
       DropSession();
@@ -364,6 +379,7 @@ class DepthFilter {
   std::shared_ptr<DepthBackend> backend_;
   std::unique_ptr<DepthSession> session_;
   int64_t frames_ = 0;
+  int64_t last_timestamp_us_ = 0;  // of the last frame whose time the host gave
   int failures_ = 0;  // frames without depth in the current burst
 };
 
@@ -423,13 +439,32 @@ SM4DEPTH_EXPORT void f0r_get_param_value(f0r_instance_t instance, f0r_param_t pa
   if (instance && param) static_cast<DepthFilter*>(instance)->GetParam(index, param);
 }
 
+namespace {
+
+// The frame's time in seconds, as frei0r defines it.
+// TRAP: FFmpeg's frei0r filter passes milliseconds (pts x time base x 1000); MLT (Kdenlive,
+// Shotcut) passes seconds. Taken as seconds, FFmpeg's made the stabiliser's 1 s gap 1 ms (a
+// 0.5 s pause reset it) and the log said t=7000 s for 7 s. Told apart by who calls: the shared
+// object the call returns to (FFmpeg's libavfilter, or another host).
+double HostSeconds(double time, const void* caller) {
+  Dl_info info{};
+  const bool from_libavfilter = ::dladdr(caller, &info) != 0 && info.dli_fname != nullptr &&
+                                absl::StrContains(info.dli_fname, "libavfilter");
+  return from_libavfilter ? time / 1000.0 : time;
+}
+
+}  // namespace
+
 SM4DEPTH_EXPORT void f0r_update(f0r_instance_t instance, double time, const uint32_t* inframe,
                                 uint32_t* outframe) {
   if (!instance || !inframe || !outframe) return;
-  static_cast<DepthFilter*>(instance)->Update(time, inframe, outframe);
+  static_cast<DepthFilter*>(instance)->Update(HostSeconds(time, __builtin_return_address(0)),
+                                              inframe, outframe);
 }
 
 SM4DEPTH_EXPORT void f0r_update2(f0r_instance_t instance, double time, const uint32_t* inframe1,
                                  const uint32_t*, const uint32_t*, uint32_t* outframe) {
-  f0r_update(instance, time, inframe1, outframe);
+  if (!instance || !inframe1 || !outframe) return;
+  static_cast<DepthFilter*>(instance)->Update(HostSeconds(time, __builtin_return_address(0)),
+                                              inframe1, outframe);
 }
