@@ -33,6 +33,8 @@ find_package(gRPC CONFIG REQUIRED)
 find_package(nlohmann_json 3.10 CONFIG REQUIRED)
 # EXR depth files (Debian's libopenexr-dev, OpenEXR 3.1).
 find_package(OpenEXR 3 CONFIG REQUIRED)
+# TLS files are parsed at start-up (core/credential_files.cc): gRPC's own OpenSSL.
+find_package(OpenSSL REQUIRED)
 
 # Torch's exported flags carry -D_GLIBCXX_USE_CXX11_ABI; keep them on torch users only.
 add_compile_options(-Wall -Wextra)

@@ -69,6 +69,13 @@ bool Retriable(const absl::Status& s) {
   }
 }
 
+// A server at its --max-streams (depth_service.cc's TooManyStreams says so): another server of
+// the list, or this one a little later, may take the stream. It failed the run (exit 2, as a
+// bad input) while another server of the list was idle.
+bool ServerFull(const absl::Status& s) {
+  return absl::IsResourceExhausted(s) && absl::StrContains(s.message(), "its --max-streams");
+}
+
 std::string Describe(const absl::Status& s) {
   return absl::StrCat(absl::StatusCodeToString(s.code()), ": ", s.message());
 }
@@ -198,6 +205,12 @@ absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> ChannelCredentials(
     if (!cert.ok()) return cert.status();
     auto key = ReadPemFile(o.tls.key_file, o.names.tls_key, PemKind::kPrivateKey);
     if (!key.ok()) return key.status();
+    // A key of another pair: it waited out the connect timeout and said "empty address list".
+    if (absl::Status st = CheckKeyPair(*cert, *key, o.names.tls_cert, o.tls.cert_file,
+                                       o.names.tls_key, o.tls.key_file);
+        !st.ok()) {
+      return st;
+    }
     ssl.pem_cert_chain = std::move(*cert);
     ssl.pem_private_key = std::move(*key);
   }
@@ -240,7 +253,9 @@ using client_internal::Endpoint;
 struct DepthClient::Shared {
   ClientOptions options;
   std::vector<std::unique_ptr<Endpoint>> endpoints;
-  std::atomic<uint64_t> rotation{0};
+  // Where ties start: at random, so that separate processes with the same list (a CLI run
+  // is one stream) spread over it. From 0, every process sent its stream to the first server.
+  std::atomic<uint64_t> rotation{std::random_device{}()};
   std::mutex serving_mu;
   bool seen_serving = false;
   std::mutex settle_mu;
@@ -574,6 +589,7 @@ void RemoteSession::Drive() {
   bool in_outage = false;  // since outage_since, no frame was answered
   Clock::time_point outage_since{};
   absl::Status last;
+  absl::Status full;  // a server's "at its --max-streams" in this outage
   while (true) {
     {
       std::unique_lock<std::mutex> lock(mu_);
@@ -600,6 +616,7 @@ void RemoteSession::Drive() {
     if (outcome.progress) {
       failures = 0;
       in_outage = false;
+      full = absl::OkStatus();
     }
     {
       std::lock_guard<std::mutex> lock(mu_);
@@ -607,7 +624,10 @@ void RemoteSession::Drive() {
     }
     if (outcome.status.ok()) continue;
     last = outcome.status;
-    if (!Retriable(last)) {
+    // A full server's refusal is kept for the message: the attempts after it may end otherwise
+    // (a refused stream is sometimes CANCELLED on this side).
+    if (ServerFull(last)) full = last;
+    if (!Retriable(last) && !ServerFull(last)) {
       // gRPC's own words when a message is over the receiving side's limit: "Received message
       // larger than max (SIZE vs. LIMIT)". From the server's limit (a client whose own limit is
       // larger, or servers that take different limits): that frame alone fails and a new
@@ -640,9 +660,14 @@ void RemoteSession::Drive() {
     if (++failures > client_->options.retry.max_attempts ||
         Clock::now() >= outage_since + client_->options.connect_timeout +
                             client_->options.retry.max_backoff) {
-      Fail(absl::UnavailableError(absl::StrCat(
-          "lost the server at ", client_->options.targets, " and could not resume after ",
-          failures, " attempts: ", Describe(last))));
+      Fail(absl::UnavailableError(
+          !full.ok()
+              ? absl::StrCat("every server of ", client_->options.targets,
+                             " stayed full through ", failures, " attempts (", full.message(),
+                             ")")
+              : absl::StrCat("lost the server at ", client_->options.targets,
+                             " and could not resume after ", failures,
+                             " attempts: ", Describe(last))));
       return;
     }
     std::unique_lock<std::mutex> lock(mu_);
@@ -927,8 +952,14 @@ absl::StatusOr<DepthResult> DepthClient::Estimate(const DepthFrame& frame,
       return r;
     }
     last = st.ok() ? client_internal::FromFrameStatus(response.status()) : FromGrpc(st);
-    if (!Retriable(last) || absl::IsDeadlineExceeded(last) ||
+    const bool full = ServerFull(last);
+    if ((!Retriable(last) && !full) || absl::IsDeadlineExceeded(last) ||
         attempt >= shared_->options.retry.max_attempts) {
+      if (full) {
+        return absl::UnavailableError(absl::StrCat("every server of ", shared_->options.targets,
+                                                   " stayed full through ", attempt,
+                                                   " attempts (", last.message(), ")"));
+      }
       return absl::Status(last.code(), absl::StrCat("server at ", shared_->options.targets,
                                                     ": ", last.message()));
     }

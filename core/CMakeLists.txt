@@ -17,7 +17,7 @@ target_include_directories(sm4depth_imaging PUBLIC ${PROJECT_SOURCE_DIR}/include
 target_link_libraries(sm4depth_imaging
   PUBLIC absl::status absl::statusor absl::strings absl::str_format absl::span
          opencv_core opencv_imgproc opencv_imgcodecs
-  PRIVATE OpenEXR::OpenEXR)
+  PRIVATE OpenEXR::OpenEXR OpenSSL::Crypto)
 target_include_directories(sm4depth_imaging SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 
 # libsm4depth_core: the network and weight files, on top of the imaging library.

@@ -19,7 +19,7 @@ torch="libtorch-dev libopenblas0-openmp libdnnl-dev"
 if [ "${SM4DEPTH_TORCH:-debian}" = none ]; then torch=""; fi
 packages="build-essential cmake ninja-build ccache pkg-config ca-certificates
   $torch libopencv-dev
-  libgrpc++-dev libprotobuf-dev protobuf-compiler protobuf-compiler-grpc
+  libgrpc++-dev libprotobuf-dev protobuf-compiler protobuf-compiler-grpc libssl-dev
   libabsl-dev libspdlog-dev libfmt-dev libcli11-dev libmicrohttpd-dev frei0r-plugins-dev
   nlohmann-json3-dev libopenexr-dev libjemalloc-dev libsleef-dev"
 if [ "$deps" = all ]; then

@@ -225,11 +225,14 @@ absl::StatusOr<ServerCredentials> MakeServerCredentials(const SecurityOptions& o
   // The files are checked once here so that a wrong path or a swapped certificate and key
   // fail at start-up with the flag's name; gRPC's file watcher itself only logs and then fails
   // every handshake.
-  if (auto pem = ReadPemFile(o.tls_cert, "--tls-cert", PemKind::kCertificate); !pem.ok()) {
-    return pem.status();
-  }
-  if (auto pem = ReadPemFile(o.tls_key, "--tls-key", PemKind::kPrivateKey); !pem.ok()) {
-    return pem.status();
+  auto cert_pem = ReadPemFile(o.tls_cert, "--tls-cert", PemKind::kCertificate);
+  if (!cert_pem.ok()) return cert_pem.status();
+  auto key_pem = ReadPemFile(o.tls_key, "--tls-key", PemKind::kPrivateKey);
+  if (!key_pem.ok()) return key_pem.status();
+  if (absl::Status st =
+          CheckKeyPair(*cert_pem, *key_pem, "--tls-cert", o.tls_cert, "--tls-key", o.tls_key);
+      !st.ok()) {
+    return st;
   }
   if (!o.tls_client_ca.empty()) {
     auto pem = ReadPemFile(o.tls_client_ca, "--tls-client-ca", PemKind::kCertificate);

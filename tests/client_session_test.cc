@@ -449,6 +449,21 @@ TEST(DepthClient, SeveralTargetsSpreadStreamsAndSkipServersNotServing) {
   EXPECT_EQ(a.streams(), a_before);
 }
 
+// Separate clients with the same list (CLI runs, one stream each) spread over it: each started
+// its ties at the first server, and every run went there.
+TEST(DepthClient, SeparateClientsWithTheSameListSpreadOverIt) {
+  FakeDepthServer a, b;
+  for (int i = 0; i < 16; ++i) {
+    auto client = Client(a.address() + "," + b.address());
+    ASSERT_TRUE(client->WaitForServing(std::chrono::seconds(5)).ok());
+    ExpectEveryFrameOnceInOrder(RunPull(*client, 1, 1), 1);
+  }
+  EXPECT_EQ(a.streams() + b.streams(), 16);
+  // All 16 on one server by chance: 2 in 65536.
+  EXPECT_GE(a.streams(), 1);
+  EXPECT_GE(b.streams(), 1);
+}
+
 TEST(ClientOptions, CredentialsHookAndMetadataReachTheServer) {
   FakeDepthServer server;
   ClientOptions o;

@@ -159,6 +159,45 @@ TEST(Security, PlainTextOnlyOnLoopbackOrWithInsecureAndTokensOnlyWithTls) {
   t.security.tls_cert = certs;  // a directory
   EXPECT_EQ(server::DepthServer::Start(t).status().message(),
             "cannot read --tls-cert " + certs + ": Is a directory");
+  // A key of another pair, or PEM whose body is corrupt, is refused at start-up: gRPC only
+  // logged "Invalid private key", failed every handshake, and health and /healthz said SERVING.
+  t = TlsOptions(certs);
+  t.security.tls_key = certs + "/client.key";
+  EXPECT_EQ(server::DepthServer::Start(t).status().message(),
+            "--tls-key " + certs + "/client.key is not the private key of the certificate in "
+            "--tls-cert " + certs + "/server.pem (from another pair, or an older one?)");
+  std::string corrupt = ReadFileBytes(certs + "/server.key");
+  corrupt[corrupt.size() / 2] = corrupt[corrupt.size() / 2] == 'A' ? 'B' : 'A';
+  corrupt.insert(corrupt.size() / 2, "!!");
+  WriteFileBytes(certs + "/corrupt.key", corrupt);
+  t = TlsOptions(certs);
+  t.security.tls_key = certs + "/corrupt.key";
+  EXPECT_TRUE(absl::StrContains(server::DepthServer::Start(t).status().message(),
+                                "--tls-key " + certs + "/corrupt.key: its private key does not "
+                                "parse ("))
+      << server::DepthServer::Start(t).status();
+  corrupt = ReadFileBytes(certs + "/server.pem");
+  corrupt.insert(corrupt.size() / 2, "!!");
+  WriteFileBytes(certs + "/corrupt.pem", corrupt);
+  for (const char* which : {"cert", "client-ca"}) {
+    t = TlsOptions(certs);
+    (std::string(which) == "cert" ? t.security.tls_cert : t.security.tls_client_ca) =
+        certs + "/corrupt.pem";
+    EXPECT_TRUE(absl::StrContains(server::DepthServer::Start(t).status().message(),
+                                  certs + "/corrupt.pem: its PEM certificate does not parse ("))
+        << which << ": " << server::DepthServer::Start(t).status();
+  }
+  // The client library's --tls-cert and --tls-key, the same way, at once (it waited out its
+  // connect timeout and said "empty address list").
+  ClientOptions co;
+  co.targets = "127.0.0.1:1";
+  co.tls.ca_file = certs + "/ca.pem";
+  co.tls.cert_file = certs + "/client.pem";
+  co.tls.key_file = certs + "/server.key";
+  auto mismatched = DepthClient::Create(co);
+  ASSERT_FALSE(mismatched.ok());
+  EXPECT_TRUE(absl::StrContains(mismatched.status().message(), "is not the private key of"))
+      << mismatched.status();
 
   EXPECT_TRUE(server::IsLoopbackListenAddress("127.0.0.1:50051"));
   EXPECT_TRUE(server::IsLoopbackListenAddress("[::1]:50051"));
@@ -402,6 +441,63 @@ TEST(Limits, AStreamOverMaxStreamsIsRefusedAndItsPlaceComesBack) {
       },
       5s));
   EXPECT_TRUE(Released(*server));
+}
+
+// Through the client library, a full server (at its --max-streams) is not the end of a run:
+// another server of the list takes the stream, and with none free the client waits out its
+// connect timeout and says every server stayed full (UNAVAILABLE: exit 1, not a bad input).
+// A run whose pick was the full server failed at once (exit 2) while the other was idle.
+TEST(Limits, AFullServerOfAListIsPassedOverAndAllFullIsUnavailable) {
+  server::ServerOptions o = TestServerOptions();
+  o.max_streams = 1;
+  auto full = StartTestServer(o);
+  auto idle = StartTestServer(TestServerOptions());
+  ASSERT_NE(full, nullptr);
+  ASSERT_NE(idle, nullptr);
+  auto stub = v1::DepthService::NewStub(Channel(full->port()));
+  grpc::ClientContext held_ctx;
+  auto held = stub->StreamDepth(&held_ctx);  // holds the full server's one place
+  ASSERT_TRUE(held->Write(GoodRequest(1, SyntheticImage(96, 64, 1))));
+  v1::DepthResponse resp;
+  ASSERT_TRUE(held->Read(&resp));
+  const std::string a = "127.0.0.1:" + std::to_string(full->port());
+  const std::string b = "127.0.0.1:" + std::to_string(idle->port());
+  auto run_one = [](const std::string& targets, std::chrono::milliseconds timeout) {
+    ClientOptions co;
+    co.targets = targets;
+    co.connect_timeout = timeout;
+    auto client = DepthClient::Create(co);
+    if (!client.ok()) return client.status();
+    DepthFrame f;
+    f.image = SyntheticImage(96, 64, 2);
+    f.intrinsics = Intrinsics(90, 90);
+    // A session, as the CLI's commands use, and the one-frame call.
+    std::mutex mu;
+    std::vector<DepthResult> got;
+    SessionOptions so;
+    so.on_result = [&](DepthResult r) {
+      std::lock_guard<std::mutex> lock(mu);
+      got.push_back(std::move(r));
+    };
+    auto session = (*client)->OpenSession(so);
+    if (!session.ok()) return session.status();
+    if (auto sent = (*session)->Send(f); !sent.ok()) return sent.status();
+    if (absl::Status st = (*session)->Close(); !st.ok()) return st;
+    if (got.size() != 1 || !got[0].ok()) return absl::InternalError("no depth from the session");
+    return (*client)->Estimate(f).status();
+  };
+  // Eight separate clients (their first picks are at random): every one is answered.
+  for (int i = 0; i < 8; ++i) {
+    absl::Status st = run_one(a + "," + b, 10s);
+    EXPECT_TRUE(st.ok()) << i << ": " << st;
+  }
+  EXPECT_GE(ScrapeMetrics(idle->metrics_port())["sm4depth_frames_total{status=\"ok\"}"], 16);
+  absl::Status none = run_one(a, 1500ms);
+  EXPECT_TRUE(absl::IsUnavailable(none)) << none;
+  EXPECT_TRUE(absl::StrContains(none.message(), "stayed full")) << none;
+  EXPECT_TRUE(absl::StrContains(none.message(), "its --max-streams")) << none;
+  held->WritesDone();
+  EXPECT_TRUE(held->Finish().ok());
 }
 
 TEST(Limits, StreamsOverThePerConnectionLimitWaitForAPlace) {
