@@ -309,14 +309,22 @@ absl::StatusOr<std::unique_ptr<DepthModel>> DepthModel::Load(const std::string& 
   return std::unique_ptr<DepthModel>(new DepthModel(std::move(*impl)));
 }
 
-absl::StatusOr<std::unique_ptr<DepthModel>> DepthModel::CreateRandom(absl::string_view spec,
-                                                                     const ModelOptions& options) {
+absl::Status DepthModel::CheckRandomSpec(absl::string_view spec) {
   std::vector<std::string> parts = absl::StrSplit(spec, ':');
   uint64_t seed = 0;
   if (parts.size() > 2 || (parts.size() == 2 && !absl::SimpleAtoi(parts[1], &seed))) {
     return absl::InvalidArgumentError(
         absl::StrCat("bad random-weights spec '", spec, "' (use VARIANT[:SEED], e.g. base07:0)"));
   }
+  return NamedVariant(parts[0]).status();
+}
+
+absl::StatusOr<std::unique_ptr<DepthModel>> DepthModel::CreateRandom(absl::string_view spec,
+                                                                     const ModelOptions& options) {
+  if (absl::Status st = CheckRandomSpec(spec); !st.ok()) return st;
+  std::vector<std::string> parts = absl::StrSplit(spec, ':');
+  uint64_t seed = 0;
+  if (parts.size() == 2) (void)absl::SimpleAtoi(parts[1], &seed);
   auto config = NamedVariant(parts[0]);
   if (!config.ok()) return config.status();
   auto impl = BuildImpl(*config, options);

@@ -149,10 +149,8 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
     // Fail fast on a bad file; the heavy load happens in the background.
     auto summary = InspectCheckpoint(options.checkpoint);
     if (!summary.ok()) return summary.status();
-  } else if (auto v = NamedVariant(options.random_weights.substr(
-                 0, options.random_weights.find(':')));
-             !v.ok()) {
-    return v.status();
+  } else if (absl::Status st = DepthModel::CheckRandomSpec(options.random_weights); !st.ok()) {
+    return st;  // before listening ("tiny:abc" was refused after the port was bound)
   }
 
   std::unique_ptr<DepthServer> server(new DepthServer(options));

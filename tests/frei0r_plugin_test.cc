@@ -370,6 +370,17 @@ TEST(Frei0rPlugin, NoServerGivesTransparentBlackFramesQuicklyAndOneLinePerBurst)
                           ">= 1, got '2s'"),
             std::string::npos)
       << deadline;
+  // An empty output is the default (grey), as empty server and weights are (it was an error).
+  p.SetString(inst, 5, "");
+  CaptureStderr([&] { p.update(inst, 0.6, frame.ptr<uint32_t>(), out.ptr<uint32_t>()); });
+  EXPECT_GT(cv::countNonZero(out.reshape(1)), 0) << "an empty output is grey";
+  // "random:" names no variant, and says so (it said "give exactly one of a checkpoint and
+  // random weights").
+  p.SetString(inst, 1, "random:");
+  const std::string no_variant = CaptureStderr(
+      [&] { p.update(inst, 0.7, frame.ptr<uint32_t>(), out.ptr<uint32_t>()); });
+  EXPECT_NE(no_variant.find("weights random: names no variant"), std::string::npos)
+      << no_variant;
   p.destruct(inst);
   ::unsetenv("SM4DEPTH_FREI0R_CONNECT_TIMEOUT_MS");
 }

@@ -877,7 +877,9 @@ TEST(ServiceLifecycle, TheLargestQueueDelayAndGraceMeanWaitingNotNone) {
 }
 
 TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
-  for (const std::string args : {"--random-weights huge07", "--checkpoint /etc/hostname",
+  // "tiny:abc": refused before listening (after it, with the listening line before it).
+  for (const std::string args : {"--random-weights huge07", "--random-weights tiny:abc",
+                                 "--checkpoint /etc/hostname",
                                  "--random-weights tiny --drop-policy sometimes",
                                  "--random-weights tiny --max-batch-size 0", "",
                                  "--random-weights tiny --precision fp16",

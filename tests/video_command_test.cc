@@ -519,6 +519,38 @@ TEST(VideoCommand, SkipToLatestKeepsUpWithALiveStreamAndCountsWhatItSkips) {
       << r.output;
 }
 
+// A sequence's file that cannot be read fails alone, with its CSV row in its place, and the
+// files after it go on (it stopped the run there); also when it is the first. Exit 2 at the
+// end, saying how many.
+TEST(VideoCommand, AnImageSequencesUnreadableFileFailsAlone) {
+  const std::string dir = testing::MakeTempDir("video-seq-bad");
+  for (int i : {0, 1, 2, 3}) {
+    cv::Mat frame(72, 96, CV_8UC3, cv::Scalar(20 * i, 90, 150));
+    ASSERT_TRUE(cv::imwrite(dir + "/s" + std::to_string(i) + ".png", frame));
+  }
+  for (int i : {0, 2}) {
+    testing::WriteFileBytes(dir + "/s" + std::to_string(i) + ".png", "\x89PNG\r\n\x1a\n cut");
+  }
+  Result r = RunCli("video " + dir + "/s%d.png --fx 90 --fy 90 --random-weights tiny --out " +
+                    dir + "/o --depth-exr --frames-csv " + dir + "/o/f.csv");
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("sm4depth: 2 of 4 frames could not be read (first: " + dir +
+                          "/s0.png: "),
+            std::string::npos)
+      << r.output;
+  EXPECT_NE(r.output.find("\nsm4depth: " + dir + "/s2.png: "), std::string::npos) << r.output;
+  EXPECT_EQ(List(dir + "/o/depth"), (std::vector<std::string>{"000001.exr", "000003.exr"}));
+  auto csv = ReadCsv(dir + "/o/f.csv");
+  ASSERT_EQ(csv.size(), 5u);
+  const std::vector<std::string> names = {"000000", "000001", "000002", "000003"};
+  const std::vector<std::string> statuses = {"invalid_argument", "ok", "invalid_argument", "ok"};
+  for (size_t i = 0; i < 4; ++i) {
+    EXPECT_EQ(csv[i + 1][1], names[i]);
+    EXPECT_EQ(csv[i + 1][3], statuses[i]) << names[i];
+  }
+  EXPECT_NE(csv[3].back().find("s2.png"), std::string::npos) << csv[3].back();
+}
+
 // A sequence (or stream) that changes size stops there and says so: the intrinsics hold for the
 // first size. It went on with them, and the depth of the later frames was silently wrong.
 TEST(VideoCommand, AnImageSequenceThatChangesSizeStopsThereAndSaysSo) {

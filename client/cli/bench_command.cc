@@ -241,6 +241,7 @@ int RunBench(const BenchFlags& f) {
     auto frame = (*source)->Read();
     if (!frame.ok()) return Fail(frame.status());
     if (!frame->has_value()) break;
+    if (!(*frame)->status.ok()) return Fail((*frame)->status);
     frames.push_back((*frame)->image);
   }
   if (frames.empty()) return Fail(absl::InvalidArgumentError(f.video + ": no frames"));

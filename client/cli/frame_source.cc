@@ -341,11 +341,16 @@ class ImageSource : public FrameSource {
 
   absl::StatusOr<std::optional<SourceFrame>> Read() override {
     if (next_ >= static_cast<int64_t>(paths_.size())) return std::optional<SourceFrame>();
-    // Its messages name the file (it was named twice: "a.jpg: a.jpg: truncated JPEG").
+    // Its messages name the file (it was named twice: "a.jpg: a.jpg: truncated JPEG"). A file
+    // that cannot be read fails alone (it stopped the run, and the good files after it were
+    // not processed; FFmpeg's image2 skips it with a warning).
     auto image = ReadStill(paths_[next_], kDefaultMaxFramePixels);
-    if (!image.ok()) return image.status();
     SourceFrame f;
-    f.image = std::move(*image);
+    if (image.ok()) {
+      f.image = std::move(*image);
+    } else {
+      f.status = image.status();
+    }
     f.index = next_++;
     return std::optional<SourceFrame>(std::move(f));
   }

@@ -13,6 +13,7 @@
 
 #include <opencv2/core/mat.hpp>
 
+#include "absl/status/status.h"
 #include "absl/status/statusor.h"
 
 namespace sm4depth::cli {
@@ -21,6 +22,9 @@ struct SourceFrame {
   cv::Mat image;         // 8-bit BGR
   int64_t index = 0;     // position in the source, 0-based
   int64_t timestamp_us = 0;
+  // Not OK: a frame the source has but cannot give (an image sequence's file that is corrupt):
+  // no image; it fails alone and the frames after it follow. Its message names the file.
+  absl::Status status;
 };
 
 struct SourceOptions {

@@ -475,6 +475,61 @@ int Conclude(const RunOutcome& run, FrameOutputs& outputs, const std::string& ex
   return kExitOk;
 }
 
+// Inputs that failed before they could be sent (a still or a sequence's file that cannot be
+// read, a frame the session refused): each still gets its CSV row (status and error), in its
+// place among the others, so that the CSV has a row for every input. It had none, and a script
+// that joined the CSV to its inputs lost track of them. Noted when the input fails (before any
+// later one is sent), written before the first answer that comes after it (WriteBefore), the
+// rest after the last (WriteBefore(max)).
+class UnsentRows {
+ public:
+  UnsentRows(FrameOutputs& out, ProgressReporter& progress,
+             std::function<std::string(int64_t)> name)
+      : out_(out), progress_(progress), name_(std::move(name)) {}
+
+  // Says why on its own line (the progress line cleared first) and counts it.
+  void Fail(int64_t index, absl::Status why) {
+    progress_.Print(absl::StrCat("sm4depth: ", why.message()));
+    progress_.CountUnsent(1);
+    std::lock_guard<std::mutex> lock(mu_);
+    if (count_++ == 0) first_ = why;
+    rows_.emplace(index, std::move(why));
+  }
+  absl::Status WriteBefore(int64_t index) {
+    std::map<int64_t, absl::Status> due;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      due.insert(rows_.begin(), rows_.lower_bound(index));
+      rows_.erase(rows_.begin(), rows_.lower_bound(index));
+    }
+    for (auto& [i, why] : due) {
+      DepthResult r;
+      r.index = i;
+      r.sequence = static_cast<uint64_t>(i);
+      r.status = std::move(why);
+      if (absl::Status st = out_.Write(r, name_(i)); !st.ok()) return st;
+    }
+    return absl::OkStatus();
+  }
+  int64_t count() const {
+    std::lock_guard<std::mutex> lock(mu_);
+    return count_;
+  }
+  absl::Status first() const {
+    std::lock_guard<std::mutex> lock(mu_);
+    return first_;
+  }
+
+ private:
+  FrameOutputs& out_;
+  ProgressReporter& progress_;
+  const std::function<std::string(int64_t)> name_;
+  mutable std::mutex mu_;
+  std::map<int64_t, absl::Status> rows_;
+  int64_t count_ = 0;
+  absl::Status first_;
+};
+
 // ---- video ---------------------------------------------------------------------------------
 
 // --stabilize[=both|scale|pixels], --half-life, --blend: stable video depth (docs/API.md).
@@ -546,9 +601,22 @@ int RunVideo(const VideoFlags& f) {
     if (absl::Status st = CheckSkipToLatest(selection, {source->get()}); !st.ok()) return Fail(st);
   }
   SelectedFrames frames(source->get(), selection);
+  // An image sequence's files that cannot be read fail alone, also before the first good one.
+  std::vector<SourceFrame> unreadable;
   auto first = frames.Next();
+  while (first.ok() && first->has_value() && !(*first)->status.ok()) {
+    unreadable.push_back(std::move(**first));
+    first = frames.Next();
+  }
   if (!first.ok()) return Fail(first.status());
   if (!first->has_value()) {
+    if (unreadable.size() == 1) return Fail(unreadable.front().status);  // a still: its line
+    if (!unreadable.empty()) {
+      return Fail(absl::Status(unreadable.front().status.code(),
+                               absl::StrFormat("none of the %d frames could be read (first: %s)",
+                                               unreadable.size(),
+                                               unreadable.front().status.message())));
+    }
     return Fail(NoFrames(**source, f.selection.selection.start));
   }
   auto camera = f.intrinsics.Resolve((*first)->image.size(), (*source)->rotation());
@@ -564,6 +632,10 @@ int RunVideo(const VideoFlags& f) {
   if (!outputs.ok()) return Fail(outputs.status());
 
   InstallInterruptHandlers();
+  FrameOutputs& out = **outputs;
+  ProgressReporter progress("video", frames.expected());
+  UnsentRows unsent(out, progress, [&](int64_t i) { return (*source)->FrameName(i); });
+  for (SourceFrame& bad : unreadable) unsent.Fail(bad.index, std::move(bad.status));
   const cv::Size first_size = (*first)->image.size();
   std::optional<SourceFrame> pending = std::move(**first);
   // --skip-to-latest: the frame read for its size came before the network was ready; from now
@@ -574,43 +646,48 @@ int RunVideo(const VideoFlags& f) {
     latest.emplace(source->get(), selection.max_frames);
   }
   Producer next = [&]() -> absl::StatusOr<std::optional<FrameToSend>> {
-    std::optional<SourceFrame> frame;
-    if (latest) {
-      auto r = latest->Take();
-      if (!r.ok()) return r.status();
-      frame = std::move(*r);
-    } else if (pending) {
-      frame = std::move(pending);
-      pending.reset();
-    } else {
-      auto r = frames.Next();
-      if (!r.ok()) return r.status();
-      frame = std::move(*r);
+    while (true) {
+      std::optional<SourceFrame> frame;
+      if (latest) {
+        auto r = latest->Take();
+        if (!r.ok()) return r.status();
+        frame = std::move(*r);
+      } else if (pending) {
+        frame = std::move(pending);
+        pending.reset();
+      } else {
+        auto r = frames.Next();
+        if (!r.ok()) return r.status();
+        frame = std::move(*r);
+      }
+      if (!frame) return std::optional<FrameToSend>();
+      if (!frame->status.ok()) {
+        unsent.Fail(frame->index, std::move(frame->status));
+        continue;
+      }
+      // The intrinsics (given, or from --calib scaled to the first frame) hold for one size.
+      // Trap: only undistorting calibrations checked this, so an image sequence or stream that
+      // changed size went on with the first size's intrinsics and silently wrong metric depth.
+      if (frame->image.size() != first_size) {
+        // A sequence's file by its name (it said "frame 4" for f5.jpg).
+        return absl::InvalidArgumentError(absl::StrFormat(
+            "%s is %dx%d, the frames before it %dx%d: the intrinsics hold for one size "
+            "(give one size per run)",
+            (*source)->FrameWhere(frame->index), frame->image.cols, frame->image.rows,
+            first_size.width, first_size.height));
+      }
+      FrameToSend s;
+      s.frame.image = camera->Prepare(frame->image);
+      s.frame.intrinsics = camera->intrinsics;
+      s.frame.index = frame->index;
+      s.frame.timestamp_us = frame->timestamp_us;
+      return std::optional<FrameToSend>(std::move(s));
     }
-    if (!frame) return std::optional<FrameToSend>();
-    // The intrinsics (given, or from --calib scaled to the first frame) hold for one size.
-    // Trap: only undistorting calibrations checked this, so an image sequence or stream that
-    // changed size went on with the first size's intrinsics and silently wrong metric depth.
-    if (frame->image.size() != first_size) {
-      // A sequence's file by its name (it said "frame 4" for f5.jpg).
-      return absl::InvalidArgumentError(absl::StrFormat(
-          "%s is %dx%d, the frames before it %dx%d: the intrinsics hold for one size "
-          "(give one size per run)",
-          (*source)->FrameWhere(frame->index), frame->image.cols, frame->image.rows,
-          first_size.width, first_size.height));
-    }
-    FrameToSend s;
-    s.frame.image = camera->Prepare(frame->image);
-    s.frame.intrinsics = camera->intrinsics;
-    s.frame.index = frame->index;
-    s.frame.timestamp_us = frame->timestamp_us;
-    return std::optional<FrameToSend>(std::move(s));
   };
-  FrameOutputs& out = **outputs;
   Consumer consume = [&](const DepthResult& r) {
+    if (absl::Status st = unsent.WriteBefore(r.index); !st.ok()) return st;
     return out.Write(r, (*source)->FrameName(r.index));
   };
-  ProgressReporter progress("video", frames.expected());
   SessionOptions session = f.backend.Session();
   session.request.stabilize = f.stabilize.Options();
   RunOutcome run = RunSession(*backend->first, session, next, consume, progress, nullptr, nullptr,
@@ -620,8 +697,20 @@ int RunVideo(const VideoFlags& f) {
     skipped = SkippedFrames(latest->skipped() + 1);
     latest.reset();  // its thread reads the source: done before the source is asked below
   }
+  // The rows of those after the last answer (after a failed write, the CSV is not kept).
+  if (run.write_status.ok()) {
+    if (absl::Status st = unsent.WriteBefore(std::numeric_limits<int64_t>::max()); !st.ok()) {
+      run.write_status = st;
+    }
+  }
   WarnIfEndedEarly({(*source)->EndedEarly()}, run);
-  return Conclude(run, out, skipped, f.outputs.out_dir, backend->second.where);
+  const int code = Conclude(run, out, skipped, f.outputs.out_dir, backend->second.where);
+  if (code != kExitOk || unsent.count() == 0) return code;
+  const absl::Status first_bad = unsent.first();
+  return Fail(absl::Status(first_bad.code(),
+                           absl::StrFormat("%d of %d frames could not be read (first: %s)",
+                                           unsent.count(), unsent.count() + run.done,
+                                           first_bad.message())));
 }
 
 // ---- image ---------------------------------------------------------------------------------
@@ -704,37 +793,10 @@ int RunImage(ImageFlags f) {
   InstallInterruptHandlers();
   FrameOutputs& out = **outputs;
   size_t at = 0;
-  int64_t bad_inputs = 0;
-  absl::Status first_bad;
-  // An image that could not be read or sent still gets its CSV row (status and error), in its
-  // place among the others: the CSV has a row for every input. It had none, and a script that
-  // joined the CSV to its inputs lost track of them. Noted when the image fails (before any
-  // later one is sent), written before the first answer that comes after it.
-  std::mutex unsent_mu;
-  std::map<int64_t, absl::Status> unsent;
   ProgressReporter progress("image", static_cast<int64_t>(f.images.size()));
+  UnsentRows unsent(out, progress, [&](int64_t i) { return names[static_cast<size_t>(i)]; });
   auto fail_alone = [&](size_t i, absl::Status bad) {
-    progress.Print(absl::StrCat("sm4depth: ", bad.message()));
-    progress.CountUnsent(1);
-    std::lock_guard<std::mutex> lock(unsent_mu);
-    if (bad_inputs++ == 0) first_bad = bad;
-    unsent.emplace(static_cast<int64_t>(i), std::move(bad));
-  };
-  auto write_unsent_before = [&](int64_t index) -> absl::Status {
-    std::map<int64_t, absl::Status> due;
-    {
-      std::lock_guard<std::mutex> lock(unsent_mu);
-      due.insert(unsent.begin(), unsent.lower_bound(index));
-      unsent.erase(unsent.begin(), unsent.lower_bound(index));
-    }
-    for (auto& [i, why] : due) {
-      DepthResult r;
-      r.index = i;
-      r.sequence = static_cast<uint64_t>(i);
-      r.status = std::move(why);
-      if (absl::Status st = out.Write(r, names[static_cast<size_t>(i)]); !st.ok()) return st;
-    }
-    return absl::OkStatus();
+    unsent.Fail(static_cast<int64_t>(i), std::move(bad));
   };
   Producer next = [&]() -> absl::StatusOr<std::optional<FrameToSend>> {
     while (at < f.images.size()) {
@@ -767,7 +829,7 @@ int RunImage(ImageFlags f) {
     return std::optional<FrameToSend>();
   };
   Consumer consume = [&](const DepthResult& r) {
-    if (absl::Status st = write_unsent_before(r.index); !st.ok()) return st;
+    if (absl::Status st = unsent.WriteBefore(r.index); !st.ok()) return st;
     return out.Write(r, names[static_cast<size_t>(r.index)]);
   };
   // A still the session cannot send (its message over the limit: a large photo as raw pixels)
@@ -787,16 +849,17 @@ int RunImage(ImageFlags f) {
                               nullptr, refused);
   // The rows of those after the last answer (after a failed write, the CSV is not kept).
   if (run.write_status.ok()) {
-    if (absl::Status st = write_unsent_before(std::numeric_limits<int64_t>::max()); !st.ok()) {
+    if (absl::Status st = unsent.WriteBefore(std::numeric_limits<int64_t>::max()); !st.ok()) {
       run.write_status = st;
     }
   }
   const int code = Conclude(run, out, "", f.outputs.out_dir, backend->second.where);
   if (code != kExitOk) return code;
-  if (bad_inputs > 0) {
+  if (unsent.count() > 0) {
+    const absl::Status first_bad = unsent.first();
     return Fail(absl::Status(
         first_bad.code(), absl::StrFormat("%d of %d images could not be read or sent (first: %s)",
-                                          bad_inputs, f.images.size(), first_bad.message())));
+                                          unsent.count(), f.images.size(), first_bad.message())));
   }
   return kExitOk;
 }
@@ -881,6 +944,8 @@ class StereoPairs {
       return std::optional<std::pair<SourceFrame, cv::Mat>>();
     }
     SourceFrame left = std::move(**l);
+    // A side's unreadable file stops the run (in video it fails alone).
+    if (!left.status.ok()) return left.status;
     cv::Mat right;
     if (sbs_) {
       if (left.image.cols % 2 != 0) {
@@ -899,6 +964,7 @@ class StereoPairs {
                                    pairs_, left_->name());
         return std::optional<std::pair<SourceFrame, cv::Mat>>();
       }
+      if (!(*r)->status.ok()) return (*r)->status;
       right = std::move((*r)->image);
       if (right.size() != left.image.size()) {
         return absl::InvalidArgumentError(absl::StrFormat(

@@ -60,7 +60,7 @@ constexpr ParamSpec kParams[] = {
     {"far", F0R_PARAM_DOUBLE, "farthest depth of the matte: metres = 200 x (default 80), black"},
     {"output", F0R_PARAM_STRING,
      "grey (inverse depth, near white), colour (the same through turbo), or side-by-side "
-     "(input | colour depth, for previews)"},
+     "(input | colour depth, for previews); empty: grey"},
     {"stabilize", F0R_PARAM_BOOL,
      "stable video depth (default off, or $SM4DEPTH_FREI0R_STABILIZE): the scene scale and "
      "static pixels smoothed over the frames this instance renders, in order; reset at a cut "
@@ -169,6 +169,11 @@ class BackendCache {
     EmbeddedOptions eo;
     if (absl::StartsWith(weights, "random:")) {
       eo.random_weights = weights.substr(7);
+      // "random:" alone said "give exactly one of a checkpoint and random weights".
+      if (eo.random_weights.empty()) {
+        return absl::InvalidArgumentError(
+            "weights random: names no variant (give random:VARIANT[:SEED], e.g. random:tiny)");
+      }
     } else if (!weights.empty()) {
       eo.checkpoint = weights;
     } else if (const char* env = std::getenv("SM4DEPTH_CHECKPOINT"); env && *env) {
@@ -291,7 +296,8 @@ class DepthFilter {
             kParams[i].explanation));
       }
     }
-    auto style = ParseMatteStyle(output_);
+    // Empty is the default, as for server and weights (it was an error).
+    auto style = ParseMatteStyle(output_.empty() ? "grey" : output_);
     if (!style.ok()) return style.status();
     const double near_m = 10.0 * near_, far_m = 200.0 * far_;
     if (!(near_m > 0) || !(far_m > near_m)) {
@@ -350,7 +356,7 @@ class DepthFilter {
     if (!r) {
       DropSession();  // the next frame starts a new session rather than wait on this one
       return absl::DeadlineExceededError(
-          absl::StrFormat("no depth within %.1f s", timeout->count() / 1000.0));
+          absl::StrFormat("no depth within %g s", timeout->count() / 1000.0));  // 0.05, not 0.1
     }
     if (!r->ok()) {
       // A frame's own error keeps the session; a session that cannot go on is replaced.

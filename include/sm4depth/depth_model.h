@@ -116,6 +116,9 @@ class DepthModel {
   // deterministic randomly initialised network.
   static absl::StatusOr<std::unique_ptr<DepthModel>> CreateRandom(absl::string_view spec,
                                                                   const ModelOptions& options);
+  // CreateRandom's checks of the spec alone (a known variant, a whole-number seed), without
+  // building anything: for a server to refuse "tiny:abc" before it listens.
+  static absl::Status CheckRandomSpec(absl::string_view spec);
   ~DepthModel();
   DepthModel(const DepthModel&) = delete;
   DepthModel& operator=(const DepthModel&) = delete;
