@@ -519,6 +519,47 @@ TEST(VideoCommand, SkipToLatestKeepsUpWithALiveStreamAndCountsWhatItSkips) {
       << r.output;
 }
 
+// Anamorphic video (non-square pixels) with fx = fy given: warned, with the fx that square
+// pixels' field of view needs (its depth came out for another field of view without a word).
+TEST(VideoCommand, NonSquarePixelsWithEqualFocalLengthsAreWarnedOf) {
+  const std::string dir = testing::MakeTempDir("video-sar");
+  ASSERT_EQ(RunCommand("ffmpeg -nostdin -hide_banner -loglevel error -f lavfi -i "
+                       "testsrc=size=720x480:rate=10 -t 0.2 -vf setsar=32/27 -c:v libx264 "
+                       "-pix_fmt yuv420p " + dir + "/ana.mp4",
+                       nullptr),
+            0);
+  const std::string common =
+      " --random-weights tiny --out " + dir + "/o --depth-exr";
+  Result r = RunCli("video " + dir + "/ana.mp4 --fx 300 --fy 300" + common);
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find("sm4depth: warning: " + dir + "/ana.mp4 has non-square pixels (sample "
+                          "aspect ratio 1.185): --fx/--fy are in its stored pixels, so for fy "
+                          "300 the field of view of square pixels needs --fx 253.125"),
+            std::string::npos)
+      << r.output;
+  r = RunCli("video " + dir + "/ana.mp4 --fx 253.125 --fy 300" + common);
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_EQ(r.output.find("non-square"), std::string::npos) << r.output;
+}
+
+// --max-frame-pixels on image and video, as infer has it: 40 MP refused 48-200 MP phone photos
+// with no way to raise it. The message names the flag.
+TEST(ImageCommand, MaxFramePixelsIsTheStillsLimitAndItsMessageNamesIt) {
+  const std::string dir = testing::MakeTempDir("image-limit");
+  ASSERT_TRUE(cv::imwrite(dir + "/a.png", cv::Mat(120, 160, CV_8UC3, cv::Scalar(30, 90, 150))));
+  const std::string common = " --fx 150 --fy 150 --random-weights tiny --depth-exr --out " + dir;
+  for (const std::string& command : {"image " + dir + "/a.png", "video " + dir + "/a.png"}) {
+    Result r = RunCli(command + common + "/small --max-frame-pixels 10000");
+    EXPECT_EQ(r.code, 2) << r.output;
+    EXPECT_NE(r.output.find("over the 10000-pixel limit (--max-frame-pixels raises it)"),
+              std::string::npos)
+        << command << "\n" << r.output;
+    r = RunCli(command + common + "/large --max-frame-pixels 20000");
+    EXPECT_EQ(r.code, 0) << command << "\n" << r.output;
+  }
+  EXPECT_EQ(List(dir + "/large/depth"), (std::vector<std::string>{"000000.exr", "a.exr"}));
+}
+
 // A sequence's file that cannot be read fails alone, with its CSV row in its place, and the
 // files after it go on (it stopped the run there); also when it is the first. Exit 2 at the
 // end, saying how many.

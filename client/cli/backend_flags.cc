@@ -42,6 +42,12 @@ void BackendFlags::Add(CLI::App* cmd) {
                     ->check(WholeNumber(1, 64))
                     ->capture_default_str();
   local.push_back(batch);
+  // 40 MP refused 48-200 MP phone photos in image and video, and only infer could raise it.
+  cmd->add_option("--max-frame-pixels", max_frame_pixels,
+                  "refuse stills (and, in process, field-of-view windows) with more pixels; a "
+                  "server applies its own --max-frame-pixels")
+      ->check(WholeNumber(1))
+      ->capture_default_str();
   auto* srv = cmd->add_option(
       "--server", server,
       "HOST:PORT[,HOST:PORT...] of sm4depth-server (streams spread over the SERVING ones); "
@@ -111,6 +117,7 @@ absl::StatusOr<std::unique_ptr<DepthBackend>> BackendFlags::Build() const {
   if (!model.ok()) return model.status();
   EmbeddedOptions eo;
   eo.max_batch_size = max_batch_size;
+  eo.max_frame_pixels = max_frame_pixels;
   return CreateEmbeddedBackend(std::shared_ptr<DepthModel>(std::move(*model)), eo);
 }
 

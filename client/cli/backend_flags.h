@@ -11,6 +11,7 @@
 
 #include "absl/status/statusor.h"
 #include "sm4depth/client.h"
+#include "sm4depth/limits.h"
 #include "flag_checks.h"
 #include "weights_flags.h"
 
@@ -34,6 +35,8 @@ struct BackendFlags {
   double connect_timeout_s = 20;
   int64_t max_message_bytes = 0;  // 0: the server's, as it advertises it
   int max_batch_size = 1;
+  // Stills read (and in process, the field-of-view windows computed); a server applies its own.
+  int64_t max_frame_pixels = kDefaultMaxFramePixels;
   // Session
   int window = 4;
   std::string transport = "raw";

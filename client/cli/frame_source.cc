@@ -198,6 +198,7 @@ class VideoSource : public FrameSource {
   int64_t frame_count() const override { return count_; }
   bool live() const override { return live_; }
   int rotation() const override { return rotation_; }
+  double sample_aspect() const override { return sample_aspect_; }
   // TRAP: the count is exact where the container stores it (AVI, MP4) but OpenCV estimates it
   // from duration x frame rate elsewhere (Matroska, WebM; wrong for variable frame rates), so
   // a few frames short is no sign of damage; and it is a warning, not an error: every frame
@@ -221,6 +222,8 @@ class VideoSource : public FrameSource {
   // OpenCV's own turn is off and the turn is made here, from META with 4.6's sign undone;
   // VideoCommand.ARotatedVideoIsTurnedAsFFmpegTurnsIt holds it to the ffmpeg tool's.
   void ReadRotation() {
+    const double num = cap_.get(cv::CAP_PROP_SAR_NUM), den = cap_.get(cv::CAP_PROP_SAR_DEN);
+    if (num > 0 && den > 0 && std::isfinite(num / den)) sample_aspect_ = num / den;
     cap_.set(cv::CAP_PROP_ORIENTATION_AUTO, 0);
     int r = static_cast<int>(std::lround(cap_.get(cv::CAP_PROP_ORIENTATION_META)));
     r = ((r % 360) + 360) % 360;
@@ -267,6 +270,7 @@ class VideoSource : public FrameSource {
   int64_t next_ = 0;
   bool live_ = false;
   int rotation_ = 0;
+  double sample_aspect_ = 1;
   bool camera_ = false;
   int timeout_ms_ = 0;   // streams: OpenCV's open and read timeout; 0 for files and cameras
   bool detect_stalls_ = false;  // network streams: their reads give up at the timeout
@@ -279,15 +283,18 @@ class VideoSource : public FrameSource {
 // One still image, or a numbered sequence of them, through the one decode path.
 class ImageSource : public FrameSource {
  public:
-  static absl::StatusOr<std::unique_ptr<FrameSource>> OpenStill(const std::string& path) {
+  static absl::StatusOr<std::unique_ptr<FrameSource>> OpenStill(const std::string& path,
+                                                                int64_t max_pixels) {
     if (!Exists(path)) return absl::NotFoundError(absl::StrCat("image ", path, ": no such file"));
     auto s = std::unique_ptr<ImageSource>(new ImageSource());
     s->name_ = path;
     s->paths_ = {path};
+    s->max_pixels_ = max_pixels;
     return std::unique_ptr<FrameSource>(std::move(s));
   }
 
-  static absl::StatusOr<std::unique_ptr<FrameSource>> OpenSequence(const std::string& pattern) {
+  static absl::StatusOr<std::unique_ptr<FrameSource>> OpenSequence(const std::string& pattern,
+                                                                   int64_t max_pixels) {
     // The pattern goes to snprintf: exactly one integer conversion (%d, %04d, ...), nothing else.
     int conversions = 0;
     for (size_t i = 0; i < pattern.size(); ++i) {
@@ -312,6 +319,7 @@ class ImageSource : public FrameSource {
     }
     auto s = std::unique_ptr<ImageSource>(new ImageSource());
     s->name_ = pattern;
+    s->max_pixels_ = max_pixels;
     // Numbering starts at any of 0 to 4, as FFmpeg's image2 looks for it (start_number_range;
     // one starting at 2 was refused), and ends at the first missing number.
     auto at = [&](int i) {
@@ -344,7 +352,7 @@ class ImageSource : public FrameSource {
     // Its messages name the file (it was named twice: "a.jpg: a.jpg: truncated JPEG"). A file
     // that cannot be read fails alone (it stopped the run, and the good files after it were
     // not processed; FFmpeg's image2 skips it with a warning).
-    auto image = ReadStill(paths_[next_], kDefaultMaxFramePixels);
+    auto image = ReadStill(paths_[next_], max_pixels_);
     SourceFrame f;
     if (image.ok()) {
       f.image = std::move(*image);
@@ -372,6 +380,7 @@ class ImageSource : public FrameSource {
  private:
   std::vector<std::string> paths_;
   int64_t first_number_ = 0;  // a sequence's first file's number: 0 to 4
+  int64_t max_pixels_ = kDefaultMaxFramePixels;
   int64_t next_ = 0;
   std::string gap_;  // a numbered file after the one that is missing
 };
@@ -419,6 +428,7 @@ class InterruptibleReads : public FrameSource {
   int64_t frame_count() const override { return state_->inner->frame_count(); }
   bool live() const override { return state_->inner->live(); }
   int rotation() const override { return state_->inner->rotation(); }
+  double sample_aspect() const override { return state_->inner->sample_aspect(); }
   std::string EndedEarly() const override {
     return abandoned_ ? std::string() : state_->inner->EndedEarly();
   }
@@ -495,7 +505,18 @@ absl::StatusOr<std::unique_ptr<FrameSource>> Interruptible(
   return std::unique_ptr<FrameSource>(new InterruptibleReads(std::move(*source)));
 }
 
+absl::StatusOr<cv::Mat> ReadStillWithin(const std::string& path, int64_t max_pixels);
+
 absl::StatusOr<cv::Mat> ReadStill(const std::string& path, int64_t max_pixels) {
+  auto image = ReadStillWithin(path, max_pixels);
+  if (absl::IsResourceExhausted(image.status())) {
+    return absl::ResourceExhaustedError(
+        absl::StrCat(image.status().message(), " (--max-frame-pixels raises it)"));
+  }
+  return image;
+}
+
+absl::StatusOr<cv::Mat> ReadStillWithin(const std::string& path, int64_t max_pixels) {
   std::string head(8, '\0');
   {
     std::ifstream in(path, std::ios::binary);
@@ -556,11 +577,11 @@ absl::StatusOr<std::unique_ptr<FrameSource>> FrameSource::Open(const std::string
   if (spec == "-") return Interruptible(VideoSource::OpenStream("pipe:0", options));
   // A file that is there is that file, '%' in its name or not (my%20clip.mp4, as browsers save
   // it, was taken for a pattern and refused).
-  if (absl::StrContains(spec, '%') && !Exists(spec)) return ImageSource::OpenSequence(spec);
+  if (absl::StrContains(spec, '%') && !Exists(spec)) return ImageSource::OpenSequence(spec, options.max_still_pixels);
   const std::string lower = absl::AsciiStrToLower(spec);
   if (absl::EndsWith(lower, ".jpg") || absl::EndsWith(lower, ".jpeg") ||
       absl::EndsWith(lower, ".png")) {
-    return ImageSource::OpenStill(spec);
+    return ImageSource::OpenStill(spec, options.max_still_pixels);
   }
   return VideoSource::OpenFile(spec);
 }

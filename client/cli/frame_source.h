@@ -15,6 +15,7 @@
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "sm4depth/limits.h"
 
 namespace sm4depth::cli {
 
@@ -33,6 +34,8 @@ struct SourceOptions {
   // ending as if the sender had finished. (Standard input waits while its writer keeps it open,
   // as pipes do; the timeout bounds only its opening.)
   double stream_timeout_s = 10;
+  // Stills and image sequences: larger images are refused (--max-frame-pixels).
+  int64_t max_still_pixels = kDefaultMaxFramePixels;
 };
 
 class FrameSource {
@@ -58,6 +61,9 @@ class FrameSource {
   // stores them, by its display rotation: the calibration of the camera is for the unturned
   // frames unless its size says otherwise.
   virtual int rotation() const { return 0; }
+  // Width / height of a stored pixel (the video's sample aspect ratio): 1 for square pixels;
+  // anamorphic video (DV, some broadcast) has others, and --fx/--fy are in stored pixels.
+  virtual double sample_aspect() const { return 1; }
   // Once Read() has given the end: why it came before the length the file announces (a video
   // truncated or damaged past some frame), or "" when it did not.
   virtual std::string EndedEarly() const { return ""; }

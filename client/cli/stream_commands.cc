@@ -216,6 +216,11 @@ struct SelectionFlags {
                     "frames processed (after the stride); default: all")
         ->check(WholeNumber(1));
   }
+  SourceOptions Source(const BackendFlags& backend) const {
+    SourceOptions o = source;
+    o.max_still_pixels = backend.max_frame_pixels;
+    return o;
+  }
 };
 
 // ---- A live source read at its own pace ------------------------------------------------------
@@ -595,7 +600,7 @@ int RunVideo(const VideoFlags& f) {
   if (f.skip_to_latest) {
     if (absl::Status st = CheckSkipToLatest(selection, {}); !st.ok()) return Fail(st);
   }
-  auto source = FrameSource::Open(f.input, f.selection.source);
+  auto source = FrameSource::Open(f.input, f.selection.Source(f.backend));
   if (!source.ok()) return Fail(source.status());
   if (f.skip_to_latest) {
     if (absl::Status st = CheckSkipToLatest(selection, {source->get()}); !st.ok()) return Fail(st);
@@ -622,6 +627,17 @@ int RunVideo(const VideoFlags& f) {
   auto camera = f.intrinsics.Resolve((*first)->image.size(), (*source)->rotation());
   if (!camera.ok()) return Fail(camera.status());
   if (!camera->note.empty()) std::cerr << "sm4depth: " << camera->note << "\n";
+  // Anamorphic video with fx = fy given: right only if the pixels were square. Its metric
+  // depth came out for another field of view, without a word. (A --calib was made on the
+  // stored pixels.)
+  if (const double sar = (*source)->sample_aspect();
+      f.intrinsics.fx && *f.intrinsics.fx == *f.intrinsics.fy && std::abs(sar - 1) > 1e-3) {
+    std::cerr << absl::StrFormat(
+        "sm4depth: warning: %s has non-square pixels (sample aspect ratio %.4g): --fx/--fy "
+        "are in its stored pixels, so for fy %g the field of view of square pixels needs "
+        "--fx %.6g (fy / %.4g)\n",
+        (*source)->name(), sar, *f.intrinsics.fy, *f.intrinsics.fy / sar, sar);
+  }
   if (absl::Status st = f.outputs.CreatePlaces(); !st.ok()) return Fail(st);
 
   auto backend = StartBackend(f.backend);
@@ -803,7 +819,7 @@ int RunImage(ImageFlags f) {
       const size_t i = at++;
       // A bad image fails alone: reported, and the others go on.
       absl::Status bad;
-      auto image = ReadStill(f.images[i], kDefaultMaxFramePixels);
+      auto image = ReadStill(f.images[i], f.backend.max_frame_pixels);
       std::optional<ResolvedCamera> camera;
       if (!image.ok()) {
         bad = image.status();
@@ -885,15 +901,15 @@ class StereoPairs {
   static absl::StatusOr<StereoPairs> Open(const StereoFlags& f) {
     StereoPairs p;
     if (!f.sbs.empty()) {
-      auto s = FrameSource::Open(f.sbs, f.selection.source);
+      auto s = FrameSource::Open(f.sbs, f.selection.Source(f.backend));
       if (!s.ok()) return s.status();
       p.sbs_ = std::move(*s);
       p.left_frames_.emplace(p.sbs_.get(), f.selection.selection);
       return p;
     }
-    auto l = FrameSource::Open(f.left, f.selection.source);
+    auto l = FrameSource::Open(f.left, f.selection.Source(f.backend));
     if (!l.ok()) return l.status();
-    auto r = FrameSource::Open(f.right, f.selection.source);
+    auto r = FrameSource::Open(f.right, f.selection.Source(f.backend));
     if (!r.ok()) return r.status();
     p.left_ = std::move(*l);
     p.right_ = std::move(*r);
