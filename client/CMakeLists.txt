@@ -33,8 +33,13 @@ add_executable(sm4depth
   cli/progress.cc
   cli/stream_commands.cc
   cli/weights_flags.cc)
+# libavformat (Debian's FFmpeg, which OpenCV's videoio reads with): a video file's container and
+# duration, to tell a truncated file from one whose frame count is an estimate (frame_source.cc).
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(LIBAVFORMAT REQUIRED IMPORTED_TARGET libavformat libavutil)
 target_link_libraries(sm4depth PRIVATE sm4depth_embedded sm4depth_core opencv_videoio sm4depth_process_allocator
-                      sm4depth_flag_checks absl::strings nlohmann_json::nlohmann_json)
+                      sm4depth_flag_checks absl::strings nlohmann_json::nlohmann_json
+                      PkgConfig::LIBAVFORMAT)
 
 # The frei0r filter (FFmpeg -vf frei0r, MLT frei0r.sm4depth): build/lib/frei0r-1/sm4depth.so.
 # Only the f0r_* entry points are exported; everything else stays inside the module.

@@ -18,7 +18,7 @@ case "$deps" in all|build) ;; *) echo "install-deps: SM4DEPTH_DEPS is all or bui
 torch="libtorch-dev libopenblas0-openmp libdnnl-dev"
 if [ "${SM4DEPTH_TORCH:-debian}" = none ]; then torch=""; fi
 packages="build-essential cmake ninja-build ccache pkg-config ca-certificates
-  $torch libopencv-dev
+  $torch libopencv-dev libavformat-dev
   libgrpc++-dev libprotobuf-dev protobuf-compiler protobuf-compiler-grpc libssl-dev
   libabsl-dev libspdlog-dev libfmt-dev libcli11-dev libmicrohttpd-dev frei0r-plugins-dev
   nlohmann-json3-dev libopenexr-dev libjemalloc-dev libsleef-dev"

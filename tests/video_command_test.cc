@@ -302,6 +302,42 @@ TEST(VideoCommand, AVideoCutOffPartWayIsProcessedToItsEndWithOneWarning) {
   EXPECT_EQ(r.output.find("warning"), std::string::npos) << r.output;
 }
 
+// Whole files whose frame count is no count of their frames are not called truncated: a
+// variable-frame-rate Matroska (OpenCV estimates its count from duration x rate: 12 frames
+// taken for 16) and an MP4 cut without re-encoding (its edit list shows 25 of 50 samples). A
+// Matroska cut in half is, by the duration it states.
+TEST(VideoCommand, OnlyAFileShortOfWhatItStatesIsCalledTruncated) {
+  REQUIRE_VTEST();
+  const std::string dir = testing::MakeTempDir("video-count");
+  const std::string ff = "ffmpeg -nostdin -hide_banner -loglevel error -y -i ";
+  ASSERT_EQ(RunCommand(ff + kVideo + " -frames:v 16 -vf \"select='not(between(n,4,7))'\" "
+                           "-fps_mode vfr -c:v mpeg4 -q:v 5 " + dir + "/vfr.mkv && " +
+                           ff + kVideo + " -t 2 -c:v libx264 -g 100 " + dir + "/whole.mp4 && " +
+                           "ffmpeg -nostdin -hide_banner -loglevel error -y -ss 1 -i " + dir +
+                           "/whole.mp4 -c copy " + dir + "/cut.mp4 && " +
+                           ff + kVideo + " -frames:v 60 -c:v mpeg4 -q:v 5 " + dir + "/long.mkv",
+                       nullptr),
+            0);
+  const std::string bytes = testing::ReadFileBytes(dir + "/long.mkv");
+  testing::WriteFileBytes(dir + "/half.mkv", bytes.substr(0, bytes.size() / 2));
+  for (const char* name : {"vfr.mkv", "cut.mp4", "long.mkv"}) {
+    Result r = RunCli("video " + dir + "/" + name + " --fx 300 --fy 300 --random-weights tiny "
+                      "--out " + dir + "/o --depth-exr");
+    EXPECT_EQ(r.code, 0) << name << "\n" << r.output;
+    EXPECT_NE(r.output.find("wrote "), std::string::npos) << name << "\n" << r.output;
+    EXPECT_EQ(r.output.find("warning"), std::string::npos) << name << "\n" << r.output;
+  }
+  Result r = RunCli("video " + dir + "/half.mkv --fx 300 --fy 300 --random-weights tiny --out " +
+                    dir + "/h --depth-exr");
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find("sm4depth: warning: " + dir + "/half.mkv ended at "),
+            std::string::npos)
+      << r.output;
+  EXPECT_NE(r.output.find(" of the 6.00 s it announces: truncated or damaged from there on\n"),
+            std::string::npos)
+      << r.output;
+}
+
 // The first `frames` depth EXRs of two output directories agree (mean relative difference).
 void ExpectSameDepth(const std::string& a_dir, const std::string& b_dir, int frames) {
   for (int i = 0; i < frames; ++i) {

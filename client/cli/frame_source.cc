@@ -12,6 +12,10 @@
 #include <thread>
 #include <vector>
 
+extern "C" {
+#include <libavformat/avformat.h>
+}
+
 #include <opencv2/core.hpp>
 #include <opencv2/core/version.hpp>
 #include <opencv2/videoio.hpp>
@@ -59,6 +63,29 @@ bool Exists(const std::string& path) {
   return ::stat(path.c_str(), &st) == 0;
 }
 
+// What a video file's container says of its length, read with libavformat (OpenCV does not
+// give it).
+struct ContainerFacts {
+  bool avi = false;
+  double duration_s = 0;  // 0: unknown, or only estimated from the bit rate (MPEG-TS)
+};
+
+ContainerFacts ProbeContainer(const std::string& path) {
+  ContainerFacts c;
+  AVFormatContext* ctx = nullptr;
+  // After OpenCV has opened the file: its log callback keeps FFmpeg's lines off stderr.
+  if (avformat_open_input(&ctx, path.c_str(), nullptr, nullptr) != 0) return c;
+  if (avformat_find_stream_info(ctx, nullptr) >= 0) {
+    c.avi = ctx->iformat != nullptr && std::string(ctx->iformat->name) == "avi";
+    if (ctx->duration != AV_NOPTS_VALUE && ctx->duration > 0 &&
+        ctx->duration_estimation_method != AVFMT_DURATION_FROM_BITRATE) {
+      c.duration_s = static_cast<double>(ctx->duration) / AV_TIME_BASE;
+    }
+  }
+  avformat_close_input(&ctx);
+  return c;
+}
+
 class VideoSource : public FrameSource {
  public:
   static absl::StatusOr<std::unique_ptr<FrameSource>> OpenFile(const std::string& path) {
@@ -82,6 +109,7 @@ class VideoSource : public FrameSource {
     const double n = s->cap_.get(cv::CAP_PROP_FRAME_COUNT);
     s->count_ = n > 0 ? static_cast<int64_t>(n) : -1;
     s->ReadRotation();
+    s->container_ = ProbeContainer(path);
     return std::unique_ptr<FrameSource>(std::move(s));
   }
 
@@ -180,6 +208,7 @@ class VideoSource : public FrameSource {
     } else if (fps_ > 0) {
       f.timestamp_us = static_cast<int64_t>(std::llround(f.index * 1e6 / fps_));
     }
+    last_ms_ = f.timestamp_us / 1000.0;
     return std::optional<SourceFrame>(std::move(f));
   }
 
@@ -192,6 +221,9 @@ class VideoSource : public FrameSource {
         return;
       }
       ++next_;
+      // As Read's timestamps: OpenCV says 0 where a frame has no time (an MP4's edit list).
+      const double ms = cap_.get(cv::CAP_PROP_POS_MSEC);
+      last_ms_ = ms > 0 ? ms : fps_ > 0 ? (next_ - 1) * 1000.0 / fps_ : 0;
     }
   }
   double fps() const override { return fps_; }
@@ -199,13 +231,30 @@ class VideoSource : public FrameSource {
   bool live() const override { return live_; }
   int rotation() const override { return rotation_; }
   double sample_aspect() const override { return sample_aspect_; }
-  // TRAP: the count is exact where the container stores it (AVI, MP4) but OpenCV estimates it
-  // from duration x frame rate elsewhere (Matroska, WebM; wrong for variable frame rates), so
-  // a few frames short is no sign of damage; and it is a warning, not an error: every frame
-  // that decoded was processed and written, and nothing more can be had from the file.
+  // A warning, not an error: every frame that decoded was processed and written, and nothing
+  // more can be had from the file.
+  // TRAP: OpenCV's count is the container's where it stores one, but estimated from duration x
+  // frame rate elsewhere (Matroska, WebM: wrong for a variable frame rate, 12 frames taken for
+  // 16), and an MP4's counts the samples an edit list leaves out (`ffmpeg -ss 1 -c copy`: 25
+  // shown of 50): good files were called "truncated or damaged". So short of the count is a
+  // sign only where the header's count survives a cut (AVI; its index at the end does not,
+  // and FFmpeg's duration is then the part that is left); elsewhere the last frame must also
+  // end short of the duration the container states (not when it is a bit-rate estimate).
   std::string EndedEarly() const override {
     if (!ended_ || stalled_ || live_ || count_ <= 0) return "";
     if (next_ + std::max<int64_t>(2, count_ / 50) >= count_) return "";
+    if (!container_.avi) {
+      if (container_.duration_s <= 0) return "";
+      const double frame_s = fps_ > 0 ? 1.0 / fps_ : 0;
+      const double end_s = last_ms_ / 1000.0 + frame_s;
+      if (end_s + std::max(2 * frame_s, 0.02 * container_.duration_s) >= container_.duration_s) {
+        return "";
+      }
+      return absl::StrFormat(
+          "%s ended at %.2f s, %d frames in, of the %.2f s it announces: truncated or damaged "
+          "from there on",
+          name_, end_s, next_, container_.duration_s);
+    }
     return absl::StrFormat(
         "%s ended after %d of the %d frames it announces: truncated or damaged from there on",
         name_, next_, count_);
@@ -271,6 +320,8 @@ class VideoSource : public FrameSource {
   bool live_ = false;
   int rotation_ = 0;
   double sample_aspect_ = 1;
+  ContainerFacts container_;  // files: what the container says of its length
+  double last_ms_ = 0;        // the position of the last frame read or passed over
   bool camera_ = false;
   int timeout_ms_ = 0;   // streams: OpenCV's open and read timeout; 0 for files and cameras
   bool detect_stalls_ = false;  // network streams: their reads give up at the timeout
