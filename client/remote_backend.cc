@@ -545,15 +545,16 @@ class RemoteSession final : public OrderedSession {
     });
     if (bytes > static_cast<size_t>(limit)) {
       const ClientOptions::SettingNames& n = client_->options.names;
+      // PNG is advice for raw pixels only (it was given for frames sent as PNG already).
+      const char* png = request.has_raw() ? "send it PNG-encoded, or " : "";
       if (client_->options.max_message_bytes == 0) {
         return absl::ResourceExhaustedError(absl::StrCat(
             "frame message of ", bytes, " bytes is over the server's ", limit,
-            "-byte message limit (send it PNG-encoded, or raise --max-message-bytes on the "
-            "server)"));
+            "-byte message limit (", png, "raise --max-message-bytes on the server)"));
       }
       return absl::ResourceExhaustedError(absl::StrCat(
-          "frame message of ", bytes, " bytes is over the ", limit, "-byte message limit ",
-          "(send it PNG-encoded, or raise ", n.max_message_bytes, " here and on the server)"));
+          "frame message of ", bytes, " bytes is over the ", limit, "-byte message limit (", png,
+          "raise ", n.max_message_bytes, " here and on the server)"));
     }
     return absl::OkStatus();
   }
@@ -678,6 +679,7 @@ void RemoteSession::Drive() {
 
 bool RemoteSession::FailOversizedFrame(int64_t size, int64_t limit) {
   uint64_t sequence = 0;
+  bool raw = true;
   {
     std::lock_guard<std::mutex> lock(mu_);
     auto it = FirstUnansweredLocked();
@@ -687,6 +689,7 @@ bool RemoteSession::FailOversizedFrame(int64_t size, int64_t limit) {
     }
     if (it == slots_.end()) return false;
     sequence = it->first;
+    raw = it->second.request->has_raw();
   }
   const ClientOptions& o = client_->options;
   const std::string why =
@@ -700,8 +703,8 @@ bool RemoteSession::FailOversizedFrame(int64_t size, int64_t limit) {
   response.mutable_status()->set_code(static_cast<int>(grpc::StatusCode::RESOURCE_EXHAUSTED));
   response.mutable_status()->set_message(absl::StrCat(
       "frame message of ", size, " bytes is over the server's ", limit,
-      "-byte message limit (send it PNG-encoded, or raise --max-message-bytes on the server; ",
-      why, ")"));
+      "-byte message limit (", raw ? "send it PNG-encoded, or " : "",
+      "raise --max-message-bytes on the server; ", why, ")"));
   client_->LowerLimit(limit);
   return Answer(sequence, std::move(response));
 }

@@ -1245,6 +1245,21 @@ TEST(ImageCommand, AStillTooLargeToSendFailsAloneThroughAServer) {
       << r.output;
   EXPECT_NE(r.output.find("1 of 3 images could not be read or sent"), std::string::npos)
       << r.output;
+  {
+    // Sent as PNG already and still over the limit: no advice to send it as PNG (it was given).
+    cv::Mat noise(640, 640, CV_8UC3);
+    cv::randu(noise, 0, 255);
+    ASSERT_TRUE(cv::imwrite(dir + "/noise.png", noise));
+    Result png = RunCli("image " + dir + "/noise.png --fx 300 --fy 300 --server " +
+                        server.address() + " --transport png --max-message-bytes 1048576 --out " +
+                        dir + "/png --depth-exr");
+    EXPECT_EQ(png.code, 2) << png.output;
+    EXPECT_NE(png.output.find("-byte message limit (raise --max-message-bytes here and on the "
+                              "server)"),
+              std::string::npos)
+        << png.output;
+    EXPECT_EQ(png.output.find("PNG-encoded"), std::string::npos) << png.output;
+  }
   EXPECT_EQ(List(dir + "/o/depth"), (std::vector<std::string>{"a.exr", "c.exr"}));
   auto csv = ReadCsv(dir + "/f.csv");
   ASSERT_EQ(csv.size(), 4u);
