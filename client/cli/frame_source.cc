@@ -628,7 +628,9 @@ absl::StatusOr<std::unique_ptr<FrameSource>> FrameSource::Open(const std::string
   if (spec == "-") return Interruptible(VideoSource::OpenStream("pipe:0", options));
   // A file that is there is that file, '%' in its name or not (my%20clip.mp4, as browsers save
   // it, was taken for a pattern and refused).
-  if (absl::StrContains(spec, '%') && !Exists(spec)) return ImageSource::OpenSequence(spec, options.max_still_pixels);
+  if (absl::StrContains(spec, '%') && !Exists(spec)) {
+    return ImageSource::OpenSequence(spec, options.max_still_pixels);
+  }
   const std::string lower = absl::AsciiStrToLower(spec);
   if (absl::EndsWith(lower, ".jpg") || absl::EndsWith(lower, ".jpeg") ||
       absl::EndsWith(lower, ".png")) {

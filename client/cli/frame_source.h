@@ -42,8 +42,8 @@ class FrameSource {
  public:
   // By the spec's form: all digits, a camera; SCHEME://..., a network stream; "-", a video on
   // standard input; with '%' (and no file of that name), an image sequence; .jpg/.jpeg/.png,
-  // one still; anything else, a video file. Errors (exit 2): missing, unreadable, not a video; (exit 1) a stream that does
-  // not open within options.stream_timeout_s.
+  // one still; anything else, a video file. Errors (exit 2): missing, unreadable, not a video;
+  // (exit 1) a stream that does not open within options.stream_timeout_s.
   static absl::StatusOr<std::unique_ptr<FrameSource>> Open(const std::string& spec,
                                                            const SourceOptions& options = {});
   virtual ~FrameSource() = default;
