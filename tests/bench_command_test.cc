@@ -6,9 +6,11 @@
 #include <algorithm>
 #include <fstream>
 #include <string>
+#include <thread>
 
 #include <nlohmann/json.hpp>
 
+#include "fake_depth_server.h"
 #include "server_process.h"
 #include "test_support.h"
 
@@ -127,6 +129,41 @@ TEST(BenchCommand, NoStableMeasurementIsAFailureWithTheWindowsReported) {
   EXPECT_NE(r.output.find("no stable measurement in 3 windows"), std::string::npos) << r.output;
   EXPECT_FALSE(r.json.at("stable").get<bool>());
   EXPECT_EQ(r.json.at("windows").size(), 3u);
+}
+
+// One window without an answer (a machine busy for a moment, a slow first batch) is no failure:
+// it stopped the run with "no frame answered", and the summary right after showed the frames
+// later windows had. Three in a row are (a server that answers nothing).
+TEST(BenchCommand, AnEmptyWindowIsNoFailureButThreeInARowAre) {
+  REQUIRE_VTEST();
+  testing::FakeBehaviour hold;
+  hold.hold = true;
+  {
+    testing::FakeDepthServer server(hold);
+    // Held from the first frame received (the run's start) for 2.3 s: its warm-up window and
+    // window 1 see no answer; a third empty one would end at 4 s.
+    std::thread release([&] {
+      testing::WaitForCondition([&] { return !server.received().empty(); },
+                                std::chrono::seconds(60));
+      std::this_thread::sleep_for(std::chrono::milliseconds(2300));
+      server.Release(1 << 30);
+    });
+    BenchRun r = Bench("--server " + server.address() + " --seconds 1 --max-windows 8 "
+                       "--stability 100",
+                       "empty-window");
+    release.join();
+    EXPECT_NE(r.output.find("sm4depth: window 1: 0.000 frames/s"), std::string::npos)
+        << r.output;
+    EXPECT_NE(r.output.find("sm4depth: window 3: "), std::string::npos) << r.output;
+    EXPECT_EQ(r.output.find("no frame answered"), std::string::npos) << r.output;
+  }
+  testing::FakeDepthServer silent(hold);
+  BenchRun r = Bench("--server " + silent.address() + " --seconds 0.3 --max-windows 8",
+                     "silent");
+  silent.Release(1 << 30);
+  EXPECT_EQ(r.code, 1) << r.output;
+  EXPECT_NE(r.output.find("no frame answered in 3 windows of 0.3 s in a row"), std::string::npos)
+      << r.output;
 }
 
 TEST(BenchCommand, BadArgumentsGiveOneLineAndExitCode2) {

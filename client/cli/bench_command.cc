@@ -304,6 +304,7 @@ int RunBench(const BenchFlags& f) {
   Clock::time_point window_start = start + window;
   bool stable = false, interrupted = false;
   std::string failure;
+  int empty_in_a_row = 0;
   while (static_cast<int>(windows.size()) < f.max_windows) {
     const Clock::time_point window_end = window_start + window;
     while (Clock::now() < window_end) {
@@ -318,12 +319,21 @@ int RunBench(const BenchFlags& f) {
     const WindowStats& w = windows.back();
     std::cerr << absl::StrFormat("sm4depth: window %d: %.3f frames/s, p50 %.1f ms\n",
                                  windows.size(), w.throughput, w.p50);
+    // One empty window is no failure (a machine busy for a moment, a slow first batch): it
+    // stopped the run, whose summary then showed the frames the next windows had. Three in a
+    // row (as many as a stable result needs) are, and so is an error.
     if (w.frames == 0) {
-      failure = recorder.FirstError().empty()
-                    ? absl::StrCat("no frame answered in a window of ", f.seconds,
-                                   " s: use a longer --seconds")
-                    : recorder.FirstError();
-      break;
+      if (!recorder.FirstError().empty()) {
+        failure = recorder.FirstError();
+        break;
+      }
+      if (++empty_in_a_row >= 3) {
+        failure = absl::StrCat("no frame answered in 3 windows of ", f.seconds,
+                               " s in a row: use a longer --seconds");
+        break;
+      }
+    } else {
+      empty_in_a_row = 0;
     }
     window_start = window_end;
     if (Stable(windows, f.stability_percent)) {
