@@ -1449,6 +1449,16 @@ TEST(ImageCommand, StillsNamedByTheirStemAndABadOneFailsAlone) {
   EXPECT_NE(none.output.find("1 of 1 frames have no depth"), std::string::npos) << none.output;
   EXPECT_NE(none.output.find("wrote 0 frames"), std::string::npos) << none.output;
   EXPECT_NE(none.output.find(" 0.00 fps"), std::string::npos) << none.output;
+  // One that cannot be read and one the network refuses: both are counted, over both inputs.
+  // It said "1 of 1 frames have no depth", for two inputs and two failures.
+  Result both = RunCli("image " + dir + "/first.png " + dir + "/broken.png --fx 20000 --fy 20000 "
+                       "--random-weights tiny --out " + dir + "/both --depth-exr");
+  EXPECT_EQ(both.code, 2) << both.output;
+  EXPECT_NE(both.output.find("sm4depth: 2 of 2 images have no depth: 1 could not be read or sent "
+                             "(first: " + dir + "/broken.png: "),
+            std::string::npos)
+      << both.output;
+  EXPECT_NE(both.output.find("), 1 failed (first: frame 0: "), std::string::npos) << both.output;
   EXPECT_EQ(List(dir + "/o/depth"), (std::vector<std::string>{"first.exr", "second.exr"}));
   EXPECT_EQ(List(dir + "/o/pointcloud").size(), 2u);
   // Every input has its row, in order: the one that could not be read says why. It had none.

@@ -449,9 +449,23 @@ void WarnIfEndedEarly(const std::vector<std::string>& notes, const RunOutcome& r
   }
 }
 
+// Inputs that never reached the backend (a file that could not be read, a frame refused at
+// Send): how many, the first of them, and what happened to them ("could not be read").
+struct UnsentSummary {
+  int64_t count = 0;
+  int64_t first_index = 0;
+  absl::Status first;
+  std::string what = "could not be read";
+  std::string noun = "frames";
+};
+
 // Closes the outputs, prints what was written, and turns the outcome into the exit code.
+// Frames without depth are counted over every input, the unsent with the answered: an `image`
+// run with one input refused on the client and one failed by the server said "1 of 3 frames
+// have no depth" for 4 inputs and 2 failures.
 int Conclude(const RunOutcome& run, FrameOutputs& outputs, const std::string& extra_summary,
-             const std::string& dir, const std::string& backend) {
+             const std::string& dir, const std::string& backend,
+             const UnsentSummary& unsent = {}) {
   absl::Status close = outputs.Close();
   std::string summary = outputs.Summary();
   if (!extra_summary.empty()) summary = absl::StrCat(summary, ", ", extra_summary);
@@ -471,8 +485,25 @@ int Conclude(const RunOutcome& run, FrameOutputs& outputs, const std::string& ex
     return kExitInterrupted;
   }
   if (!run.read_status.ok()) return Fail(run.read_status);
+  const int64_t inputs = run.done + unsent.count;
+  const DepthResult& f = run.first_failure;
+  if (run.failed > 0 && unsent.count > 0) {
+    // Both kinds: the exit code is the first input's (in input order) that has no depth.
+    const absl::StatusCode code =
+        unsent.first_index < f.index ? unsent.first.code() : f.status.code();
+    return Fail(absl::Status(
+        code, absl::StrFormat("%d of %d %s have no depth: %d %s (first: %s), %d failed (first: "
+                              "frame %d: %s)",
+                              run.failed + unsent.count, inputs, unsent.noun, unsent.count,
+                              unsent.what, unsent.first.message(), run.failed, f.index,
+                              f.status.message())));
+  }
+  if (unsent.count > 0) {
+    return Fail(absl::Status(
+        unsent.first.code(), absl::StrFormat("%d of %d %s %s (first: %s)", unsent.count, inputs,
+                                             unsent.noun, unsent.what, unsent.first.message())));
+  }
   if (run.failed > 0) {
-    const DepthResult& f = run.first_failure;
     return Fail(absl::Status(f.status.code(),
                              absl::StrFormat("%d of %d frames have no depth (first: frame %d: %s)",
                                              run.failed, run.done, f.index, f.status.message())));
@@ -497,7 +528,10 @@ class UnsentRows {
     progress_.Print(absl::StrCat("sm4depth: ", why.message()));
     progress_.CountUnsent(1);
     std::lock_guard<std::mutex> lock(mu_);
-    if (count_++ == 0) first_ = why;
+    if (count_++ == 0 || index < first_index_) {
+      first_ = why;
+      first_index_ = index;
+    }
     rows_.emplace(index, std::move(why));
   }
   absl::Status WriteBefore(int64_t index) {
@@ -524,6 +558,10 @@ class UnsentRows {
     std::lock_guard<std::mutex> lock(mu_);
     return first_;
   }
+  UnsentSummary Summary(std::string what, std::string noun) const {
+    std::lock_guard<std::mutex> lock(mu_);
+    return UnsentSummary{count_, first_index_, first_, std::move(what), std::move(noun)};
+  }
 
  private:
   FrameOutputs& out_;
@@ -532,7 +570,8 @@ class UnsentRows {
   mutable std::mutex mu_;
   std::map<int64_t, absl::Status> rows_;
   int64_t count_ = 0;
-  absl::Status first_;
+  int64_t first_index_ = 0;
+  absl::Status first_;  // the one first in input order
 };
 
 // ---- video ---------------------------------------------------------------------------------
@@ -720,13 +759,8 @@ int RunVideo(const VideoFlags& f) {
     }
   }
   WarnIfEndedEarly({(*source)->EndedEarly()}, run);
-  const int code = Conclude(run, out, skipped, f.outputs.out_dir, backend->second.where);
-  if (code != kExitOk || unsent.count() == 0) return code;
-  const absl::Status first_bad = unsent.first();
-  return Fail(absl::Status(first_bad.code(),
-                           absl::StrFormat("%d of %d frames could not be read (first: %s)",
-                                           unsent.count(), unsent.count() + run.done,
-                                           first_bad.message())));
+  return Conclude(run, out, skipped, f.outputs.out_dir, backend->second.where,
+                  unsent.Summary("could not be read", "frames"));
 }
 
 // ---- image ---------------------------------------------------------------------------------
@@ -869,15 +903,8 @@ int RunImage(ImageFlags f) {
       run.write_status = st;
     }
   }
-  const int code = Conclude(run, out, "", f.outputs.out_dir, backend->second.where);
-  if (code != kExitOk) return code;
-  if (unsent.count() > 0) {
-    const absl::Status first_bad = unsent.first();
-    return Fail(absl::Status(
-        first_bad.code(), absl::StrFormat("%d of %d images could not be read or sent (first: %s)",
-                                          unsent.count(), f.images.size(), first_bad.message())));
-  }
-  return kExitOk;
+  return Conclude(run, out, "", f.outputs.out_dir, backend->second.where,
+                  unsent.Summary("could not be read or sent", "images"));
 }
 
 // ---- stereo --------------------------------------------------------------------------------
