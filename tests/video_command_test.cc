@@ -628,6 +628,47 @@ TEST(VideoCommand, AnImageSequencesUnreadableFileFailsAlone) {
   EXPECT_NE(csv[3].back().find("s2.png"), std::string::npos) << csv[3].back();
 }
 
+// An image sequence is timed as FFmpeg's image2 times it: file n at n / 25 s, or n / --framerate;
+// the preview runs at that rate. Every frame had timestamp 0, and the preview ran at 10 fps.
+// --framerate for a source with its own timing is refused.
+TEST(VideoCommand, AnImageSequenceIsTimedByItsFramerate) {
+  const std::string dir = testing::MakeTempDir("video-seq-time");
+  for (int i : {0, 1, 2, 3, 4}) {
+    cv::Mat frame(72, 96, CV_8UC3, cv::Scalar(20 * i, 90, 150));
+    ASSERT_TRUE(cv::imwrite(dir + "/s" + std::to_string(i) + ".png", frame));
+  }
+  testing::WriteFileBytes(dir + "/s3.png", "\x89PNG\r\n\x1a\n cut");
+  Result r = RunCli("video " + dir + "/s%d.png --fx 90 --fy 90 --random-weights tiny --out " +
+                    dir + "/o --frames-csv " + dir + "/o/f.csv");
+  EXPECT_EQ(r.code, 2) << r.output;  // s3.png
+  auto csv = ReadCsv(dir + "/o/f.csv");
+  ASSERT_EQ(csv.size(), 6u);
+  EXPECT_EQ(csv[0][2], "timestamp_s");
+  const std::vector<std::string> at25 = {"0.000000", "0.040000", "0.080000", "0.120000",
+                                         "0.160000"};
+  for (size_t i = 0; i < 5; ++i) EXPECT_EQ(csv[i + 1][2], at25[i]) << i;
+  EXPECT_EQ(csv[4][3], "invalid_argument") << "the unreadable file's row has its time too";
+  r = RunCli("video " + dir + "/s%d.png --framerate 10 --stride 2 --fx 90 --fy 90 "
+             "--random-weights tiny --out " + dir + "/ten --frames-csv " + dir +
+             "/ten/f.csv --preview " + dir + "/ten/p.avi");
+  EXPECT_EQ(r.code, 0) << r.output;
+  csv = ReadCsv(dir + "/ten/f.csv");
+  ASSERT_EQ(csv.size(), 4u);
+  EXPECT_EQ(csv[1][2], "0.000000");
+  EXPECT_EQ(csv[2][2], "0.200000");
+  EXPECT_EQ(csv[3][2], "0.400000");
+  cv::VideoCapture preview(dir + "/ten/p.avi");
+  ASSERT_TRUE(preview.isOpened());
+  EXPECT_NEAR(preview.get(cv::CAP_PROP_FPS), 5.0, 1e-6) << "10 fps, every second frame";
+  r = RunCli("video " + kVideo + " --framerate 10 --fx 90 --fy 90 --random-weights tiny --out " +
+             dir + "/avi --frames-csv " + dir + "/avi.csv");
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("sm4depth: --framerate is for image sequences (a pattern such as "
+                          "frames/%06d.png); " + kVideo + " is not one and has its own timing\n"),
+            std::string::npos)
+      << r.output;
+}
+
 // A sequence (or stream) that changes size stops there and says so: the intrinsics hold for the
 // first size. It went on with them, and the depth of the later frames was silently wrong.
 TEST(VideoCommand, AnImageSequenceThatChangesSizeStopsThereAndSaysSo) {

@@ -345,7 +345,8 @@ class ImageSource : public FrameSource {
   }
 
   static absl::StatusOr<std::unique_ptr<FrameSource>> OpenSequence(const std::string& pattern,
-                                                                   int64_t max_pixels) {
+                                                                   int64_t max_pixels,
+                                                                   double fps) {
     // The pattern goes to snprintf: exactly one integer conversion (%d, %04d, ...), nothing else.
     int conversions = 0;
     for (size_t i = 0; i < pattern.size(); ++i) {
@@ -371,6 +372,7 @@ class ImageSource : public FrameSource {
     auto s = std::unique_ptr<ImageSource>(new ImageSource());
     s->name_ = pattern;
     s->max_pixels_ = max_pixels;
+    s->fps_ = fps > 0 ? fps : kDefaultSequenceFps;
     // Numbering starts at any of 0 to 4, as FFmpeg's image2 looks for it (start_number_range;
     // one starting at 2 was refused), and ends at the first missing number.
     auto at = [&](int i) {
@@ -411,10 +413,13 @@ class ImageSource : public FrameSource {
       f.status = image.status();
     }
     f.index = next_++;
+    // As FFmpeg's image2 times them: the n-th file at n / framerate. (Every frame of a sequence
+    // had timestamp 0 in frames.csv, and the preview ran at the fallback 10 fps.)
+    if (fps_ > 0) f.timestamp_us = static_cast<int64_t>(std::llround(f.index * 1e6 / fps_));
     return std::optional<SourceFrame>(std::move(f));
   }
   void Skip(int64_t n) override { next_ += n; }
-  double fps() const override { return 0; }
+  double fps() const override { return fps_; }
   int64_t frame_count() const override { return static_cast<int64_t>(paths_.size()); }
   std::string EndedEarly() const override {
     return next_ >= static_cast<int64_t>(paths_.size()) ? gap_ : "";
@@ -432,6 +437,7 @@ class ImageSource : public FrameSource {
   std::vector<std::string> paths_;
   int64_t first_number_ = 0;  // a sequence's first file's number: 0 to 4
   int64_t max_pixels_ = kDefaultMaxFramePixels;
+  double fps_ = 0;  // a sequence's --framerate; 0 for a still
   int64_t next_ = 0;
   std::string gap_;  // a numbered file after the one that is missing
 };
@@ -619,6 +625,15 @@ std::string FrameSource::FrameWhere(int64_t index) const {
 absl::StatusOr<std::unique_ptr<FrameSource>> FrameSource::Open(const std::string& spec,
                                                                const SourceOptions& options) {
   if (spec.empty()) return absl::InvalidArgumentError("no input given");
+  // A file that is there is that file, '%' in its name or not (my%20clip.mp4, as browsers save
+  // it, was taken for a pattern and refused).
+  const bool sequence =
+      !IsUrl(spec) && spec != "-" && absl::StrContains(spec, '%') && !Exists(spec);
+  if (options.sequence_fps > 0 && !sequence) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "--framerate is for image sequences (a pattern such as frames/%06d.png); ", spec,
+        " is not one and has its own timing"));
+  }
   int camera = 0;
   if (std::all_of(spec.begin(), spec.end(), [](char c) { return absl::ascii_isdigit(c); }) &&
       absl::SimpleAtoi(spec, &camera)) {
@@ -626,10 +641,8 @@ absl::StatusOr<std::unique_ptr<FrameSource>> FrameSource::Open(const std::string
   }
   if (IsUrl(spec)) return Interruptible(VideoSource::OpenStream(spec, options));
   if (spec == "-") return Interruptible(VideoSource::OpenStream("pipe:0", options));
-  // A file that is there is that file, '%' in its name or not (my%20clip.mp4, as browsers save
-  // it, was taken for a pattern and refused).
-  if (absl::StrContains(spec, '%') && !Exists(spec)) {
-    return ImageSource::OpenSequence(spec, options.max_still_pixels);
+  if (sequence) {
+    return ImageSource::OpenSequence(spec, options.max_still_pixels, options.sequence_fps);
   }
   const std::string lower = absl::AsciiStrToLower(spec);
   if (absl::EndsWith(lower, ".jpg") || absl::EndsWith(lower, ".jpeg") ||

@@ -28,6 +28,9 @@ struct SourceFrame {
   absl::Status status;
 };
 
+// FFmpeg's image2 demuxer reads a sequence at 25 frames per second unless told (-framerate).
+inline constexpr double kDefaultSequenceFps = 25;
+
 struct SourceOptions {
   // How long a network stream may take to open, and to deliver each next frame. A stream that
   // sends nothing for longer has stalled: Read() fails (UNAVAILABLE, exit 1) rather than
@@ -36,6 +39,9 @@ struct SourceOptions {
   double stream_timeout_s = 10;
   // Stills and image sequences: larger images are refused (--max-frame-pixels).
   int64_t max_still_pixels = kDefaultMaxFramePixels;
+  // Image sequences: frames per second (--framerate), for their timestamps and the preview's
+  // rate; 0: 25, FFmpeg's image2 default. Given for any other source, Open refuses it.
+  double sequence_fps = 0;
 };
 
 class FrameSource {

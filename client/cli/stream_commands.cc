@@ -206,6 +206,10 @@ struct SelectionFlags {
                     "longer is a stall (exit 1), not the end")
         ->check(NumberIn(0.1, 86400))
         ->capture_default_str();
+    cmd->add_option("--framerate", source.sequence_fps,
+                    "an image sequence's frames per second, for its timestamps and the "
+                    "preview (default 25, as FFmpeg's image2)")
+        ->check(NumberIn(0.001, 1e6));
     cmd->add_option("--start", selection.start, "first source frame (0-based)")
         ->check(WholeNumber(0))
         ->capture_default_str();
@@ -524,7 +528,7 @@ class UnsentRows {
       : out_(out), progress_(progress), name_(std::move(name)) {}
 
   // Says why on its own line (the progress line cleared first) and counts it.
-  void Fail(int64_t index, absl::Status why) {
+  void Fail(int64_t index, absl::Status why, int64_t timestamp_us = 0) {
     progress_.Print(absl::StrCat("sm4depth: ", why.message()));
     progress_.CountUnsent(1);
     std::lock_guard<std::mutex> lock(mu_);
@@ -532,20 +536,21 @@ class UnsentRows {
       first_ = why;
       first_index_ = index;
     }
-    rows_.emplace(index, std::move(why));
+    rows_.emplace(index, Row{std::move(why), timestamp_us});
   }
   absl::Status WriteBefore(int64_t index) {
-    std::map<int64_t, absl::Status> due;
+    std::map<int64_t, Row> due;
     {
       std::lock_guard<std::mutex> lock(mu_);
       due.insert(rows_.begin(), rows_.lower_bound(index));
       rows_.erase(rows_.begin(), rows_.lower_bound(index));
     }
-    for (auto& [i, why] : due) {
+    for (auto& [i, row] : due) {
       DepthResult r;
       r.index = i;
       r.sequence = static_cast<uint64_t>(i);
-      r.status = std::move(why);
+      r.status = std::move(row.why);
+      r.timestamp_us = row.timestamp_us;
       if (absl::Status st = out_.Write(r, name_(i)); !st.ok()) return st;
     }
     return absl::OkStatus();
@@ -567,8 +572,12 @@ class UnsentRows {
   FrameOutputs& out_;
   ProgressReporter& progress_;
   const std::function<std::string(int64_t)> name_;
+  struct Row {
+    absl::Status why;
+    int64_t timestamp_us = 0;
+  };
   mutable std::mutex mu_;
-  std::map<int64_t, absl::Status> rows_;
+  std::map<int64_t, Row> rows_;
   int64_t count_ = 0;
   int64_t first_index_ = 0;
   absl::Status first_;  // the one first in input order
@@ -690,7 +699,9 @@ int RunVideo(const VideoFlags& f) {
   FrameOutputs& out = **outputs;
   ProgressReporter progress("video", frames.expected());
   UnsentRows unsent(out, progress, [&](int64_t i) { return (*source)->FrameName(i); });
-  for (SourceFrame& bad : unreadable) unsent.Fail(bad.index, std::move(bad.status));
+  for (SourceFrame& bad : unreadable) {
+    unsent.Fail(bad.index, std::move(bad.status), bad.timestamp_us);
+  }
   const cv::Size first_size = (*first)->image.size();
   std::optional<SourceFrame> pending = std::move(**first);
   // --skip-to-latest: the frame read for its size came before the network was ready; from now
@@ -717,7 +728,7 @@ int RunVideo(const VideoFlags& f) {
       }
       if (!frame) return std::optional<FrameToSend>();
       if (!frame->status.ok()) {
-        unsent.Fail(frame->index, std::move(frame->status));
+        unsent.Fail(frame->index, std::move(frame->status), frame->timestamp_us);
         continue;
       }
       // The intrinsics (given, or from --calib scaled to the first frame) hold for one size.
