@@ -393,6 +393,22 @@ struct DepthClient::Shared {
           return absl::StrCat(why, "; a plain-text server answers TLS like this: connect "
                                    "without ", n.tls, " and ", n.tls_ca);
         }
+        // TRAP: in TLS 1.3 the client's handshake is done before the server checks the
+        // client's certificate, so a server that requires one (mTLS) and refuses it only closes
+        // the connection: "Socket closed", whether none was given or one of another CA. (The
+        // server's log says which: "peer did not return a certificate", "certificate verify
+        // failed".)
+        if (tls && absl::StrContains(why, "Socket closed")) {
+          if (options.tls.cert_file.empty()) {
+            return absl::StrCat(why, "; a server that requires client certificates (mTLS) "
+                                     "closes the connection like this when none is given: give ",
+                                n.tls_cert, " and ", n.tls_key);
+          }
+          return absl::StrCat(why, "; a server that requires client certificates (mTLS) "
+                                   "closes the connection like this when it does not accept ",
+                              n.tls_cert, " ", options.tls.cert_file,
+                              ": it must be signed by the CA the server trusts for clients");
+        }
         if (tls && absl::StrContains(why, "certificate verify failed")) {
           return absl::StrCat(
               why, "; the server's certificate is not signed by ",

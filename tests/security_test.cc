@@ -299,6 +299,27 @@ TEST(Security, MtlsRequiresAClientCertificateFromItsCa) {
   EXPECT_TRUE((*client)->Describe().ok());
   co.tls.key_file.clear();
   EXPECT_TRUE(absl::StrContains(DepthClient::Create(co).status().message(), "go together"));
+
+  // Refused, the client hears only "Socket closed" (TLS 1.3); it says what to change.
+  const std::string cli = testing::BinaryDir() + "/sm4depth health --timeout 2 " + co.targets +
+                          " --tls-ca " + certs + "/ca.pem";
+  std::string out;
+  EXPECT_EQ(RunCommand(cli + " 2>&1", &out), 1) << out;
+  EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << out;
+  EXPECT_TRUE(absl::StrContains(out, "Socket closed; a server that requires client certificates "
+                                     "(mTLS) closes the connection like this when none is "
+                                     "given: give --tls-cert and --tls-key)"))
+      << out;
+  out.clear();
+  EXPECT_EQ(RunCommand(cli + " --tls-cert " + other + "/client.pem --tls-key " + other +
+                           "/client.key 2>&1",
+                       &out),
+            1)
+      << out;
+  EXPECT_TRUE(absl::StrContains(out, "when it does not accept --tls-cert " + other +
+                                     "/client.pem: it must be signed by the CA the server "
+                                     "trusts for clients)"))
+      << out;
 }
 
 TEST(Security, ARenewedCertificateIsServedWithoutARestart) {
