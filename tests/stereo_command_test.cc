@@ -117,6 +117,47 @@ TEST(StereoCommand, SequencesAreNamedByTheLeftSidesNumbers) {
   EXPECT_TRUE(absl::StartsWith(rows[2], "1,000002,")) << rows[2];
 }
 
+// A pair with a file of either side that cannot be read fails alone, with its CSV row in its
+// place; the pairs after it go on (it stopped the run), also when it is the first. Exit 2 at the
+// end, saying how many.
+TEST(StereoCommand, APairWithAnUnreadableFileFailsAlone) {
+  const std::string dir = testing::MakeTempDir("stereo-bad");
+  for (int i : {0, 1, 2, 3}) {
+    cv::Mat frame(72, 96, CV_8UC3);
+    cv::randu(frame, 0, 255);
+    ASSERT_TRUE(cv::imwrite(dir + "/l" + std::to_string(i) + ".png", frame));
+    ASSERT_TRUE(cv::imwrite(dir + "/r" + std::to_string(i) + ".png", frame));
+  }
+  testing::WriteFileBytes(dir + "/l0.png", "\x89PNG\r\n\x1a\n cut");
+  testing::WriteFileBytes(dir + "/r2.png", "\x89PNG\r\n\x1a\n cut");
+  WriteRectifiedPair(dir + "/pair.yml",
+                     (cv::Mat_<double>(3, 3) << 90, 0, 48, 0, 90, 36, 0, 0, 1), 0.1);
+  std::string out;
+  EXPECT_EQ(RunCli("stereo --left " + dir + "/l%d.png --right " + dir + "/r%d.png --calib " +
+                       dir + "/pair.yml --random-weights tiny --out " + dir +
+                       "/o --depth-exr --frames-csv " + dir + "/o/f.csv --reference sgbm "
+                       "--sgbm-disparities 16",
+                   &out),
+            2)
+      << out;
+  EXPECT_TRUE(absl::StrContains(out, "sm4depth: 2 of 4 pairs could not be read (first: " + dir +
+                                         "/l0.png: "))
+      << out;
+  EXPECT_TRUE(absl::StrContains(out, "\nsm4depth: " + dir + "/r2.png: ")) << out;
+  for (const char* name : {"000001.exr", "000003.exr"}) {
+    EXPECT_TRUE(std::ifstream(dir + "/o/depth/" + name).good()) << name << "\n" << out;
+  }
+  EXPECT_FALSE(std::ifstream(dir + "/o/depth/000002.exr").good());
+  const std::vector<std::string> csv = Lines(dir + "/o/f.csv");
+  ASSERT_EQ(csv.size(), 5u);
+  EXPECT_TRUE(absl::StartsWith(csv[1], "0,000000,0.000000,invalid_argument,")) << csv[1];
+  EXPECT_TRUE(absl::StartsWith(csv[2], "1,000001,0.040000,ok,")) << csv[2];
+  EXPECT_TRUE(absl::StartsWith(csv[3], "2,000002,0.080000,invalid_argument,")) << csv[3];
+  EXPECT_TRUE(absl::StrContains(csv[3], "r2.png")) << csv[3];
+  EXPECT_TRUE(absl::StartsWith(csv[4], "3,000003,0.120000,ok,")) << csv[4];
+  EXPECT_EQ(Lines(dir + "/o/metrics.csv").size(), 3u) << "the two pairs with depth";
+}
+
 TEST(StereoCommand, AloePairWithAnSgbmReference) {
   REQUIRE_OPENCV_DOC();
   const std::string dir = testing::MakeTempDir("stereo-aloe");

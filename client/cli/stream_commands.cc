@@ -998,9 +998,25 @@ class StereoPairs {
       return std::optional<std::pair<SourceFrame, cv::Mat>>();
     }
     SourceFrame left = std::move(**l);
-    // A side's unreadable file stops the run (in video it fails alone).
-    if (!left.status.ok()) return left.status;
+    // A side's unreadable file (an image sequence's) fails its pair alone: the pair comes with
+    // that status and no images, and the sides stay in step. It stopped the run, as it once did
+    // in video.
     cv::Mat right;
+    if (!left.status.ok()) {
+      if (right_frames_) {
+        auto r = right_latest_ ? right_latest_->Take() : right_frames_->Next();
+        if (!r.ok()) return r.status();
+        if (!r->has_value()) {
+          shorter_ = absl::StrFormat("%s ended after %d pairs while %s goes on", right_->name(),
+                                     pairs_, left_->name());
+          return std::optional<std::pair<SourceFrame, cv::Mat>>();
+        }
+      }
+      left.image = cv::Mat();
+      ++pairs_;
+      return std::optional<std::pair<SourceFrame, cv::Mat>>(
+          std::make_pair(std::move(left), cv::Mat()));
+    }
     if (sbs_) {
       if (left.image.cols % 2 != 0) {
         return absl::InvalidArgumentError(absl::StrCat(
@@ -1018,7 +1034,13 @@ class StereoPairs {
                                    pairs_, left_->name());
         return std::optional<std::pair<SourceFrame, cv::Mat>>();
       }
-      if (!(*r)->status.ok()) return (*r)->status;
+      if (!(*r)->status.ok()) {
+        left.status = std::move((*r)->status);
+        left.image = cv::Mat();
+        ++pairs_;
+        return std::optional<std::pair<SourceFrame, cv::Mat>>(
+            std::make_pair(std::move(left), cv::Mat()));
+      }
       right = std::move((*r)->image);
       if (right.size() != left.image.size()) {
         return absl::InvalidArgumentError(absl::StrFormat(
@@ -1103,9 +1125,23 @@ int RunStereo(const StereoFlags& f) {
       return Fail(st);
     }
   }
+  // Pairs with an unreadable file fail alone, also before the first good one.
+  std::vector<SourceFrame> unreadable;
   auto first = pairs->Next();
+  while (first.ok() && first->has_value() && !(*first)->first.status.ok()) {
+    unreadable.push_back(std::move((*first)->first));
+    first = pairs->Next();
+  }
   if (!first.ok()) return Fail(first.status());
-  if (!first->has_value()) return Fail(pairs->NoFrames(f.selection.selection.start));
+  if (!first->has_value()) {
+    if (!unreadable.empty()) {
+      return Fail(absl::Status(unreadable.front().status.code(),
+                               absl::StrFormat("none of the %d pairs could be read (first: %s)",
+                                               unreadable.size(),
+                                               unreadable.front().status.message())));
+    }
+    return Fail(pairs->NoFrames(f.selection.selection.start));
+  }
   const cv::Size eye = (*first)->first.image.size();
   auto calibration = LoadStereoCalibration(f, eye);
   if (!calibration.ok()) return Fail(calibration.status());
@@ -1139,6 +1175,13 @@ int RunStereo(const StereoFlags& f) {
   std::map<int64_t, cv::Mat> right_views;
 
   InstallInterruptHandlers();
+  FrameOutputs& out = **outputs;
+  const FrameSource& named_by = *pairs->sources().front();  // the left side's numbers
+  ProgressReporter progress("stereo", pairs->expected());
+  UnsentRows unsent(out, progress, [&](int64_t i) { return named_by.FrameName(i); });
+  for (SourceFrame& bad : unreadable) {
+    unsent.Fail(bad.index, std::move(bad.status), bad.timestamp_us);
+  }
   std::optional<std::pair<SourceFrame, cv::Mat>> pending = std::move(**first);
   // --skip-to-latest: the pair read for its size came before the network was ready; from now
   // on the readers keep the newest.
@@ -1148,13 +1191,17 @@ int RunStereo(const StereoFlags& f) {
   }
   Producer next = [&]() -> absl::StatusOr<std::optional<FrameToSend>> {
     std::optional<std::pair<SourceFrame, cv::Mat>> pair;
-    if (pending) {
-      pair = std::move(pending);
-      pending.reset();
-    } else {
-      auto p = pairs->Next();
-      if (!p.ok()) return p.status();
-      pair = std::move(*p);
+    while (true) {
+      if (pending) {
+        pair = std::move(pending);
+        pending.reset();
+      } else {
+        auto p = pairs->Next();
+        if (!p.ok()) return p.status();
+        pair = std::move(*p);
+      }
+      if (!pair || pair->first.status.ok()) break;
+      unsent.Fail(pair->first.index, std::move(pair->first.status), pair->first.timestamp_us);
     }
     if (!pair) return std::optional<FrameToSend>();
     if (pair->first.image.size() != eye) {
@@ -1196,9 +1243,8 @@ int RunStereo(const StereoFlags& f) {
     DepthAgreement a;
   };
   std::vector<MetricsRow> rows;
-  FrameOutputs& out = **outputs;
-  const FrameSource& named_by = *pairs->sources().front();  // the left side's numbers
   Consumer consume = [&](const DepthResult& r) -> absl::Status {
+    if (absl::Status st = unsent.WriteBefore(r.index); !st.ok()) return st;
     const std::string name = named_by.FrameName(r.index);
     if (absl::Status st = out.Write(r, name); !st.ok()) return st;
     if (!reference) return absl::OkStatus();
@@ -1218,12 +1264,17 @@ int RunStereo(const StereoFlags& f) {
     if (r.ok()) rows.push_back({r.index, name, CompareDepth(r.depth, *ref, f.sgbm.max_depth_m)});
     return absl::OkStatus();
   };
-  ProgressReporter progress("stereo", pairs->expected());
   SessionOptions session = f.backend.Session();
   session.request.stabilize = f.stabilize.Options();  // of the left view's depth
   RunOutcome run = RunSession(*backend->first, session, next, consume, progress, after_send,
                               nullptr, f.skip_to_latest);
   std::string extra = pairs->StopSkipping();
+  // The rows of those after the last answer (after a failed write, the CSV is not kept).
+  if (run.write_status.ok()) {
+    if (absl::Status st = unsent.WriteBefore(std::numeric_limits<int64_t>::max()); !st.ok()) {
+      run.write_status = st;
+    }
+  }
   WarnIfEndedEarly(pairs->EndedEarly(), run);
 
   if (reference) {
@@ -1257,7 +1308,8 @@ int RunStereo(const StereoFlags& f) {
     extra = absl::StrCat(extra, extra.empty() ? "" : ", ", "metrics.csv ", rows.size(),
                          " rows, rmse.png");
   }
-  return Conclude(run, out, extra, dir, backend->second.where);
+  return Conclude(run, out, extra, dir, backend->second.where,
+                  unsent.Summary("could not be read", "pairs"));
 }
 
 }  // namespace
