@@ -573,9 +573,17 @@ TEST(VideoCommand, NonSquarePixelsWithEqualFocalLengthsAreWarnedOf) {
                           "300 the field of view of square pixels needs --fx 253.125"),
             std::string::npos)
       << r.output;
-  r = RunCli("video " + dir + "/ana.mp4 --fx 253.125 --fy 300" + common);
+  r = RunCli("video " + dir + "/ana.mp4 --fx 253.125 --fy 300" + common + " --preview " + dir +
+             "/o/p.mp4");
   EXPECT_EQ(r.code, 0) << r.output;
   EXPECT_EQ(r.output.find("non-square"), std::string::npos) << r.output;
+  // The preview in square pixels, as a player shows the source: 1440 * 32/27 = 1706.7 wide,
+  // 1707, and 1708 for H.264's even size (each half was 720, and played at 3:2 what the source
+  // shows at 16:9).
+  cv::VideoCapture preview(dir + "/o/p.mp4");
+  ASSERT_TRUE(preview.isOpened());
+  EXPECT_EQ(preview.get(cv::CAP_PROP_FRAME_WIDTH), 1708);
+  EXPECT_EQ(preview.get(cv::CAP_PROP_FRAME_HEIGHT), 480);
 }
 
 // --max-frame-pixels on image and video, as infer has it: 40 MP refused 48-200 MP phone photos

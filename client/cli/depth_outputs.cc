@@ -184,6 +184,10 @@ absl::Status FrameOutputs::WritePreviewFrame(const DepthResult& r) {
               cv::FONT_HERSHEY_SIMPLEX, 0.5, {255, 255, 255}, 1, cv::LINE_AA);
   cv::Mat side;
   cv::hconcat(image, depth_view, side);
+  if (std::abs(preview_sar_ - 1) > 1e-3) {
+    const int width = std::max(2, static_cast<int>(std::lround(side.cols * preview_sar_)));
+    cv::resize(side, side, {width, side.rows}, 0, 0, cv::INTER_AREA);
+  }
   // H.264 wants even sizes.
   if (side.cols % 2 || side.rows % 2) {
     cv::copyMakeBorder(side, side, 0, side.rows % 2, 0, side.cols % 2, cv::BORDER_CONSTANT);

@@ -9,6 +9,7 @@
 
 #include <CLI/CLI.hpp>
 
+#include <cmath>
 #include <cstdint>
 #include <fstream>
 #include <memory>
@@ -62,6 +63,12 @@ class FrameOutputs {
                                                             int64_t index_step = 1);
   ~FrameOutputs();
 
+  // The source's pixel aspect (width / height of one pixel): an anamorphic video's preview is
+  // stretched to square pixels, as players show the source. (OpenCV's writer cannot tag a
+  // sample aspect ratio, and the preview played 720x480 16:9 video at 3:2.)
+  void SetPreviewSampleAspect(double sar) {
+    if (sar > 0 && std::isfinite(sar)) preview_sar_ = sar;
+  }
   // One result's files. name: the files' stem (NNNNNN, or an image's name).
   absl::Status Write(const DepthResult& result, const std::string& name);
   // Finishes the preview and the CSV and gives them their final names.
@@ -77,6 +84,7 @@ class FrameOutputs {
   OutputFlags flags_;
   double min_m_ = 0.5, max_m_ = 80;
   double fps_ = 10;
+  double preview_sar_ = 1;
   std::vector<float> bounds_;
   cv::VideoWriter preview_;
   std::string preview_tmp_;

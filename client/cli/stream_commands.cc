@@ -697,6 +697,7 @@ int RunVideo(const VideoFlags& f) {
 
   InstallInterruptHandlers();
   FrameOutputs& out = **outputs;
+  out.SetPreviewSampleAspect((*source)->sample_aspect());
   ProgressReporter progress("video", frames.expected());
   UnsentRows unsent(out, progress, [&](int64_t i) { return (*source)->FrameName(i); });
   for (SourceFrame& bad : unreadable) {
