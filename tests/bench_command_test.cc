@@ -166,6 +166,28 @@ TEST(BenchCommand, AnEmptyWindowIsNoFailureButThreeInARowAre) {
       << r.output;
 }
 
+// The network's busy share is the part of each window in which it ran: never over 100 %, and
+// near it when it never waits. It was the sum of the runs of the frames answered in the window,
+// so a window of 0.5 s with frames of 200 ms read 120 % when it held three answers (the first
+// of which ran mostly before it) and 80 % when it held two.
+TEST(BenchCommand, TheNetworksBusyShareIsThePartOfEachWindowItRan) {
+  REQUIRE_VTEST();
+  testing::FakeBehaviour slow;
+  slow.network_ms = 200;
+  testing::FakeDepthServer server(slow);
+  BenchRun r = Bench("--server " + server.address() + " --streams 1 --seconds 0.5 "
+                     "--max-windows 6 --stability 100",
+                     "busy");
+  ASSERT_EQ(r.code, 0) << r.output;
+  ASSERT_GE(r.json.at("windows").size(), 3u);
+  for (const nlohmann::json& w : r.json.at("windows")) {
+    EXPECT_LE(Num(w, "network_busy"), 1.0 + 1e-9) << w.dump();
+    EXPECT_GE(Num(w, "network_busy"), 0.85) << w.dump();
+  }
+  EXPECT_LE(Num(r.json.at("result"), "network_busy"), 1.0 + 1e-9);
+  EXPECT_GE(Num(r.json.at("result"), "network_busy"), 0.9);
+}
+
 TEST(BenchCommand, BadArgumentsGiveOneLineAndExitCode2) {
   for (const char* args : {"--fps 2 --max", "--streams 0", "--seconds 0", "--video /no/such.avi",
                            "--fx -1", "--max-windows 2"}) {

@@ -4,6 +4,7 @@
 
 #include <chrono>
 #include <cstring>
+#include <thread>
 
 namespace sm4depth::testing {
 
@@ -43,7 +44,14 @@ class FakeDepthServer::Service final : public v1::DepthService::Service {
           answered >= behaviour_.break_first_stream_after) {
         return grpc::Status(grpc::StatusCode::UNAVAILABLE, "the fake server went away");
       }
+      if (behaviour_.network_ms > 0) {
+        std::this_thread::sleep_for(std::chrono::milliseconds(behaviour_.network_ms));
+      }
       v1::DepthResponse response = Answer(request);
+      if (behaviour_.network_ms > 0) {
+        response.mutable_timings()->set_inference_us(int64_t{1000} * behaviour_.network_ms);
+        response.mutable_timings()->set_total_us(int64_t{1000} * behaviour_.network_ms);
+      }
       if (index == 0 && behaviour_.drain_first_stream_after >= 0 &&
           answered >= behaviour_.drain_first_stream_after) {
         response.Clear();

@@ -69,6 +69,23 @@ class Recorder {
     }
     return out;
   }
+  std::vector<Completion> All() {
+    std::lock_guard<std::mutex> lock(mu_);
+    return all_;
+  }
+  bool AnyAtOrAfter(Clock::time_point t) {
+    std::lock_guard<std::mutex> lock(mu_);
+    for (auto it = all_.rbegin(); it != all_.rend(); ++it) {
+      if (it->at >= t) return true;
+    }
+    return false;
+  }
+  double MaxInferenceMs() {
+    std::lock_guard<std::mutex> lock(mu_);
+    double m = 0;
+    for (const Completion& c : all_) m = std::max(m, c.timings.inference_ms);
+    return m;
+  }
   std::string FirstError() {
     std::lock_guard<std::mutex> lock(mu_);
     return first_error_;
@@ -85,6 +102,7 @@ class Recorder {
 };
 
 struct WindowStats {
+  Clock::time_point from, to;
   double seconds = 0;
   int64_t frames = 0, errors = 0;
   double throughput = 0;  // answered frames per second, all streams
@@ -104,8 +122,43 @@ double Percentile(std::vector<double> v, double p) {
   return v[std::clamp<size_t>(rank, 1, v.size()) - 1];
 }
 
-WindowStats Summarize(const std::vector<Completion>& done, double seconds, int streams) {
+// The share of [from, to) in which the network ran: the union of the batches' runs, each placed
+// from its frames' own timings as ending when the frame's postprocessing began (its answer's
+// arrival less the postprocessing: the answer's way back, a few ms, is not known apart from
+// the time the frame waited before the server read it) and lasting its inference. TRAP: it was the sum of inference / batch of the frames answered in the window, so
+// a batch that ran mostly before the window and was answered in it counted whole: a window could
+// read over 100 % busy, and one whose last batch was answered after it read too little.
+double NetworkBusy(const std::vector<Completion>& runs, Clock::time_point from,
+                   Clock::time_point to) {
+  using Ms = std::chrono::duration<double, std::milli>;
+  std::vector<std::pair<double, double>> spans;  // ms after `from`
+  const double length = Ms(to - from).count();
+  for (const Completion& c : runs) {
+    if (!c.ok || c.timings.inference_ms <= 0) continue;
+    const DepthTimings& t = c.timings;
+    const double end = Ms(c.at - from).count() - t.postprocess_ms;
+    const double begin = end - t.inference_ms;
+    if (end <= 0 || begin >= length) continue;
+    spans.emplace_back(std::max(0.0, begin), std::min(length, end));
+  }
+  std::sort(spans.begin(), spans.end());
+  double busy = 0, reach = 0;
+  for (const auto& [b, e] : spans) {
+    const double start = std::max(b, reach);
+    if (e > start) busy += e - start;
+    reach = std::max(reach, e);
+  }
+  return length > 0 ? busy / length : 0;
+}
+
+// runs: the answers whose network runs may overlap [from, to), those answered after it
+// included (all of them, once the run is over).
+WindowStats Summarize(const std::vector<Completion>& done, Clock::time_point from,
+                      Clock::time_point to, int streams, const std::vector<Completion>& runs) {
   WindowStats w;
+  const double seconds = std::chrono::duration<double>(to - from).count();
+  w.from = from;
+  w.to = to;
   w.seconds = seconds;
   w.per_stream.assign(streams, 0.0);
   std::vector<double> latencies;
@@ -141,7 +194,7 @@ WindowStats Summarize(const std::vector<Completion>& done, double seconds, int s
   w.p99 = Percentile(latencies, 99);
   w.throughput = w.frames / seconds;
   for (double& s : w.per_stream) s /= seconds;
-  w.device_busy = device_ms / (seconds * 1000.0);
+  w.device_busy = NetworkBusy(runs, from, to);
   w.network_fps = device_ms > 0 ? w.frames / (device_ms / 1000.0) : 0;
   return w;
 }
@@ -315,7 +368,10 @@ int RunBench(const BenchFlags& f) {
       std::this_thread::sleep_for(std::chrono::milliseconds(50));
     }
     if (interrupted) break;
-    windows.push_back(Summarize(recorder.Between(window_start, window_end), f.seconds, f.streams));
+    {
+      std::vector<Completion> done = recorder.Between(window_start, window_end);
+      windows.push_back(Summarize(done, window_start, window_end, f.streams, done));
+    }
     const WindowStats& w = windows.back();
     std::cerr << absl::StrFormat("sm4depth: window %d: %.3f frames/s, p50 %.1f ms\n",
                                  windows.size(), w.throughput, w.p50);
@@ -342,6 +398,23 @@ int RunBench(const BenchFlags& f) {
     }
   }
   stop.store(true);
+  // The batch running when the last window ended is answered after it: waited for (at most
+  // twice the longest run seen, and 30 s), so that the window's busy share counts its part.
+  {
+    const auto wait_until =
+        Clock::now() + std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(
+                           std::min(30.0, 0.5 + 2e-3 * recorder.MaxInferenceMs())));
+    auto in_flight = [&] {
+      for (auto& s : sessions) {
+        if (s->stats().in_flight > 0) return true;
+      }
+      return false;
+    };
+    while (!interrupted && InterruptCount() == 0 && Clock::now() < wait_until && in_flight() &&
+           !(windows.empty() || recorder.AnyAtOrAfter(windows.back().to))) {
+      std::this_thread::sleep_for(std::chrono::milliseconds(10));
+    }
+  }
   for (auto& s : sessions) s->Cancel();
   for (auto& t : senders) t.join();
   for (auto& s : sessions) (void)s->Close();
@@ -349,10 +422,13 @@ int RunBench(const BenchFlags& f) {
   // The result: the last three windows together (or what there is).
   const size_t used = std::min<size_t>(windows.size(), 3);
   WindowStats result;
+  const std::vector<Completion> all = recorder.All();
   if (used > 0) {
-    result = Summarize(recorder.Between(window_start - used * window, window_start),
-                       used * f.seconds, f.streams);
+    const Clock::time_point from = windows[windows.size() - used].from, to = windows.back().to;
+    result = Summarize(recorder.Between(from, to), from, to, f.streams, all);
   }
+  // Each window's busy share, now that the runs at its edges are answered.
+  for (WindowStats& w : windows) w.device_busy = NetworkBusy(all, w.from, w.to);
   const std::string mode =
       f.fps > 0 ? absl::StrFormat("%.3g frames/s per stream", f.fps) : std::string("max load");
   std::cout << absl::StrFormat(
