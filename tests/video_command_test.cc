@@ -588,6 +588,63 @@ TEST(VideoCommand, NonSquarePixelsWithEqualFocalLengthsAreWarnedOf) {
 
 // --max-frame-pixels on image and video, as infer has it: 40 MP refused 48-200 MP phone photos
 // with no way to raise it. The message names the flag.
+// A JPEG as a camera writes one with an EXIF orientation tag (0x0112) of `orientation`: an
+// APP1 segment with a one-entry little-endian TIFF directory after the start of the image.
+std::string JpegWithOrientation(const cv::Mat& image, int orientation) {
+  std::vector<uchar> jpeg;
+  EXPECT_TRUE(cv::imencode(".jpg", image, jpeg));
+  const std::string tiff = std::string("II*\0\x08\0\0\0", 8) + std::string("\x01\0", 2) +
+                           std::string("\x12\x01\x03\0\x01\0\0\0", 8) +
+                           std::string(1, static_cast<char>(orientation)) +
+                           std::string("\0\0\0", 3) + std::string("\0\0\0\0", 4);
+  const std::string payload = std::string("Exif\0\0", 6) + tiff;
+  const size_t length = payload.size() + 2;
+  const std::string app1 = std::string("\xff\xe1", 2) + static_cast<char>(length >> 8) +
+                           static_cast<char>(length & 0xff) + payload;
+  std::string bytes(jpeg.begin(), jpeg.end());
+  return bytes.substr(0, 2) + app1 + bytes.substr(2);
+}
+
+// A photo whose EXIF orientation has viewers turn it (a phone held upright) is warned of: its
+// depth is for the stored pixels, and came out turned from the photo the user sees, without a
+// word. Orientation 1 (as stored) and a file without EXIF get no warning.
+TEST(ImageCommand, AnExifOrientationThatTurnsThePhotoIsWarnedOf) {
+  const std::string dir = testing::MakeTempDir("image-exif");
+  cv::Mat photo(48, 64, CV_8UC3);
+  cv::randu(photo, 0, 255);
+  testing::WriteFileBytes(dir + "/upright.jpg", JpegWithOrientation(photo, 6));
+  testing::WriteFileBytes(dir + "/upside.jpg", JpegWithOrientation(photo, 3));
+  testing::WriteFileBytes(dir + "/plain.jpg", JpegWithOrientation(photo, 1));
+  ASSERT_TRUE(cv::imwrite(dir + "/none.jpg", photo));
+  Result r = RunCli("image " + dir + "/upright.jpg " + dir + "/upside.jpg " + dir +
+                    "/plain.jpg " + dir + "/none.jpg --fx 60 --fy 60 --random-weights tiny "
+                    "--out " + dir + "/o --depth-exr");
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find("sm4depth: warning: " + dir + "/upright.jpg has an EXIF orientation: "
+                          "viewers show it turned a quarter turn from its stored 64x48 pixels; "
+                          "its depth is for the pixels as stored (as the authors' loading reads "
+                          "them), and so are --fx/--fy (for depth as shown, turn the file itself "
+                          "first: exiftran -ai or jhead -autorot)\n"),
+            std::string::npos)
+      << r.output;
+  EXPECT_NE(r.output.find(dir + "/upside.jpg has an EXIF orientation: viewers show it turned "
+                          "half a turn or mirrored from its stored 64x48 pixels"),
+            std::string::npos)
+      << r.output;
+  EXPECT_EQ(r.output.find("plain.jpg has"), std::string::npos) << r.output;
+  EXPECT_EQ(r.output.find("none.jpg has"), std::string::npos) << r.output;
+  // The depth is the stored grid's.
+  auto depth = ReadDepthFile(dir + "/o/depth/upright.exr");
+  ASSERT_TRUE(depth.ok()) << depth.status();
+  EXPECT_EQ(depth->size(), cv::Size(64, 48));
+  r = RunCli("infer --image " + dir + "/upright.jpg --fx 60 --fy 60 --random-weights tiny "
+             "--out " + dir + "/u.pfm");
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find("sm4depth: warning: " + dir + "/upright.jpg has an EXIF orientation"),
+            std::string::npos)
+      << r.output;
+}
+
 TEST(ImageCommand, MaxFramePixelsIsTheStillsLimitAndItsMessageNamesIt) {
   const std::string dir = testing::MakeTempDir("image-limit");
   ASSERT_TRUE(cv::imwrite(dir + "/a.png", cv::Mat(120, 160, CV_8UC3, cv::Scalar(30, 90, 150))));

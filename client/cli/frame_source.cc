@@ -7,6 +7,7 @@
 #include <cmath>
 #include <condition_variable>
 #include <fstream>
+#include <iterator>
 #include <memory>
 #include <mutex>
 #include <thread>
@@ -18,6 +19,7 @@ extern "C" {
 
 #include <opencv2/core.hpp>
 #include <opencv2/core/version.hpp>
+#include <opencv2/imgcodecs.hpp>
 #include <opencv2/videoio.hpp>
 
 #include "absl/strings/ascii.h"
@@ -571,6 +573,39 @@ absl::StatusOr<cv::Mat> ReadStill(const std::string& path, int64_t max_pixels) {
         absl::StrCat(image.status().message(), " (--max-frame-pixels raises it)"));
   }
   return image;
+}
+
+// TRAP: the pixels stay as stored, as the authors' loading (PIL, no exif_transpose) reads them
+// and as the intrinsics of the stored grid mean them; but a phone photo taken upright is
+// stored on its side with an EXIF orientation, so its depth came out turned from the photo
+// the user sees, without a word. OpenCV reads the tag (no EXIF parser of our own): the file
+// decoded at 1/8 size with and without it applied differs exactly when it turns or mirrors.
+std::string ExifOrientationWarning(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  std::vector<char> bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  const absl::string_view view(bytes.data(), bytes.size());
+  if (SniffImageCodec(view) != ImageCodec::kJpeg || !absl::StrContains(view.substr(0, 1 << 16),
+                                                                        "Exif")) {
+    return "";
+  }
+  cv::Mat stored, shown;
+  try {
+    const cv::Mat buf(1, static_cast<int>(bytes.size()), CV_8UC1, bytes.data());
+    stored = cv::imdecode(buf, cv::IMREAD_REDUCED_GRAYSCALE_8 | cv::IMREAD_IGNORE_ORIENTATION);
+    shown = cv::imdecode(buf, cv::IMREAD_REDUCED_GRAYSCALE_8);
+  } catch (const cv::Exception&) {
+    return "";
+  }
+  auto header = ReadImageHeader(view);
+  if (stored.empty() || shown.empty() || !header.ok()) return "";
+  const bool turned = stored.size() != shown.size();
+  if (!turned && cv::norm(stored, shown, cv::NORM_INF) == 0) return "";
+  return absl::StrCat(path, " has an EXIF orientation: viewers show it ",
+                      turned ? "turned a quarter turn" : "turned half a turn or mirrored",
+                      " from its stored ", header->width, "x", header->height,
+                      " pixels; its depth is for the pixels as stored (as the authors' loading "
+                      "reads them), and so are --fx/--fy (for depth as shown, turn the file "
+                      "itself first: exiftran -ai or jhead -autorot)");
 }
 
 absl::StatusOr<cv::Mat> ReadStillWithin(const std::string& path, int64_t max_pixels) {

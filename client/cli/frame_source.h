@@ -95,6 +95,10 @@ class FrameSource {
 // ResourceExhausted: over max_pixels; NotFound: no such file.
 absl::StatusOr<cv::Mat> ReadStill(const std::string& path, int64_t max_pixels);
 
+// A warning for a JPEG whose EXIF orientation has viewers show it turned or mirrored (phone
+// photos taken upright), which ReadStill does not apply; empty for any other file.
+std::string ExifOrientationWarning(const std::string& path);
+
 // --start, --stride, --max-frames over a source: the first frame is source frame `start`, then
 // every stride-th; at most max_frames of them (-1: all).
 struct FrameSelection {

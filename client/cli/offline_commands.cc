@@ -112,6 +112,9 @@ int RunInfer(const InferFlags& f) {
   auto t0 = std::chrono::steady_clock::now();
   auto image = ReadStill(f.image, f.max_frame_pixels);
   if (!image.ok()) return Fail(image.status());
+  if (std::string w = ExifOrientationWarning(f.image); !w.empty()) {
+    std::cerr << "sm4depth: warning: " << w << "\n";
+  }
   const double decode_s = SecondsSince(t0);
 
   t0 = std::chrono::steady_clock::now();

@@ -866,6 +866,11 @@ int RunImage(ImageFlags f) {
       // A bad image fails alone: reported, and the others go on.
       absl::Status bad;
       auto image = ReadStill(f.images[i], f.backend.max_frame_pixels);
+      if (image.ok()) {
+        if (std::string w = ExifOrientationWarning(f.images[i]); !w.empty()) {
+          progress.Print(absl::StrCat("sm4depth: warning: ", w));
+        }
+      }
       std::optional<ResolvedCamera> camera;
       if (!image.ok()) {
         bad = image.status();
