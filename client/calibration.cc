@@ -3,6 +3,7 @@
 #include <CLI/CLI.hpp>
 
 #include <cmath>
+#include <filesystem>
 #include <limits>
 #include <map>
 #include <optional>
@@ -29,6 +30,10 @@ absl::StatusOr<cv::FileStorage> OpenStorage(const std::string& path) {
   // Checked here: FileStorage would also print its own error line for a missing file, and
   // says only "(buf)" for a directory.
   if (absl::Status st = CheckReadableFile(path, "calibration"); !st.ok()) return st;
+  // FileStorage's word for an empty file is "(buf)".
+  if (std::error_code ec; std::filesystem::file_size(path, ec) == 0 && !ec) {
+    return Bad(path, "the file is empty (an OpenCV YAML/XML calibration was expected)");
+  }
   try {
     cv::FileStorage fs(path, cv::FileStorage::READ);
     if (!fs.isOpened()) {

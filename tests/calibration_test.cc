@@ -124,6 +124,13 @@ TEST(Calibration, MissingOrBrokenFilesSayWhatIsWrong) {
   // A mono file is not a stereo calibration.
   auto s = ReadStereoCalibration(dir + "/k2x2.yml");
   EXPECT_FALSE(s.ok());
+  // An empty file says so (FileStorage's own word for it was "(buf)").
+  testing::WriteFileBytes(dir + "/empty.yml", "");
+  auto e = ReadCameraCalibration(dir + "/empty.yml");
+  ASSERT_FALSE(e.ok());
+  EXPECT_EQ(e.status().message(), "calibration " + dir + "/empty.yml: the file is empty (an "
+                                  "OpenCV YAML/XML calibration was expected)");
+  EXPECT_FALSE(ReadStereoCalibration(dir + "/empty.yml").ok());
 }
 
 TEST(Calibration, StereoFromIntrinsicsAndExtrinsicsFiles) {

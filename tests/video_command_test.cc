@@ -1498,7 +1498,7 @@ TEST(ImageCommand, ADirectoryStandsForTheImagesInIt) {
   ASSERT_EQ(::mkdir((dir + "/photos/sub").c_str(), 0755), 0);
   ASSERT_EQ(::mkdir((dir + "/empty").c_str(), 0755), 0);
   const cv::Mat img(60, 80, CV_8UC3, cv::Scalar(10, 120, 200));
-  for (const char* name : {"b.JPG", "a.png", "c.tiff", "sub/d.png", ".hidden.png"}) {
+  for (const char* name : {"b.JPG", "a.png", "c.tiff", "e.jpe", "sub/d.png", ".hidden.png"}) {
     ASSERT_TRUE(cv::imwrite(dir + "/photos/" + name, img)) << name;
   }
   testing::WriteFileBytes(dir + "/photos/notes.txt", "not an image");
@@ -1513,13 +1513,14 @@ TEST(ImageCommand, ADirectoryStandsForTheImagesInIt) {
              "/f.csv");
   ASSERT_EQ(r.code, 0) << r.output;
   EXPECT_EQ(List(dir + "/o/depth"),
-            (std::vector<std::string>{"a.exr", "b.exr", "c.exr", "sub.exr"}));
+            (std::vector<std::string>{"a.exr", "b.exr", "c.exr", "e.exr", "sub.exr"}));
   auto csv = ReadCsv(dir + "/f.csv");
-  ASSERT_EQ(csv.size(), 5u);
+  ASSERT_EQ(csv.size(), 6u);
   EXPECT_EQ(csv[1][1], "a");
   EXPECT_EQ(csv[2][1], "b");
   EXPECT_EQ(csv[3][1], "c");
-  EXPECT_EQ(csv[4][1], "sub");
+  EXPECT_EQ(csv[4][1], "e");
+  EXPECT_EQ(csv[5][1], "sub");
   r = RunCli("image " + dir + "/empty --fx 80 --fy 80 --random-weights tiny --out " + dir +
              "/e --depth-exr");
   EXPECT_EQ(r.code, 2) << r.output;

@@ -793,8 +793,10 @@ std::string Stem(const std::string& path) {
 // A directory stands for the images in it (not in its subdirectories), by name: the files
 // with an image extension, hidden ones left out. It was refused ("Is a directory").
 absl::StatusOr<std::vector<std::string>> ExpandDirectories(const std::vector<std::string>& args) {
+  // JPEG's other names (.jpe, .jfif: some cameras and browsers save them) were passed over.
   static const std::set<std::string> kImageExtensions = {
-      ".jpg", ".jpeg", ".png", ".webp", ".tif", ".tiff", ".bmp", ".ppm", ".pgm", ".pnm", ".jp2"};
+      ".jpg", ".jpeg", ".jpe", ".jfif", ".png", ".webp", ".tif", ".tiff", ".bmp", ".ppm",
+      ".pgm",  ".pbm",  ".pnm", ".tga", ".gif", ".jp2", ".j2k"};
   std::vector<std::string> paths;
   for (const std::string& arg : args) {
     std::error_code ec;
