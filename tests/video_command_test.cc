@@ -1454,9 +1454,20 @@ TEST(ImageCommand, OtherFormatsFFmpegReadsGiveThePngsDepth) {
   const std::string bmp = testing::ReadFileBytes(dir + "/d.bmp");
   testing::WriteFileBytes(dir + "/cut.bmp", bmp.substr(0, bmp.size() / 3));
   REQUIRE_VTEST();
-  r = RunCli("image " + dir + "/cut.bmp " + kVideo + " " + dir + "/a.png --fx 150 --fy 150 " +
-             "--random-weights tiny --out " + dir + "/bad --depth-exr");
+  // An animated WebP: valid, but not one FFmpeg 5.1 decodes (it was "corrupt or truncated").
+  ASSERT_EQ(RunCommand("ffmpeg -nostdin -hide_banner -loglevel error -f lavfi -i "
+                       "testsrc=size=64x48:rate=5 -t 0.6 -c:v libwebp_anim -loop 0 " + dir +
+                       "/anim.webp",
+                       nullptr),
+            0);
+  r = RunCli("image " + dir + "/cut.bmp " + kVideo + " " + dir + "/anim.webp " + dir +
+             "/a.png --fx 150 --fy 150 --random-weights tiny --out " + dir + "/bad --depth-exr");
   EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("\nsm4depth: " + dir + "/anim.webp: an animated WebP, which this "
+                          "FFmpeg cannot decode (give its frames as stills: webpmux -get frame N " +
+                          dir + "/anim.webp -o frameN.webp, from the webp package)\n"),
+            std::string::npos)
+      << r.output;
   EXPECT_NE(r.output.find("\nsm4depth: " + dir + "/cut.bmp: neither JPEG nor PNG, and FFmpeg "
                           "cannot decode it (unknown format, corrupt or truncated; first bytes: "
                           "424d"),

@@ -609,7 +609,7 @@ std::string ExifOrientationWarning(const std::string& path) {
 }
 
 absl::StatusOr<cv::Mat> ReadStillWithin(const std::string& path, int64_t max_pixels) {
-  std::string head(8, '\0');
+  std::string head(32, '\0');
   {
     std::ifstream in(path, std::ios::binary);
     in.read(head.data(), static_cast<std::streamsize>(head.size()));
@@ -633,9 +633,17 @@ absl::StatusOr<cv::Mat> ReadStillWithin(const std::string& path, int64_t max_pix
     read = false;
   }
   if (!read) {
+    // An animated WebP (the VP8X header's animation flag) is valid, but FFmpeg 5.1's decoder
+    // does not take animations: it was called "corrupt or truncated".
+    if (head.size() >= 21 && head.compare(0, 4, "RIFF") == 0 &&
+        head.compare(8, 8, "WEBPVP8X") == 0 && (static_cast<unsigned char>(head[20]) & 0x02)) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          path, ": an animated WebP, which this FFmpeg cannot decode (give its frames as stills: "
+          "webpmux -get frame N ", path, " -o frameN.webp, from the webp package)"));
+    }
     return absl::InvalidArgumentError(absl::StrCat(
         path, ": neither JPEG nor PNG, and FFmpeg cannot decode it (unknown format, corrupt or "
-        "truncated; first bytes: ", absl::BytesToHexString(head), ")"));
+        "truncated; first bytes: ", absl::BytesToHexString(head.substr(0, 8)), ")"));
   }
   if (more) {
     return absl::InvalidArgumentError(
