@@ -62,6 +62,37 @@ endif()
 add_subdirectory(proto)
 add_subdirectory(server)
 add_subdirectory(client)
+
+# cmake --install build [--prefix P] (default /usr/local): the two programs in P/bin, the frei0r
+# filter in P/lib/frei0r-1 (where FFmpeg and MLT look for frei0r plugins without FREI0R_PATH),
+# and the client library with its headers and a CMake package: find_package(sm4depth CONFIG)
+# gives sm4depth::client to a program of one's own (docs/CLIENT.md; tests/install_consumer).
+# The in-process library (sm4depth_embedded) is not installed: it needs the network's LibTorch
+# build; such programs build inside this tree.
+include(GNUInstallDirs)
+include(CMakePackageConfigHelpers)
+install(TARGETS sm4depth sm4depth-server RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
+install(TARGETS sm4depth_frei0r LIBRARY DESTINATION lib/frei0r-1)
+set_target_properties(sm4depth_client PROPERTIES EXPORT_NAME client)
+set_target_properties(sm4depth_imaging PROPERTIES EXPORT_NAME imaging)
+set_target_properties(sm4depth_proto PROPERTIES EXPORT_NAME proto)
+install(TARGETS sm4depth_client sm4depth_imaging sm4depth_proto EXPORT sm4depthTargets
+        ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR}
+        INCLUDES DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
+# The headers of what is installed; those of the network and the in-process library are not.
+install(DIRECTORY include/sm4depth DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}
+        PATTERN embedded.h EXCLUDE PATTERN depth_model.h EXCLUDE PATTERN checkpoint.h EXCLUDE
+        PATTERN network_config.h EXCLUDE PATTERN process_allocator.h EXCLUDE)
+set(SM4DEPTH_CMAKE_DIR ${CMAKE_INSTALL_LIBDIR}/cmake/sm4depth)
+install(EXPORT sm4depthTargets NAMESPACE sm4depth:: DESTINATION ${SM4DEPTH_CMAKE_DIR})
+configure_package_config_file(cmake/sm4depthConfig.cmake.in
+                              ${PROJECT_BINARY_DIR}/sm4depthConfig.cmake
+                              INSTALL_DESTINATION ${SM4DEPTH_CMAKE_DIR})
+write_basic_package_version_file(${PROJECT_BINARY_DIR}/sm4depthConfigVersion.cmake
+                                 COMPATIBILITY SameMinorVersion)
+install(FILES ${PROJECT_BINARY_DIR}/sm4depthConfig.cmake
+              ${PROJECT_BINARY_DIR}/sm4depthConfigVersion.cmake
+        DESTINATION ${SM4DEPTH_CMAKE_DIR})
 if(SM4DEPTH_BUILD_BENCH)
   add_subdirectory(bench)
 endif()

@@ -6,7 +6,7 @@ add_library(sm4depth_client STATIC
   remote_backend.cc
   stereo.cc
   wire_conversion.cc)
-target_include_directories(sm4depth_client PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_include_directories(sm4depth_client PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}>)
 target_link_libraries(sm4depth_client
   PUBLIC sm4depth_imaging sm4depth_proto gRPC::grpc++ opencv_calib3d CLI11::CLI11
          Threads::Threads)

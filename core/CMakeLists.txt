@@ -13,7 +13,8 @@ add_library(sm4depth_imaging STATIC
   readable_file.cc
   video_stabilizer.cc
 )
-target_include_directories(sm4depth_imaging PUBLIC ${PROJECT_SOURCE_DIR}/include)
+target_include_directories(sm4depth_imaging PUBLIC $<BUILD_INTERFACE:${PROJECT_SOURCE_DIR}/include>
+                                                $<INSTALL_INTERFACE:include>)
 target_link_libraries(sm4depth_imaging
   PUBLIC absl::status absl::statusor absl::strings absl::str_format absl::span
          opencv_core opencv_imgproc opencv_imgcodecs

@@ -21,7 +21,7 @@ foreach(proto sm4depth/v1/depth_service grpc/health/v1/health)
 endforeach()
 
 add_library(sm4depth_proto STATIC ${gen_files})
-target_include_directories(sm4depth_proto SYSTEM PUBLIC ${gen})
+target_include_directories(sm4depth_proto SYSTEM PUBLIC $<BUILD_INTERFACE:${gen}>)
 target_link_libraries(sm4depth_proto PUBLIC protobuf::libprotobuf gRPC::grpc++)
 # Generated code is not ours to warn about.
 target_compile_options(sm4depth_proto PRIVATE -w)

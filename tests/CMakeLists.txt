@@ -165,6 +165,14 @@ add_test(NAME deploy_manifests
          COMMAND bash ${PROJECT_SOURCE_DIR}/deploy/test-manifests.sh $<TARGET_FILE:sm4depth-server>)
 set_tests_properties(deploy_manifests PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 300)
 
+# `cmake --install` and the installed client library in a program of one's own
+# (tests/install_consumer): configured against the prefix alone, it gets depth from the
+# installed server.
+add_test(NAME install_consumer
+         COMMAND bash ${PROJECT_SOURCE_DIR}/tests/install_consumer/run.sh ${PROJECT_BINARY_DIR}
+                 ${PROJECT_SOURCE_DIR})
+set_tests_properties(install_consumer PROPERTIES TIMEOUT 300)
+
 # Keeps the one-stream benchmark (bench/one_stream.cc) running; not a measurement: one round of
 # two frames on the tiny variant.
 if(TARGET bench_one_stream)
