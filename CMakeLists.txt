@@ -85,7 +85,7 @@ install(DIRECTORY include/sm4depth DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}
         PATTERN network_config.h EXCLUDE PATTERN process_allocator.h EXCLUDE)
 set(SM4DEPTH_CMAKE_DIR ${CMAKE_INSTALL_LIBDIR}/cmake/sm4depth)
 install(EXPORT sm4depthTargets NAMESPACE sm4depth:: DESTINATION ${SM4DEPTH_CMAKE_DIR})
-configure_package_config_file(cmake/sm4depthConfig.cmake.in
+configure_package_config_file(client/sm4depthConfig.cmake.in
                               ${PROJECT_BINARY_DIR}/sm4depthConfig.cmake
                               INSTALL_DESTINATION ${SM4DEPTH_CMAKE_DIR})
 write_basic_package_version_file(${PROJECT_BINARY_DIR}/sm4depthConfigVersion.cmake
