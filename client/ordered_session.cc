@@ -7,7 +7,11 @@
 namespace sm4depth::client_internal {
 
 OrderedSession::OrderedSession(SessionOptions options) : options_(std::move(options)) {
-  if (options_.on_result) delivery_ = std::thread([this] { DeliveryLoop(); });
+  if (options_.on_result) {
+    delivery_ = std::thread([this, on_result = options_.on_result, destroyed = destroyed_] {
+      DeliveryLoop(on_result, *destroyed);
+    });
+  }
 }
 
 OrderedSession::~OrderedSession() {
@@ -20,7 +24,13 @@ OrderedSession::~OrderedSession() {
   }
   cv_.notify_all();
   if (delivery_.joinable() && delivery_.get_id() != std::this_thread::get_id()) delivery_.join();
-  if (delivery_.joinable()) delivery_.detach();
+  if (delivery_.joinable()) {
+    // TRAP: destroyed from inside its own callback. The loop went on after the callback
+    // returned, locking the freed mutex and calling back for the results still queued (a
+    // use-after-free under valgrind). Told here, it returns at once; no further callbacks.
+    destroyed_->store(true);
+    delivery_.detach();
+  }
 }
 
 absl::StatusOr<uint64_t> OrderedSession::Send(const DepthFrame& frame, SendMode mode) {
@@ -154,7 +164,9 @@ std::optional<DepthResult> OrderedSession::Next(std::chrono::milliseconds timeou
   if (options_.on_result) return std::nullopt;  // results go to the callback
   std::unique_lock<std::mutex> lock(mu_);
   auto ready = [&] { return !ready_.empty() || DrainedLocked(); };
-  if (timeout == std::chrono::milliseconds::max()) {
+  // TRAP: wait_for adds the timeout to the clock's now; a huge one (milliseconds::max() / 2)
+  // overflowed into the past and returned at once. Over a year is waited for without end.
+  if (timeout >= std::chrono::hours(24 * 365)) {
     cv_.wait(lock, ready);
   } else if (!cv_.wait_for(lock, timeout, ready)) {
     return std::nullopt;
@@ -168,7 +180,8 @@ std::optional<DepthResult> OrderedSession::Next(std::chrono::milliseconds timeou
   return r;
 }
 
-void OrderedSession::DeliveryLoop() {
+void OrderedSession::DeliveryLoop(const std::function<void(DepthResult)>& on_result,
+                                  const std::atomic<bool>& destroyed) {
   std::unique_lock<std::mutex> lock(mu_);
   while (true) {
     cv_.wait(lock, [&] { return !ready_.empty() || DrainedLocked(); });
@@ -176,7 +189,8 @@ void OrderedSession::DeliveryLoop() {
     DepthResult r = std::move(ready_.front());
     ready_.pop_front();
     lock.unlock();
-    options_.on_result(std::move(r));
+    on_result(std::move(r));
+    if (destroyed.load()) return;  // `this` is gone
     lock.lock();
     --outstanding_;
     ++stats_.answered;
@@ -193,7 +207,12 @@ absl::Status OrderedSession::Close() {
   cv_.notify_all();
   {
     std::unique_lock<std::mutex> lock(mu_);
-    if (options_.on_result) {
+    // TRAP: called from inside a callback, the wait for every callback to return could never
+    // end (this one is still running), and the session hung for good. From there Close()
+    // waits for every answer; the callbacks still due run once this one returns.
+    const bool in_callback =
+        delivery_.joinable() && delivery_.get_id() == std::this_thread::get_id();
+    if (options_.on_result && !in_callback) {
       cv_.wait(lock, [&] { return outstanding_ == 0 && slots_.empty(); });
     } else {
       cv_.wait(lock, [&] { return slots_.empty(); });

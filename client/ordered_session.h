@@ -5,8 +5,10 @@
 #ifndef SM4DEPTH_CLIENT_ORDERED_SESSION_H_
 #define SM4DEPTH_CLIENT_ORDERED_SESSION_H_
 
+#include <atomic>
 #include <condition_variable>
 #include <deque>
+#include <functional>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -69,9 +71,14 @@ class OrderedSession : public DepthSession {
   void DeliverLocked();  // moves the answered frames at the front to ready_
   void AnswerAllLocked(const absl::Status& status);
   bool DrainedLocked() const;  // no more frames can come and every one was handed over
-  void DeliveryLoop();
+  // `on_result` and `destroyed` are the delivery thread's own: the session may be destroyed from
+  // inside the callback, and the loop then returns without touching it again.
+  void DeliveryLoop(const std::function<void(DepthResult)>& on_result,
+                    const std::atomic<bool>& destroyed);
 
   const SessionOptions options_;
+  // Set by a destructor that runs on the delivery thread (the callback destroyed the session).
+  const std::shared_ptr<std::atomic<bool>> destroyed_ = std::make_shared<std::atomic<bool>>(false);
   std::condition_variable cv_;  // window room, a ready result, everything answered
   std::deque<DepthResult> ready_;
   uint64_t next_sequence_ = 0;

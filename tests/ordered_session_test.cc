@@ -302,5 +302,82 @@ TEST(OrderedSession, NoWaitSendsFromTwoThreadsNeverOverfillTheWindow) {
   ExpectInOrder(results, absl::StatusCode::kOk);
 }
 
+// From inside its own callback, Close() returns once every frame is answered, and the callbacks
+// still due run after that one returns. It waited for that very callback to return, and the
+// session (and every other Close) hung for good.
+TEST(OrderedSession, CloseFromInsideTheCallbackReturnsAndTheRestAreDelivered) {
+  std::mutex mu;
+  std::vector<DepthResult> results;
+  DepthSession* self = nullptr;
+  std::atomic<bool> closed_inside{false};
+  SessionOptions options;
+  options.window = 4;
+  options.on_result = [&](DepthResult r) {
+    const uint64_t sequence = r.sequence;
+    {
+      std::lock_guard<std::mutex> lock(mu);
+      results.push_back(std::move(r));
+    }
+    if (sequence == 1) {
+      EXPECT_TRUE(self->Close().ok());
+      closed_inside.store(true);
+    }
+  };
+  ThreadedSession session(options, 2, 4);
+  self = &session;
+  const DepthFrame frame = SmallFrame();
+  for (int i = 0; i < 4; ++i) ASSERT_TRUE(session.Send(frame, SendMode::kBlock).ok());
+  EXPECT_TRUE(session.Close().ok());
+  EXPECT_TRUE(closed_inside.load());
+  std::lock_guard<std::mutex> lock(mu);
+  ASSERT_EQ(results.size(), 4u);
+  ExpectInOrder(results, absl::StatusCode::kOk);
+}
+
+// Destroyed from inside its own callback: no callback follows, and nothing touches the freed
+// session (ASan and TSan run this). The loop went on after the callback, locking the freed mutex
+// and calling back twice more.
+TEST(OrderedSession, DestroyedFromInsideTheCallbackCallsBackNoMore) {
+  for (int round = 0; round < 20; ++round) {
+    std::atomic<int> callbacks{0};
+    std::mutex mu;
+    std::condition_variable cv;
+    bool destroyed = false;
+    std::unique_ptr<ThreadedSession> holder;
+    SessionOptions options;
+    options.window = 4;
+    options.on_result = [&](DepthResult r) {
+      callbacks.fetch_add(1);
+      if (r.sequence == 1) {
+        holder.reset();
+        std::lock_guard<std::mutex> lock(mu);
+        destroyed = true;
+        cv.notify_all();
+      }
+    };
+    holder = std::make_unique<ThreadedSession>(options, 2, 5 + round);
+    const DepthFrame frame = SmallFrame();
+    for (int i = 0; i < 4; ++i) ASSERT_TRUE(holder->Send(frame, SendMode::kBlock).ok());
+    {
+      std::unique_lock<std::mutex> lock(mu);
+      ASSERT_TRUE(cv.wait_for(lock, std::chrono::seconds(10), [&] { return destroyed; }));
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+    EXPECT_EQ(callbacks.load(), 2) << "round " << round;
+  }
+}
+
+// A timeout too large for the clock waits (it overflowed and returned at once).
+TEST(OrderedSession, NextWithAHugeTimeoutWaitsForTheResult) {
+  SessionOptions options;
+  options.window = 2;
+  ThreadedSession session(options, 1, 6);
+  ASSERT_TRUE(session.Send(SmallFrame(), SendMode::kBlock).ok());
+  auto r = session.Next(std::chrono::milliseconds::max() / 2);
+  ASSERT_TRUE(r.has_value());
+  EXPECT_EQ(r->sequence, 0u);
+  EXPECT_TRUE(session.Close().ok());
+}
+
 }  // namespace
 }  // namespace sm4depth::client_internal

@@ -121,7 +121,9 @@ struct SessionOptions {
   int window = 4;  // frames in flight: sent and not yet handed back
   FrameRequestOptions request;
   // When set, results are handed to it in order on the session's own delivery thread (a slow
-  // callback slows only this session, through its window); Next() is then not used.
+  // callback slows only this session, through its window); Next() is then not used. It may
+  // call Send, Cancel and stats; Close (which then waits for every answer, and the callbacks
+  // still due run after this one returns); or destroy the session (no callback follows).
   std::function<void(DepthResult)> on_result;
 };
 
