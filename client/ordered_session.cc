@@ -38,6 +38,19 @@ absl::StatusOr<uint64_t> OrderedSession::Send(const DepthFrame& frame, SendMode 
     return absl::InvalidArgumentError(
         absl::StrCat("session window must be at least 1, got ", options_.window));
   }
+  // An ended session, or a full window without waiting, says so at once: the checks below may
+  // wait (a remote session asks a server for its message limit), and an ended session waited
+  // a connect timeout again before it returned its status.
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (failed_) return status_;
+    if (cancelled_) return absl::CancelledError("the session was cancelled");
+    if (closing_) return absl::FailedPreconditionError("the session is closed");
+    if (mode == SendMode::kNoWait && outstanding_ >= options_.window) {
+      return absl::ResourceExhaustedError(absl::StrCat(
+          "would block: ", options_.window, " frames in flight (the session's window)"));
+    }
+  }
   FrameContext context;
   // Encoding happens outside the lock; the sequence number is fixed below, in taking order.
   const Clock::time_point building = Clock::now();

@@ -457,8 +457,9 @@ struct DepthClient::Shared {
 
   // The largest frame message to send: this client's limit when it has one, else the server's,
   // asked once (waiting for a SERVING server as a session does, `stop` checked). When it cannot
-  // be asked: the default, and no new try for a connect timeout (each Send would wait again).
-  int64_t MessageLimit(const std::function<bool()>& stop) {
+  // be asked: the default, and no new try for a connect timeout (each Send would wait again);
+  // *unreachable says why when this call waited in vain (no server SERVING in time).
+  int64_t MessageLimit(const std::function<bool()>& stop, absl::Status* unreachable = nullptr) {
     if (options.max_message_bytes > 0) return options.max_message_bytes;
     {
       std::lock_guard<std::mutex> lock(limit_mu);
@@ -472,9 +473,13 @@ struct DepthClient::Shared {
         return kDefaultMaxMessageBytes;
       }
     }
-    Endpoint* e = EnsureServing(stop).ok()
-                      ? WaitForEndpoint(Clock::now() + options.connect_timeout, stop)
-                      : nullptr;
+    absl::Status serving = EnsureServing(stop);
+    Endpoint* e =
+        serving.ok() ? WaitForEndpoint(Clock::now() + options.connect_timeout, stop) : nullptr;
+    if (serving.ok() && e == nullptr) {
+      serving = absl::UnavailableError(absl::StrCat("no sm4depth-server at ", options.targets,
+                                                    " was reachable and SERVING"));
+    }
     if (e != nullptr) {
       grpc::ClientContext ctx;
       Prepare(&ctx, std::min(options.call_timeout, options.connect_timeout));
@@ -486,7 +491,10 @@ struct DepthClient::Shared {
       }
     }
     std::lock_guard<std::mutex> lock(limit_mu);
-    if (!(stop && stop())) limit_failed_at = Clock::now();
+    if (!(stop && stop())) {
+      limit_failed_at = Clock::now();
+      if (unreachable != nullptr && !serving.ok()) *unreachable = serving;
+    }
     return kDefaultMaxMessageBytes;
   }
   std::mutex ask_limit_mu;
@@ -555,10 +563,19 @@ class RemoteSession final : public OrderedSession {
     }
     // Stopped by a Cancel only: a session that failed (no server) still finds out, so that the
     // next frames are not held up asking again.
-    const int64_t limit = client_->MessageLimit([this] {
-      std::lock_guard<std::mutex> lock(mu_);
-      return cancelled_;
-    });
+    absl::Status unreachable;
+    const int64_t limit = client_->MessageLimit(
+        [this] {
+          std::lock_guard<std::mutex> lock(mu_);
+          return cancelled_;
+        },
+        &unreachable);
+    // No server was SERVING for the connect timeout: the session ends now, as its stream would
+    // once the frame was queued (the frame's status came after a second connect timeout).
+    if (!unreachable.ok()) {
+      Fail(unreachable);
+      return unreachable;
+    }
     if (bytes > static_cast<size_t>(limit)) {
       const ClientOptions::SettingNames& n = client_->options.names;
       // PNG is advice for raw pixels only (it was given for frames sent as PNG already).
@@ -674,7 +691,8 @@ void RemoteSession::Drive() {
       in_outage = true;
       outage_since = Clock::now();
     }
-    if (++failures > client_->options.retry.max_attempts ||
+    // max_attempts attempts in all, the one that broke included (one more was made).
+    if (++failures >= client_->options.retry.max_attempts ||
         Clock::now() >= outage_since + client_->options.connect_timeout +
                             client_->options.retry.max_backoff) {
       Fail(absl::UnavailableError(

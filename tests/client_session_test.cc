@@ -347,6 +347,46 @@ TEST(RemoteSession, AskingForTheServersLimitWaitsOnlyForLargeFramesAndOnlyOnce) 
   (*again)->Cancel();
 }
 
+// With no server, a large frame's Send waits one connect timeout to learn the message limit,
+// and the session ends there (its status came after a second connect timeout); an ended
+// session's Send, and a no-wait Send into a full window, answer at once (each waited a connect
+// timeout asking again).
+TEST(RemoteSession, WithNoServerASendWaitsAtMostOnceAndNoWaitNeverWaits) {
+  using Clock = std::chrono::steady_clock;
+  auto seconds = [](Clock::time_point t) {
+    return std::chrono::duration<double>(Clock::now() - t).count();
+  };
+  DepthFrame big = SmallFrame(1);
+  big.image = cv::Mat(1000, 1000, CV_8UC3, cv::Scalar(1, 2, 3));  // 3 MB raw
+  {
+    auto client = Client("127.0.0.1:1", 1500);  // nothing listens
+    SessionOptions so;
+    so.window = 1;
+    auto session = client->OpenSession(so);
+    ASSERT_TRUE(session.ok());
+    ASSERT_TRUE((*session)->Send(SmallFrame(0)).ok());
+    auto t = Clock::now();
+    auto blocked = (*session)->Send(big, SendMode::kNoWait);
+    EXPECT_TRUE(IsWouldBlock(blocked.status())) << blocked.status();
+    EXPECT_LT(seconds(t), 0.5);
+    (*session)->Cancel();
+  }
+  auto client = Client("127.0.0.1:1", 1500);
+  auto session = client->OpenSession(SessionOptions());
+  ASSERT_TRUE(session.ok());
+  auto t = Clock::now();
+  auto sent = (*session)->Send(big);
+  EXPECT_TRUE(absl::IsUnavailable(sent.status())) << sent.status();
+  EXPECT_NE(sent.status().message().find("no sm4depth-server at 127.0.0.1:1"), std::string::npos)
+      << sent.status();
+  EXPECT_LT(seconds(t), 2.8) << "one connect timeout";
+  t = Clock::now();
+  auto again = (*session)->Send(big);
+  EXPECT_TRUE(absl::IsUnavailable(again.status())) << again.status();
+  EXPECT_LT(seconds(t), 0.5) << "an ended session answers at once";
+  EXPECT_TRUE(absl::IsUnavailable((*session)->Close()));
+}
+
 TEST(RemoteSession, FrameOverTheMessageLimitIsRefusedAtSend) {
   FakeDepthServer server;
   ClientOptions o;
