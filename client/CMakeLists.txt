@@ -7,9 +7,11 @@ add_library(sm4depth_client STATIC
   stereo.cc
   wire_conversion.cc)
 target_include_directories(sm4depth_client PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}>)
+# CLI11 (header only) reads INI calibration files inside calibration.cc: no installed header
+# uses it, so a program on the installed library does not need it.
 target_link_libraries(sm4depth_client
-  PUBLIC sm4depth_imaging sm4depth_proto gRPC::grpc++ opencv_calib3d CLI11::CLI11
-         Threads::Threads)
+  PUBLIC sm4depth_imaging sm4depth_proto gRPC::grpc++ opencv_calib3d Threads::Threads
+  PRIVATE $<BUILD_INTERFACE:CLI11::CLI11>)
 
 # The same sessions on the network in this process (the server's pipeline without gRPC).
 add_library(sm4depth_embedded STATIC embedded_backend.cc)

@@ -19,7 +19,8 @@ target_link_libraries(sm4depth_imaging
   PUBLIC absl::status absl::statusor absl::strings absl::str_format absl::span
          opencv_core opencv_imgproc opencv_imgcodecs
   PRIVATE OpenEXR::OpenEXR OpenSSL::Crypto)
-target_include_directories(sm4depth_imaging SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
+# OpenCV's own targets carry its include directory to programs on the installed library.
+target_include_directories(sm4depth_imaging SYSTEM PUBLIC $<BUILD_INTERFACE:${OpenCV_INCLUDE_DIRS}>)
 
 # libsm4depth_core: the network and weight files, on top of the imaging library.
 # LibTorch stays inside this library: its public headers (include/sm4depth) do not include it.
