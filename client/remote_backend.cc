@@ -608,6 +608,8 @@ class RemoteSession final : public OrderedSession {
   // The oldest unanswered frame whose message has `size` bytes is answered RESOURCE_EXHAUSTED:
   // over the server's `limit`. False when none has that size.
   bool FailOversizedFrame(int64_t size, int64_t limit);
+  // Answers the oldest frame without an answer with `why` (false when there is none).
+  bool FailFirstUnanswered(const absl::Status& why);
 
   std::shared_ptr<DepthClient::Shared> client_;
   std::condition_variable cv_;  // with mu_: frames to send, closing, cancelled, reader done
@@ -672,16 +674,18 @@ void RemoteSession::Drive() {
         continue;
       }
       // An answer over this client's receive limit: not a refusal by the server (one run with
-      // a larger --max-message-bytes sends such answers).
+      // a larger --max-message-bytes sends such answers). The stream answers in order, so it
+      // is the first unanswered frame's: that frame fails alone and a new stream carries the
+      // others (the whole session failed, every frame with it).
       if (absl::IsResourceExhausted(last) &&
-          absl::StartsWith(last.message(), "Received message larger than max")) {
-        Fail(absl::ResourceExhaustedError(absl::StrCat(
-            "an answer from the server at ", client_->options.targets,
-            " is over this client's message limit (", last.message(),
-            "): raise this client's ", client_->options.names.max_message_bytes,
-            " to the server's (or leave it unset: the server's is then used), or ask for "
-            "FLOAT16 depth or the ALIGNED frame")));
-        return;
+          absl::StartsWith(last.message(), "Received message larger than max") &&
+          FailFirstUnanswered(absl::ResourceExhaustedError(absl::StrCat(
+              "its answer from the server at ", client_->options.targets,
+              " is over this client's message limit (", last.message(), "): raise this client's ",
+              client_->options.names.max_message_bytes,
+              " to the server's (or leave it unset: the server's is then used), or ask for "
+              "FLOAT16 depth or the ALIGNED frame")))) {
+        continue;
       }
       Fail(absl::Status(last.code(), absl::StrCat("server at ", client_->options.targets,
                                                   " refused the stream: ", last.message())));
@@ -709,6 +713,21 @@ void RemoteSession::Drive() {
     ++stats_.reconnects;
     cv_.wait_for(lock, Backoff(client_->options.retry, failures), [&] { return EndedLocked(); });
   }
+}
+
+bool RemoteSession::FailFirstUnanswered(const absl::Status& why) {
+  uint64_t sequence = 0;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = FirstUnansweredLocked();
+    if (it == slots_.end()) return false;
+    sequence = it->first;
+  }
+  v1::DepthResponse response;
+  response.set_frame_id(sequence);
+  response.mutable_status()->set_code(static_cast<int>(why.code()));
+  response.mutable_status()->set_message(std::string(why.message()));
+  return Answer(sequence, std::move(response));
 }
 
 bool RemoteSession::FailOversizedFrame(int64_t size, int64_t limit) {

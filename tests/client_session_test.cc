@@ -274,6 +274,39 @@ TEST(RemoteSession, WithoutALimitOfItsOwnTheServersAdvertisedLimitHolds) {
   EXPECT_TRUE((*session)->Close().ok());
 }
 
+// An answer over this client's own message limit fails its frame alone; the frames after it
+// are answered on a new stream. The whole session failed, and every frame with it.
+TEST(RemoteSession, AnAnswerOverThisClientsLimitFailsItsFrameAlone) {
+  FakeDepthServer server;
+  ClientOptions o;
+  o.targets = server.address();
+  o.max_message_bytes = 1 << 20;
+  auto client = DepthClient::Create(o);
+  ASSERT_TRUE(client.ok());
+  auto session = (*client)->OpenSession(SessionOptions());
+  ASSERT_TRUE(session.ok());
+  DepthFrame large_answer = SmallFrame(1);
+  // 960 KB of pixels in, a 1.2 MB float depth map out (the fake answers FLOAT32).
+  large_answer.image = cv::Mat(500, 640, CV_8UC3, cv::Scalar(1, 2, 3));
+  ASSERT_TRUE((*session)->Send(SmallFrame(0)).ok());
+  ASSERT_TRUE((*session)->Send(large_answer).ok());
+  ASSERT_TRUE((*session)->Send(SmallFrame(2)).ok());
+  std::vector<DepthResult> results;
+  for (int i = 0; i < 3; ++i) {
+    auto r = (*session)->Next();
+    ASSERT_TRUE(r.has_value());
+    results.push_back(std::move(*r));
+  }
+  EXPECT_TRUE(results[0].ok()) << results[0].status;
+  EXPECT_TRUE(absl::IsResourceExhausted(results[1].status)) << results[1].status;
+  EXPECT_NE(results[1].status.message().find("is over this client's message limit"),
+            std::string::npos)
+      << results[1].status;
+  EXPECT_TRUE(results[2].ok()) << results[2].status;
+  EXPECT_EQ(results[2].index, 2);
+  EXPECT_TRUE((*session)->Close().ok());
+}
+
 // A frame over the server's limit that this client sent (its own limit larger) fails alone, and
 // says whose limit it is; the frames before and after it are answered on a new stream. The
 // session failed, every frame with it, blaming this client's limit.
