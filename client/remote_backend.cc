@@ -264,6 +264,7 @@ struct DepthClient::Shared {
   std::mutex limit_mu;
   bool limit_known = false;
   int64_t server_limit = kDefaultMaxMessageBytes;
+  int64_t server_max_pixels = 0;  // its max_frame_pixels, once a ModelInfo said (0: unknown)
 
   // Where the next stream (or call) goes: of the READY endpoints, the one with the fewest of
   // this client's streams (ties taken in turn), not `avoid` (where the last attempt failed)
@@ -447,6 +448,12 @@ struct DepthClient::Shared {
   void LearnLimit(const v1::ModelInfo& info) {
     const uint64_t v = info.limits().max_message_bytes();
     std::lock_guard<std::mutex> lock(limit_mu);
+    const uint64_t pixels = info.limits().max_frame_pixels();
+    if (pixels > 0 && pixels < (uint64_t{1} << 62)) {
+      server_max_pixels = server_max_pixels > 0
+                              ? std::min(server_max_pixels, static_cast<int64_t>(pixels))
+                              : static_cast<int64_t>(pixels);
+    }
     if (limit_known) return;
     limit_known = true;
     if (v >= static_cast<uint64_t>(kMinMaxMessageBytes) &&
@@ -499,6 +506,48 @@ struct DepthClient::Shared {
   }
   std::mutex ask_limit_mu;
   std::optional<Clock::time_point> limit_failed_at;  // under limit_mu
+
+  // Whether a frame may be sent: not over the server's pixel limit (raw pixels, once known) nor
+  // over the message limit (asked of the server for frames over 1 MiB, as MessageLimit does;
+  // *unreachable as there). The advice to send PNG was given for a 48 MP frame, which PNG then
+  // took to the server's pixel limit.
+  absl::Status CheckFrame(const v1::DepthRequest& request, const std::function<bool()>& stop,
+                          absl::Status* unreachable) {
+    const size_t bytes = request.ByteSizeLong();
+    // No server takes less than 1 MiB: a frame within it needs no asking (and no wait).
+    if (options.max_message_bytes == 0 && bytes <= static_cast<size_t>(kMinMaxMessageBytes)) {
+      return absl::OkStatus();
+    }
+    const int64_t limit = MessageLimit(stop, unreachable);
+    if (unreachable != nullptr && !unreachable->ok()) return *unreachable;
+    int64_t max_pixels = 0;
+    {
+      std::lock_guard<std::mutex> lock(limit_mu);
+      max_pixels = server_max_pixels;
+    }
+    if (request.has_raw() && max_pixels > 0) {
+      const int64_t pixels = int64_t{request.raw().width()} * request.raw().height();
+      if (pixels > max_pixels) {
+        return absl::ResourceExhaustedError(absl::StrCat(
+            "frame of ", request.raw().width(), "x", request.raw().height(), " = ", pixels,
+            " pixels is over the server's ", max_pixels,
+            "-pixel limit (raise --max-frame-pixels on the server, or send it smaller)"));
+      }
+    }
+    if (bytes > static_cast<size_t>(limit)) {
+      // PNG is advice for raw pixels only (it was given for frames sent as PNG already).
+      const char* png = request.has_raw() ? "send it PNG-encoded, or " : "";
+      if (options.max_message_bytes == 0) {
+        return absl::ResourceExhaustedError(absl::StrCat(
+            "frame message of ", bytes, " bytes is over the server's ", limit,
+            "-byte message limit (", png, "raise --max-message-bytes on the server)"));
+      }
+      return absl::ResourceExhaustedError(absl::StrCat(
+          "frame message of ", bytes, " bytes is over the ", limit, "-byte message limit (", png,
+          "raise ", options.names.max_message_bytes, " here and on the server)"));
+    }
+    return absl::OkStatus();
+  }
 
   // Before the first stream or call: a server is SERVING, and the others have had their chance
   // to connect (so that streams opened together at start-up spread over every server).
@@ -555,16 +604,11 @@ class RemoteSession final : public OrderedSession {
   };
 
   absl::Status CheckRequest(const v1::DepthRequest& request) override {
-    const size_t bytes = request.ByteSizeLong();
-    // No server takes less than 1 MiB: a frame within it needs no asking (and no wait).
-    if (client_->options.max_message_bytes == 0 &&
-        bytes <= static_cast<size_t>(kMinMaxMessageBytes)) {
-      return absl::OkStatus();
-    }
     // Stopped by a Cancel only: a session that failed (no server) still finds out, so that the
     // next frames are not held up asking again.
     absl::Status unreachable;
-    const int64_t limit = client_->MessageLimit(
+    absl::Status st = client_->CheckFrame(
+        request,
         [this] {
           std::lock_guard<std::mutex> lock(mu_);
           return cancelled_;
@@ -572,24 +616,8 @@ class RemoteSession final : public OrderedSession {
         &unreachable);
     // No server was SERVING for the connect timeout: the session ends now, as its stream would
     // once the frame was queued (the frame's status came after a second connect timeout).
-    if (!unreachable.ok()) {
-      Fail(unreachable);
-      return unreachable;
-    }
-    if (bytes > static_cast<size_t>(limit)) {
-      const ClientOptions::SettingNames& n = client_->options.names;
-      // PNG is advice for raw pixels only (it was given for frames sent as PNG already).
-      const char* png = request.has_raw() ? "send it PNG-encoded, or " : "";
-      if (client_->options.max_message_bytes == 0) {
-        return absl::ResourceExhaustedError(absl::StrCat(
-            "frame message of ", bytes, " bytes is over the server's ", limit,
-            "-byte message limit (", png, "raise --max-message-bytes on the server)"));
-      }
-      return absl::ResourceExhaustedError(absl::StrCat(
-          "frame message of ", bytes, " bytes is over the ", limit, "-byte message limit (", png,
-          "raise ", n.max_message_bytes, " here and on the server)"));
-    }
-    return absl::OkStatus();
+    if (!unreachable.ok()) Fail(unreachable);
+    return st;
   }
   void OnFrameAdded(uint64_t, std::shared_ptr<const v1::DepthRequest>) override {
     cv_.notify_all();
@@ -988,6 +1016,8 @@ absl::StatusOr<DepthResult> DepthClient::Estimate(const DepthFrame& frame,
   auto request = client_internal::BuildDepthRequest(frame, options, 0, &context);
   if (!request.ok()) return request.status();
   if (absl::Status st = shared_->EnsureServing(); !st.ok()) return st;
+  // Checked as a session's Send checks it: a 144 MB frame was uploaded, for 7 s, and refused.
+  if (absl::Status st = shared_->CheckFrame(*request, nullptr, nullptr); !st.ok()) return st;
   absl::Status last;
   const Endpoint* failed = nullptr;
   for (int attempt = 1;; ++attempt) {

@@ -274,6 +274,35 @@ TEST(RemoteSession, WithoutALimitOfItsOwnTheServersAdvertisedLimitHolds) {
   EXPECT_TRUE((*session)->Close().ok());
 }
 
+// A raw frame over the server's advertised pixel limit is refused at Send, naming that limit
+// (it was told to go PNG-encoded, and PNG then met the pixel limit); Estimate checks a frame as
+// Send does (a 144 MB frame was uploaded and then refused).
+TEST(RemoteSession, TheServersPixelLimitIsNamedAndEstimateChecksAsSendDoes) {
+  FakeBehaviour b;
+  b.max_message_bytes = 2 << 20;
+  b.max_frame_pixels = 1000000;
+  FakeDepthServer server(b);
+  auto client = Client(server.address());
+  auto session = client->OpenSession(SessionOptions());
+  ASSERT_TRUE(session.ok());
+  DepthFrame big = SmallFrame(0);
+  big.image = cv::Mat(1000, 1200, CV_8UC3, cv::Scalar(1, 2, 3));  // 1.2 MP, 3.6 MB raw
+  auto sent = (*session)->Send(big);
+  EXPECT_TRUE(absl::IsResourceExhausted(sent.status())) << sent.status();
+  EXPECT_EQ(sent.status().message(),
+            "frame of 1200x1000 = 1200000 pixels is over the server's 1000000-pixel limit "
+            "(raise --max-frame-pixels on the server, or send it smaller)");
+  EXPECT_TRUE((*session)->Close().ok());
+  DepthFrame wide = SmallFrame(1);
+  wide.image = cv::Mat(600, 1600, CV_8UC3, cv::Scalar(1, 2, 3));  // 0.96 MP, 2.9 MB raw
+  auto one = client->Estimate(wide);
+  EXPECT_TRUE(absl::IsResourceExhausted(one.status())) << one.status();
+  EXPECT_NE(one.status().message().find("is over the server's 2097152-byte message limit (send "
+                                        "it PNG-encoded"),
+            std::string::npos)
+      << one.status();
+}
+
 // An answer over this client's own message limit fails its frame alone; the frames after it
 // are answered on a new stream. The whole session failed, and every frame with it.
 TEST(RemoteSession, AnAnswerOverThisClientsLimitFailsItsFrameAlone) {

@@ -79,6 +79,10 @@ class FakeDepthServer::Service final : public v1::DepthService::Service {
     if (behaviour_.max_message_bytes > 0) {
       info->mutable_limits()->set_max_message_bytes(behaviour_.max_message_bytes);
     }
+    if (behaviour_.max_frame_pixels > 0) {
+      info->mutable_limits()->set_max_frame_pixels(
+          static_cast<uint64_t>(behaviour_.max_frame_pixels));
+    }
     return grpc::Status::OK;
   }
 

@@ -26,6 +26,8 @@ struct FakeBehaviour {
   bool hold = false;
   // The message limit it takes and advertises in ModelInfo.limits (0: 64 MiB, not advertised).
   int max_message_bytes = 0;
+  // The pixel limit it advertises in ModelInfo.limits (0: not advertised).
+  int64_t max_frame_pixels = 0;
   // Each answer takes this long, one after another (a network that runs one frame at a time),
   // and its timings say so (inference and server time; batch 1).
   int network_ms = 0;
