@@ -491,6 +491,23 @@ TEST(RemoteSession, BadFramesAreRefusedAtSendWithTheReason) {
   EXPECT_EQ(r->image.type(), CV_8UC3);
 }
 
+// A session outlives its client: the channels are shared (client.h says so).
+TEST(DepthClient, ASessionGoesOnAfterItsClientIsDestroyed) {
+  FakeDepthServer server;
+  auto client = Client(server.address());
+  auto session = client->OpenSession(SessionOptions());
+  ASSERT_TRUE(session.ok());
+  client.reset();
+  for (int i = 0; i < 3; ++i) ASSERT_TRUE((*session)->Send(SmallFrame(i)).ok());
+  for (int i = 0; i < 3; ++i) {
+    auto r = (*session)->Next();
+    ASSERT_TRUE(r.has_value());
+    EXPECT_TRUE(r->ok()) << r->status;
+    EXPECT_EQ(r->index, i);
+  }
+  EXPECT_TRUE((*session)->Close().ok());
+}
+
 TEST(DepthClient, EstimateAndDescribe) {
   FakeDepthServer server;
   auto client = Client(server.address());

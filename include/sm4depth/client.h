@@ -246,6 +246,7 @@ class DepthClient : public DepthBackend {
  public:
   // Checks the targets and builds the channel; connects lazily.
   static absl::StatusOr<std::unique_ptr<DepthClient>> Create(const ClientOptions& options);
+  // Sessions share the channels with the client: they go on after it is destroyed.
   ~DepthClient() override;
 
   // Until a server's grpc.health.v1 status for sm4depth.v1.DepthService is SERVING.
