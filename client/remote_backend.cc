@@ -594,6 +594,10 @@ class RemoteSession final : public OrderedSession {
   }
   ~RemoteSession() override {
     Cancel();
+    // TRAP: a session failed outside its driver (CheckRequest, no server) is not cancelled
+    // again, and the driver, waiting on this cv_, was never woken: the join hung (a frei0r
+    // render without TLS against a TLS server never finished).
+    cv_.notify_all();
     driver_.join();
   }
 
@@ -616,7 +620,10 @@ class RemoteSession final : public OrderedSession {
         &unreachable);
     // No server was SERVING for the connect timeout: the session ends now, as its stream would
     // once the frame was queued (the frame's status came after a second connect timeout).
-    if (!unreachable.ok()) Fail(unreachable);
+    if (!unreachable.ok()) {
+      Fail(unreachable);
+      cv_.notify_all();  // the driver, waiting for frames, ends too
+    }
     return st;
   }
   void OnFrameAdded(uint64_t, std::shared_ptr<const v1::DepthRequest>) override {

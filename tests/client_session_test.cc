@@ -447,6 +447,23 @@ TEST(RemoteSession, WithNoServerASendWaitsAtMostOnceAndNoWaitNeverWaits) {
   EXPECT_TRUE(absl::IsUnavailable(again.status())) << again.status();
   EXPECT_LT(seconds(t), 0.5) << "an ended session answers at once";
   EXPECT_TRUE(absl::IsUnavailable((*session)->Close()));
+  // Ended so, then cancelled and destroyed without Close, as the frei0r filter drops it: the
+  // destructor returns (it waited for ever on the session's driver).
+  auto other = Client("127.0.0.1:1", 1500);
+  auto dropped = other->OpenSession(SessionOptions());
+  ASSERT_TRUE(dropped.ok());
+  EXPECT_TRUE(absl::IsUnavailable((*dropped)->Send(big).status()));
+  (*dropped)->Cancel();
+  auto destroyed = std::make_shared<std::atomic<bool>>(false);
+  std::thread([session = std::move(*dropped), destroyed]() mutable {
+    session.reset();
+    destroyed->store(true);
+  }).detach();
+  t = Clock::now();
+  while (!destroyed->load() && seconds(t) < 10) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  }
+  EXPECT_TRUE(destroyed->load()) << "the destructor hung";
 }
 
 TEST(RemoteSession, FrameOverTheMessageLimitIsRefusedAtSend) {
