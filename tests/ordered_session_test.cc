@@ -344,11 +344,14 @@ TEST(OrderedSession, DestroyedFromInsideTheCallbackCallsBackNoMore) {
     std::condition_variable cv;
     bool destroyed = false;
     std::unique_ptr<ThreadedSession> holder;
+    std::atomic<bool> all_sent{false};
     SessionOptions options;
     options.window = 4;
     options.on_result = [&](DepthResult r) {
       callbacks.fetch_add(1);
       if (r.sequence == 1) {
+        // Not while the test's thread still sends on it (that would be the test's own race).
+        while (!all_sent.load()) std::this_thread::sleep_for(std::chrono::milliseconds(1));
         holder.reset();
         std::lock_guard<std::mutex> lock(mu);
         destroyed = true;
@@ -358,6 +361,7 @@ TEST(OrderedSession, DestroyedFromInsideTheCallbackCallsBackNoMore) {
     holder = std::make_unique<ThreadedSession>(options, 2, 5 + round);
     const DepthFrame frame = SmallFrame();
     for (int i = 0; i < 4; ++i) ASSERT_TRUE(holder->Send(frame, SendMode::kBlock).ok());
+    all_sent.store(true);
     {
       std::unique_lock<std::mutex> lock(mu);
       ASSERT_TRUE(cv.wait_for(lock, std::chrono::seconds(10), [&] { return destroyed; }));
