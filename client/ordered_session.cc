@@ -43,13 +43,7 @@ absl::StatusOr<uint64_t> OrderedSession::Send(const DepthFrame& frame, SendMode 
   // a connect timeout again before it returned its status.
   {
     std::lock_guard<std::mutex> lock(mu_);
-    if (failed_) return status_;
-    if (cancelled_) return absl::CancelledError("the session was cancelled");
-    if (closing_) return absl::FailedPreconditionError("the session is closed");
-    if (mode == SendMode::kNoWait && outstanding_ >= options_.window) {
-      return absl::ResourceExhaustedError(absl::StrCat(
-          "would block: ", options_.window, " frames in flight (the session's window)"));
-    }
+    if (absl::Status st = RefusalLocked(mode); !st.ok()) return st;
   }
   FrameContext context;
   // Encoding happens outside the lock; the sequence number is fixed below, in taking order.
@@ -62,20 +56,12 @@ absl::StatusOr<uint64_t> OrderedSession::Send(const DepthFrame& frame, SendMode 
   std::shared_ptr<v1::DepthRequest> shared;
   {
     std::unique_lock<std::mutex> lock(mu_);
-    auto ended = [&]() -> absl::Status {
-      if (failed_) return status_;
-      if (cancelled_) return absl::CancelledError("the session was cancelled");
-      if (closing_) return absl::FailedPreconditionError("the session is closed");
-      return absl::OkStatus();
-    };
-    if (absl::Status st = ended(); !st.ok()) return st;
+    if (absl::Status st = RefusalLocked(mode); !st.ok()) return st;
     if (outstanding_ >= options_.window) {
-      if (mode == SendMode::kNoWait) {
-        return absl::ResourceExhaustedError(absl::StrCat(
-            "would block: ", options_.window, " frames in flight (the session's window)"));
-      }
-      cv_.wait(lock, [&] { return outstanding_ < options_.window || !ended().ok(); });
-      if (absl::Status st = ended(); !st.ok()) return st;
+      cv_.wait(lock, [&] {
+        return outstanding_ < options_.window || !RefusalLocked(SendMode::kBlock).ok();
+      });
+      if (absl::Status st = RefusalLocked(SendMode::kBlock); !st.ok()) return st;
     }
     // The round trip counts from the frame's taking (its encoding included), not the wait for
     // room in the window before it: that wait is the caller's backpressure, not latency.
@@ -94,6 +80,17 @@ absl::StatusOr<uint64_t> OrderedSession::Send(const DepthFrame& frame, SendMode 
   }
   OnFrameAdded(sequence, std::move(shared));
   return sequence;
+}
+
+absl::Status OrderedSession::RefusalLocked(SendMode mode) const {
+  if (failed_) return status_;
+  if (cancelled_) return absl::CancelledError("the session was cancelled");
+  if (closing_) return absl::FailedPreconditionError("the session is closed");
+  if (mode == SendMode::kNoWait && outstanding_ >= options_.window) {
+    return absl::ResourceExhaustedError(absl::StrCat(
+        "would block: ", options_.window, " frames in flight (the session's window)"));
+  }
+  return absl::OkStatus();
 }
 
 std::map<uint64_t, OrderedSession::Slot>::iterator OrderedSession::FirstUnansweredLocked(

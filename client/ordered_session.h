@@ -68,6 +68,8 @@ class OrderedSession : public DepthSession {
   SessionStats stats_;
 
  private:
+  // Why Send takes no frame now (ended; with kNoWait, a full window), or OK.
+  absl::Status RefusalLocked(SendMode mode) const;
   void DeliverLocked();  // moves the answered frames at the front to ready_
   void AnswerAllLocked(const absl::Status& status);
   bool DrainedLocked() const;  // no more frames can come and every one was handed over
