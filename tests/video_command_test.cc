@@ -645,6 +645,52 @@ TEST(ImageCommand, AnExifOrientationThatTurnsThePhotoIsWarnedOf) {
       << r.output;
 }
 
+// So in video and stereo: a sequence of phone photos taken upright came out turned without a
+// word, as `image` once did. Once per sequence (its files come from one camera), at the first
+// file that turns; each side of a stereo pair for itself.
+TEST(VideoCommand, AnImageSequenceWithAnExifOrientationIsWarnedOfOnce) {
+  const std::string dir = testing::MakeTempDir("video-exif");
+  cv::Mat photo(48, 64, CV_8UC3);
+  cv::randu(photo, 0, 255);
+  ASSERT_TRUE(cv::imwrite(dir + "/s0.jpg", photo));
+  for (int i : {1, 2}) {
+    testing::WriteFileBytes(dir + "/s" + std::to_string(i) + ".jpg", JpegWithOrientation(photo, 6));
+  }
+  Result r = RunCli("video " + dir + "/s%d.jpg --fx 60 --fy 60 --random-weights tiny --out " +
+                    dir + "/o --depth-exr");
+  EXPECT_EQ(r.code, 0) << r.output;
+  const std::string warning = "sm4depth: warning: " + dir + "/s1.jpg has an EXIF orientation: "
+                              "viewers show it turned a quarter turn from its stored 64x48 "
+                              "pixels; its depth is for the pixels as stored";
+  EXPECT_NE(r.output.find(warning), std::string::npos) << r.output;
+  EXPECT_NE(r.output.find("(the sequence's later files are not checked)\n"), std::string::npos)
+      << r.output;
+  EXPECT_EQ(r.output.find("s2.jpg has"), std::string::npos) << r.output;
+  EXPECT_EQ(r.output.find("s0.jpg has"), std::string::npos) << r.output;
+  EXPECT_EQ(List(dir + "/o/depth").size(), 3u);
+  // A still given to video: its own line, without the sequence's remark.
+  r = RunCli("video " + dir + "/s1.jpg --fx 60 --fy 60 --random-weights tiny --out " + dir +
+             "/one --depth-exr");
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find(warning), std::string::npos) << r.output;
+  EXPECT_EQ(r.output.find("later files"), std::string::npos) << r.output;
+  // stereo: the right side's sequence is warned of too.
+  {
+    const cv::Mat k = (cv::Mat_<double>(3, 3) << 60, 0, 32, 0, 60, 24, 0, 0, 1);
+    cv::FileStorage fs(dir + "/stereo.yml", cv::FileStorage::WRITE);
+    fs << "M1" << k << "D1" << cv::Mat::zeros(1, 5, CV_64F) << "M2" << k << "D2"
+       << cv::Mat::zeros(1, 5, CV_64F) << "R" << cv::Mat::eye(3, 3, CV_64F) << "T"
+       << (cv::Mat_<double>(3, 1) << -0.1, 0, 0);
+  }
+  ASSERT_TRUE(cv::imwrite(dir + "/l0.jpg", photo));
+  ASSERT_TRUE(cv::imwrite(dir + "/l1.jpg", photo));
+  r = RunCli("stereo --left " + dir + "/l%d.jpg --right " + dir + "/s%d.jpg --calib " + dir +
+             "/stereo.yml --random-weights tiny --out " + dir + "/st --depth-exr");
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find(warning), std::string::npos) << r.output;
+  EXPECT_EQ(List(dir + "/st/depth").size(), 2u) << r.output;
+}
+
 TEST(ImageCommand, MaxFramePixelsIsTheStillsLimitAndItsMessageNamesIt) {
   const std::string dir = testing::MakeTempDir("image-limit");
   ASSERT_TRUE(cv::imwrite(dir + "/a.png", cv::Mat(120, 160, CV_8UC3, cv::Scalar(30, 90, 150))));

@@ -411,6 +411,15 @@ class ImageSource : public FrameSource {
     SourceFrame f;
     if (image.ok()) {
       f.image = std::move(*image);
+      // TRAP: only `image` and `infer` warned, so a sequence of phone photos taken upright
+      // came out turned without a word. Once per source: its files come from one camera.
+      if (!warned_orientation_) {
+        if (std::string w = ExifOrientationWarning(paths_[next_]); !w.empty()) {
+          warned_orientation_ = true;
+          if (paths_.size() > 1) w += " (the sequence's later files are not checked)";
+          f.warnings.push_back(std::move(w));
+        }
+      }
     } else {
       f.status = image.status();
     }
@@ -442,6 +451,7 @@ class ImageSource : public FrameSource {
   double fps_ = 0;  // a sequence's --framerate; 0 for a still
   int64_t next_ = 0;
   std::string gap_;  // a numbered file after the one that is missing
+  bool warned_orientation_ = false;
 };
 
 // A source whose reads can block without end (a network stream, standard input, a camera),

@@ -10,6 +10,7 @@
 #include <memory>
 #include <optional>
 #include <string>
+#include <vector>
 
 #include <opencv2/core/mat.hpp>
 
@@ -26,6 +27,9 @@ struct SourceFrame {
   // Not OK: a frame the source has but cannot give (an image sequence's file that is corrupt):
   // no image; it fails alone and the frames after it follow. Its message names the file.
   absl::Status status;
+  // To print before the frame is sent (ExifOrientationWarning for the first file of an image
+  // sequence, or a still given to video/stereo, that has an orientation turning it).
+  std::vector<std::string> warnings;
 };
 
 // FFmpeg's image2 demuxer reads a sequence at 25 frames per second unless told (-framerate).

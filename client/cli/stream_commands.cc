@@ -732,6 +732,9 @@ int RunVideo(const VideoFlags& f) {
         unsent.Fail(frame->index, std::move(frame->status), frame->timestamp_us);
         continue;
       }
+      for (const std::string& w : frame->warnings) {
+        progress.Print(absl::StrCat("sm4depth: warning: ", w));
+      }
       // The intrinsics (given, or from --calib scaled to the first frame) hold for one size.
       // Trap: only undistorting calibrations checked this, so an image sequence or stream that
       // changed size went on with the first size's intrinsics and silently wrong metric depth.
@@ -1050,6 +1053,7 @@ class StereoPairs {
             std::make_pair(std::move(left), cv::Mat()));
       }
       right = std::move((*r)->image);
+      for (std::string& w : (*r)->warnings) left.warnings.push_back(std::move(w));
       if (right.size() != left.image.size()) {
         return absl::InvalidArgumentError(absl::StrFormat(
             "left and right frames differ in size (%dx%d and %dx%d)", left.image.cols,
@@ -1212,6 +1216,9 @@ int RunStereo(const StereoFlags& f) {
       unsent.Fail(pair->first.index, std::move(pair->first.status), pair->first.timestamp_us);
     }
     if (!pair) return std::optional<FrameToSend>();
+    for (const std::string& w : pair->first.warnings) {
+      progress.Print(absl::StrCat("sm4depth: warning: ", w));
+    }
     if (pair->first.image.size() != eye) {
       return absl::InvalidArgumentError(
           absl::StrCat("stereo frame ", pair->first.index, " changes size"));
