@@ -272,6 +272,35 @@ TEST(CliErrors, NoOutputOverwritesAnInputOrAnotherOutput) {
                  "--json " + video + " is the input video");
   EXPECT_EQ(testing::ReadFileBytes(image), bytes);
   EXPECT_EQ(testing::ReadFileBytes(video), "stands for a video");
+  // Nor in a directory the run fills with files it names itself (out/depth/000000.exr was
+  // written over by the CSV, and the summary counted that depth as written), whether or not
+  // the file is there yet; an input there is refused too.
+  ASSERT_EQ(::mkdir((d + "/o").c_str(), 0755), 0);
+  ASSERT_EQ(::mkdir((d + "/o/depth").c_str(), 0755), 0);
+  testing::WriteFileBytes(d + "/o/depth/000000.exr", "an earlier run's depth");
+  ExpectBadInput("video " + video + stream + " --depth-exr --frames-csv " + d +
+                     "/o/depth/000000.exr",
+                 "--frames-csv " + d + "/o/depth/000000.exr is in " + d + "/o/depth, where "
+                 "this run writes its depth files: give it a place outside it");
+  EXPECT_EQ(testing::ReadFileBytes(d + "/o/depth/000000.exr"), "an earlier run's depth");
+  ExpectBadInput("video " + video + stream + " --mask --preview " + d + "/o/mask/p.mp4",
+                 "--preview " + d + "/o/mask/p.mp4 is in " + d + "/o/mask, where this run "
+                 "writes its masks");
+  ExpectBadInput("image " + image + stream + " --pointcloud --frames-csv " + d +
+                     "/o/pointcloud/f.csv",
+                 "where this run writes its point clouds");
+  testing::WriteFileBytes(d + "/o/depth/frame.png", bytes);
+  ExpectBadInput("image " + d + "/o/depth/frame.png" + stream + " --depth-png16 mm",
+                 "an input image " + d + "/o/depth/frame.png is in " + d + "/o/depth, where "
+                 "this run writes its depth files");
+  // stereo's comparison files are outputs too.
+  ExpectBadInput("stereo --sbs " + video + " --calib " + d + "/calib.yml --out " + d +
+                     "/o --reference sgbm --frames-csv " + d + "/o/metrics.csv",
+                 "--frames-csv " + d + "/o/metrics.csv is also the SGBM comparison's "
+                 "metrics.csv; give each output a file of its own");
+  ExpectBadInput("stereo --sbs " + video + " --calib " + d + "/calib.yml --out " + d +
+                     "/o --reference sgbm --frames-csv " + d + "/o/reference/f.csv",
+                 "where this run writes its stereo depth files");
   // A hard link is the same file too.
   ASSERT_EQ(::link(image.c_str(), (d + "/linked.png").c_str()), 0);
   ExpectBadInput(infer + " --out " + d + "/linked.png", "is the input image");

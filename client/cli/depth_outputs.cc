@@ -77,7 +77,9 @@ void OutputFlags::Add(CLI::App* cmd, bool with_preview) {
                 "a coloured point cloud per frame (binary PLY, metres) in DIR/pointcloud/");
 }
 
-absl::Status OutputFlags::Validate(const std::vector<FileFlag>& inputs) const {
+absl::Status OutputFlags::Validate(const std::vector<FileFlag>& inputs,
+                                   const std::vector<FileFlag>& also_written,
+                                   const std::vector<FileFlag>& also_filled) const {
   if (auto r = ParseDepthRange(colorize_range); !r.ok()) return r.status();
   if (!preview.empty() && !absl::EndsWith(absl::AsciiStrToLower(preview), ".mp4") &&
       !absl::EndsWith(absl::AsciiStrToLower(preview), ".avi")) {
@@ -96,7 +98,19 @@ absl::Status OutputFlags::Validate(const std::vector<FileFlag>& inputs) const {
       return absl::InvalidArgumentError(absl::StrCat("cannot write ", *file, ": Is a directory"));
     }
   }
-  return DistinctFiles({{"--frames-csv", frames_csv}, {"--preview", preview}}, inputs);
+  // The command's own files first, so that a clash names the flag ("--frames-csv X is also
+  // the SGBM comparison's metrics.csv").
+  std::vector<FileFlag> written = also_written;
+  written.push_back({"--frames-csv", frames_csv});
+  written.push_back({"--preview", preview});
+  if (absl::Status st = DistinctFiles(written, inputs); !st.ok()) return st;
+  std::vector<FileFlag> filled = also_filled;
+  if (!depth_png16.empty() || depth_exr) filled.push_back({"its depth files", out_dir + "/depth"});
+  if (mask) filled.push_back({"its masks", out_dir + "/mask"});
+  if (pointcloud) filled.push_back({"its point clouds", out_dir + "/pointcloud"});
+  std::vector<FileFlag> named = {{"--frames-csv", frames_csv}, {"--preview", preview}};
+  named.insert(named.end(), inputs.begin(), inputs.end());
+  return OutsideDirectories(named, filled);
 }
 
 absl::Status OutputFlags::CreatePlaces() const {

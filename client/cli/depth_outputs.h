@@ -36,8 +36,13 @@ struct OutputFlags {
 
   void Add(CLI::App* cmd, bool with_preview);
   // Bad values, "nothing to write", and --frames-csv or --preview on the same file as each
-  // other or as one of the command's inputs, as InvalidArgument.
-  absl::Status Validate(const std::vector<FileFlag>& inputs = {}) const;
+  // other, as one of the command's inputs or as a file the command also writes
+  // (`also_written`: stereo's metrics.csv), and any of them in a directory the run fills with
+  // per-frame files (DIR/depth, DIR/mask, DIR/pointcloud and `also_filled`), as
+  // InvalidArgument.
+  absl::Status Validate(const std::vector<FileFlag>& inputs = {},
+                        const std::vector<FileFlag>& also_written = {},
+                        const std::vector<FileFlag>& also_filled = {}) const;
   // Creates --out and checks that the single files (--frames-csv, --preview) can be written
   // there, before a network loads or a server is reached for nothing.
   absl::Status CreatePlaces() const;

@@ -164,40 +164,63 @@ struct FileFlag {
   std::string path;
 };
 
+// Streams (URLs, "-") and paths under /dev/ or /proc/ are not files that could be lost.
+inline bool CountedFile(const std::string& p) {
+  return !p.empty() && p != "-" && p.find("://") == std::string::npos &&
+         p.rfind("/dev/", 0) != 0 && p.rfind("/proc/", 0) != 0;
+}
+
+// The same file is the same path once made absolute and normal (links followed where they
+// exist) or the same inode.
+inline bool SameFile(const std::string& a, const std::string& b) {
+  namespace fs = std::filesystem;
+  std::error_code ea, eb;
+  if (fs::exists(a, ea) && fs::exists(b, eb)) return fs::equivalent(a, b, ea) && !ea;
+  const fs::path ca = fs::weakly_canonical(fs::absolute(a, ea), ea);
+  const fs::path cb = fs::weakly_canonical(fs::absolute(b, eb), eb);
+  return !ea && !eb && ca == cb;
+}
+
 // Every output its own file, and none of them an input. Trap: `--frames-csv clip.avi` wrote the
 // CSV over the video it had just read, `--mask depth.pfm --out depth.pfm` kept only the mask,
 // and two streaming outputs on one path ran the whole video before failing at the end.
-// The same file is the same path once made absolute and normal (links followed where they
-// exist) or the same inode. Streams (URLs, "-") and paths under /dev/ are not files that could
-// be lost, and are left out.
 inline absl::Status DistinctFiles(const std::vector<FileFlag>& outputs,
                                   const std::vector<FileFlag>& inputs) {
-  namespace fs = std::filesystem;
-  auto counted = [](const std::string& p) {
-    return !p.empty() && p != "-" && p.find("://") == std::string::npos &&
-           p.rfind("/dev/", 0) != 0 && p.rfind("/proc/", 0) != 0;
-  };
-  auto same = [](const std::string& a, const std::string& b) {
-    std::error_code ea, eb;
-    if (fs::exists(a, ea) && fs::exists(b, eb)) return fs::equivalent(a, b, ea) && !ea;
-    const fs::path ca = fs::weakly_canonical(fs::absolute(a, ea), ea);
-    const fs::path cb = fs::weakly_canonical(fs::absolute(b, eb), eb);
-    return !ea && !eb && ca == cb;
-  };
   for (size_t i = 0; i < outputs.size(); ++i) {
     const FileFlag& out = outputs[i];
-    if (!counted(out.path)) continue;
+    if (!CountedFile(out.path)) continue;
     for (const FileFlag& in : inputs) {
-      if (counted(in.path) && same(out.path, in.path)) {
+      if (CountedFile(in.path) && SameFile(out.path, in.path)) {
         return absl::InvalidArgumentError(absl::StrFormat(
             "%s %s is %s: writing it would destroy the input", out.flag, out.path, in.flag));
       }
     }
     for (size_t j = 0; j < i; ++j) {
-      if (counted(outputs[j].path) && same(out.path, outputs[j].path)) {
+      if (CountedFile(outputs[j].path) && SameFile(out.path, outputs[j].path)) {
         return absl::InvalidArgumentError(
             absl::StrFormat("%s %s is also %s; give each output a file of its own", out.flag,
                             out.path, outputs[j].flag));
+      }
+    }
+  }
+  return absl::OkStatus();
+}
+
+// None of `files` directly in one of `dirs`, the directories a run fills with files it names
+// itself (DIR/depth/000000.exr, ...). Trap: `--frames-csv out/depth/000000.exr` was written
+// over that frame's depth, and the summary counted the depth as written and the CSV as not.
+inline absl::Status OutsideDirectories(const std::vector<FileFlag>& files,
+                                       const std::vector<FileFlag>& dirs) {
+  namespace fs = std::filesystem;
+  for (const FileFlag& file : files) {
+    if (!CountedFile(file.path)) continue;
+    std::string parent = fs::path(file.path).parent_path().string();
+    if (parent.empty()) parent = ".";
+    for (const FileFlag& dir : dirs) {
+      if (!dir.path.empty() && SameFile(parent, dir.path)) {
+        return absl::InvalidArgumentError(absl::StrFormat(
+            "%s %s is in %s, where this run writes %s: give it a place outside it", file.flag,
+            file.path, dir.path, dir.flag));
       }
     }
   }

@@ -1102,7 +1102,19 @@ int RunStereo(const StereoFlags& f) {
                                                        {"the input (--sbs)", f.sbs},
                                                        {"the calibration (--calib)", f.calib},
                                                        {"--extrinsics", f.extrinsics}},
-                                                      f.backend));
+                                                      f.backend),
+                                          f.reference == "sgbm"
+                                              ? std::vector<FileFlag>{
+                                                    {"the SGBM comparison's metrics.csv",
+                                                     f.outputs.out_dir + "/metrics.csv"},
+                                                    {"the SGBM comparison's rmse.png",
+                                                     f.outputs.out_dir + "/rmse.png"}}
+                                              : std::vector<FileFlag>{},
+                                          f.reference == "sgbm"
+                                              ? std::vector<FileFlag>{
+                                                    {"its stereo depth files",
+                                                     f.outputs.out_dir + "/reference"}}
+                                              : std::vector<FileFlag>{});
       !st.ok()) {
     return Fail(st);
   }
