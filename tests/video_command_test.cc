@@ -26,6 +26,7 @@
 #include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
 #include "absl/strings/strip.h"
 #include "fake_depth_server.h"
@@ -300,6 +301,90 @@ TEST(VideoCommand, AVideoCutOffPartWayIsProcessedToItsEndWithOneWarning) {
   EXPECT_EQ(r.code, 0) << r.output;
   EXPECT_EQ(ReadCsv(dir + "/whole/f.csv").size(), 6u);
   EXPECT_EQ(r.output.find("warning"), std::string::npos) << r.output;
+}
+
+// A frame of a video file that does not decode (damaged MJPEG frames here: their SOF marker
+// gone) fails alone, with its CSV row, and the frames after it go on, as FFmpeg and players
+// go on: a damaged first frame made the whole video "no frames" (exit 2, nothing written),
+// and one in the middle ended the run there with a "truncated" warning. --start and --stride
+// count the damaged frames as frames. Damage to the end is the end, as before.
+TEST(VideoCommand, AFrameThatDoesNotDecodeFailsAloneAndTheRestGoOn) {
+  REQUIRE_VTEST();
+  if (RunCommand("command -v ffmpeg", nullptr) != 0) GTEST_SKIP() << "ffmpeg is not installed";
+  const std::string dir = testing::MakeTempDir("video-damaged");
+  ASSERT_EQ(RunCommand("ffmpeg -nostdin -hide_banner -loglevel error -y -i " + kVideo +
+                           " -frames:v 8 -vf scale=160:120 -c:v mjpeg " + dir + "/mj.avi",
+                       nullptr),
+            0);
+  const std::string bytes = testing::ReadFileBytes(dir + "/mj.avi");
+  std::vector<size_t> starts;  // each frame's JPEG
+  for (size_t at = bytes.find("\xff\xd8\xff"); at != std::string::npos;
+       at = bytes.find("\xff\xd8\xff", at + 1)) {
+    starts.push_back(at);
+  }
+  ASSERT_EQ(starts.size(), 8u);
+  auto damaged = [&](std::vector<int> frames) {
+    std::string b = bytes;
+    for (int k : frames) {
+      const size_t sof = b.find("\xff\xc0", starts[static_cast<size_t>(k)]);
+      EXPECT_NE(sof, std::string::npos);
+      b[sof + 1] = '\0';
+    }
+    return b;
+  };
+  testing::WriteFileBytes(dir + "/d.avi", damaged({0, 4, 5}));
+  const std::string run = " --fx 100 --fy 100 --random-weights tiny --depth-exr --out " + dir;
+  Result r = RunCli("video " + dir + "/d.avi" + run + "/o --frames-csv " + dir + "/o/f.csv");
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("sm4depth: " + dir + "/d.avi: frame 4 could not be decoded (damaged); "
+                          "the frames after it go on\n"),
+            std::string::npos)
+      << r.output;
+  EXPECT_NE(r.output.find("sm4depth: 3 of 8 frames could not be read (first: " + dir +
+                          "/d.avi: frame 0 could not be decoded"),
+            std::string::npos)
+      << r.output;
+  EXPECT_EQ(r.output.find("warning"), std::string::npos) << r.output;
+  auto csv = ReadCsv(dir + "/o/f.csv");
+  ASSERT_EQ(csv.size(), 9u);
+  const std::vector<std::string> status = {"invalid_argument", "ok", "ok", "ok",
+                                           "invalid_argument", "invalid_argument", "ok", "ok"};
+  for (size_t i = 0; i < 8; ++i) {
+    EXPECT_EQ(csv[i + 1][0], std::to_string(i));
+    EXPECT_EQ(csv[i + 1][3], status[i]) << i;
+  }
+  EXPECT_EQ(csv[7][2], "0.600000") << "the frames after the damage keep their times";
+  EXPECT_EQ(List(dir + "/o/depth"),
+            (std::vector<std::string>{"000001.exr", "000002.exr", "000003.exr", "000006.exr",
+                                      "000007.exr"}));
+  // The good frames' depth is that of the undamaged file's frames.
+  ASSERT_EQ(RunCli("video " + dir + "/mj.avi" + run + "/whole").code, 0);
+  for (const char* name : {"000003.exr", "000006.exr"}) {
+    EXPECT_EQ(testing::ReadFileBytes(dir + "/o/depth/" + name),
+              testing::ReadFileBytes(dir + "/whole/depth/" + name))
+        << name;
+  }
+  // --start and --stride pass over damaged frames as frames.
+  for (const auto& [flags, rows] : std::vector<std::pair<std::string, std::string>>{
+           {"--start 3 --stride 2", "3 ok,5 invalid_argument,7 ok"},
+           {"--start 4", "4 invalid_argument,5 invalid_argument,6 ok,7 ok"},
+           {"--start 1 --stride 4", "1 ok,5 invalid_argument"}}) {
+    r = RunCli("video " + dir + "/d.avi " + flags + run + "/s --frames-csv " + dir + "/s.csv");
+    EXPECT_EQ(r.code, 2) << flags << "\n" << r.output;
+    std::vector<std::string> got;
+    for (const auto& row : ReadCsv(dir + "/s.csv")) {
+      if (row[0] != "frame") got.push_back(row[0] + " " + row[3]);
+    }
+    EXPECT_EQ(absl::StrJoin(got, ","), rows) << flags;
+  }
+  // Damaged from frame 3 to the end: the file ends there, as a truncated one does.
+  testing::WriteFileBytes(dir + "/t.avi", damaged({3, 4, 5, 6, 7}));
+  r = RunCli("video " + dir + "/t.avi" + run + "/t");
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find("sm4depth: warning: " + dir + "/t.avi ended after 3 of the 8 frames it "
+                          "announces: truncated or damaged from there on\n"),
+            std::string::npos)
+      << r.output;
 }
 
 // Whole files whose frame count is no count of their frames are not called truncated: a

@@ -112,6 +112,7 @@ class VideoSource : public FrameSource {
     s->count_ = n > 0 ? static_cast<int64_t>(n) : -1;
     s->ReadRotation();
     s->container_ = ProbeContainer(path);
+    s->file_ = true;
     return std::unique_ptr<FrameSource>(std::move(s));
   }
 
@@ -185,12 +186,24 @@ class VideoSource : public FrameSource {
   }
 
   absl::StatusOr<std::optional<SourceFrame>> Read() override {
+    if (undecodable_ > 0) {
+      // A frame that did not decode, before the good one already read (ReadOrFrameAfterDamage).
+      --undecodable_;
+      SourceFrame bad;
+      bad.index = next_++;
+      bad.status = absl::InvalidArgumentError(absl::StrCat(
+          name_, ": frame ", bad.index, " could not be decoded (damaged); the frames after it "
+          "go on"));
+      if (fps_ > 0) bad.timestamp_us = std::llround(bad.index * 1e6 / fps_);
+      return std::optional<SourceFrame>(std::move(bad));
+    }
     if (absl::Status st = Stalled(); !st.ok()) return st;
     SourceFrame f;
-    // A fresh Mat per frame: results keep the frames they were computed from.
-    const auto asked = std::chrono::steady_clock::now();
-    if (!cap_.read(f.image) || f.image.empty()) {
-      Ended(asked);
+    if (after_damage_) {
+      f.image = std::move(*after_damage_);
+      after_damage_.reset();
+    } else if (!ReadOrFrameAfterDamage(&f.image)) {
+      if (undecodable_ > 0) return Read();
       if (absl::Status st = Stalled(); !st.ok()) return st;
       return std::optional<SourceFrame>();
     }
@@ -217,10 +230,30 @@ class VideoSource : public FrameSource {
   // grab() moves on without decoding: exact frame numbers, unlike seeking to a key frame.
   void Skip(int64_t n) override {
     for (int64_t i = 0; i < n && !ended_; ++i) {
+      if (undecodable_ > 0 || after_damage_) {  // read ahead (ReadOrFrameAfterDamage)
+        if (undecodable_ > 0) {
+          --undecodable_;
+        } else {
+          after_damage_.reset();
+        }
+        ++next_;
+        if (fps_ > 0) last_ms_ = (next_ - 1) * 1000.0 / fps_;
+        continue;
+      }
       const auto asked = std::chrono::steady_clock::now();
       if (!cap_.grab()) {
-        Ended(asked);
-        return;
+        // A damaged frame is passed over as any other: where frames follow it, go on.
+        int64_t damaged = 1;
+        while (file_ && damaged <= kMaxDamagedInARow && !cap_.grab()) ++damaged;
+        cv::Mat image;
+        if (!file_ || damaged > kMaxDamagedInARow || !cap_.retrieve(image) || image.empty()) {
+          Ended(asked);
+          return;
+        }
+        undecodable_ = damaged;
+        after_damage_ = std::move(image);
+        --i;
+        continue;
       }
       ++next_;
       // As Read's timestamps: OpenCV says 0 where a frame has no time (an MP4's edit list).
@@ -315,7 +348,37 @@ class VideoSource : public FrameSource {
         next_ == 0 ? "before its first frame" : absl::StrFormat("after frame %d", next_ - 1)));
   }
 
+  // A file's frame that does not decode (a damaged MJPEG or ProRes frame) fails alone.
+  // TRAP: OpenCV's read() fails for it just as at the end of the file, and the next read
+  // gives the frame after it: a damaged first frame made a whole video "no frames", and one in
+  // the middle ended the run there, while FFmpeg and players skip it. So a file's failed read
+  // is tried again, up to kMaxDamagedInARow times (at the real end each try fails at once):
+  // false at the end; true with the image of the frame after `undecodable_` damaged ones.
+  // Streams and cameras end or stall where a read fails (their retries would wait out the
+  // timeout).
+  static constexpr int64_t kMaxDamagedInARow = 250;
+  bool ReadOrFrameAfterDamage(cv::Mat* image) {
+    // A fresh Mat per frame: results keep the frames they were computed from.
+    const auto asked = std::chrono::steady_clock::now();
+    if (cap_.read(*image) && !image->empty()) return true;
+    if (file_) {
+      for (int64_t tries = 1; tries <= kMaxDamagedInARow; ++tries) {
+        cv::Mat next;
+        if (cap_.read(next) && !next.empty()) {
+          undecodable_ = tries;
+          after_damage_ = std::move(next);
+          return false;
+        }
+      }
+    }
+    Ended(asked);
+    return false;
+  }
+
   cv::VideoCapture cap_;
+  bool file_ = false;  // a file (not a stream or camera): see ReadOrFrameAfterDamage
+  int64_t undecodable_ = 0;  // damaged frames read past, not yet given as failures
+  std::optional<cv::Mat> after_damage_;  // the frame read after them
   double fps_ = 0;
   int64_t count_ = -1;
   int64_t next_ = 0;
