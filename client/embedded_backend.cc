@@ -19,6 +19,7 @@ struct EmbeddedCore {
   server::ServiceMetrics metrics;
   std::unique_ptr<server::ServiceCore> core;
   std::shared_ptr<DepthModel> model;
+  int64_t max_frame_pixels = 0;
   ~EmbeddedCore() {
     if (core) core->Stop();
   }
@@ -119,6 +120,7 @@ class EmbeddedBackend final : public DepthBackend {
     b.device = m.device;
     b.precision = PrecisionName(m.precision);
     b.max_inflight_per_stream = shared_->core->scheduler_options().max_inflight_per_stream;
+    b.max_frame_pixels = shared_->max_frame_pixels;
     for (double x : m.range_domain_upper_bounds_m) {
       b.range_domain_upper_bounds_m.push_back(static_cast<float>(x));
     }
@@ -156,6 +158,7 @@ absl::StatusOr<std::unique_ptr<DepthBackend>> CreateEmbeddedBackend(
   shared->core = std::make_unique<server::ServiceCore>(so, limits, options.preprocess_threads,
                                                        &shared->metrics);
   shared->model = model;
+  shared->max_frame_pixels = options.max_frame_pixels;
   shared->core->InstallModel(std::move(model));
   return std::unique_ptr<DepthBackend>(new EmbeddedBackend(std::move(shared)));
 }

@@ -1087,6 +1087,9 @@ absl::StatusOr<BackendInfo> DepthClient::Describe() {
   b.precision = info.precision();
   b.server_version = info.server_version();
   b.max_inflight_per_stream = static_cast<int>(info.limits().max_inflight_per_stream());
+  if (const uint64_t pixels = info.limits().max_frame_pixels(); pixels < (uint64_t{1} << 62)) {
+    b.max_frame_pixels = static_cast<int64_t>(pixels);
+  }
   b.range_domain_upper_bounds_m.assign(info.range_domain_upper_bounds_m().begin(),
                                        info.range_domain_upper_bounds_m().end());
   return b;

@@ -9,6 +9,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 
 namespace sm4depth {
 
@@ -72,9 +73,12 @@ absl::StatusOr<FovAlignment> ComputeFovAlignment(int image_width, int image_heig
         image_height, " image (are cx/cy in pixels of the sent image?)"));
   }
   if (win_w_real > limit || win_h_real > limit) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "intrinsics fx=", k.fx, " fy=", k.fy, " give a field-of-view window far beyond the ",
-        max_pixels, "-pixel limit (are fx/fy in pixels of the sent image?)"));
+    // Not naming max_pixels: a client checks for such windows with a bound of its own
+    // (it said "far beyond the 1099511627776-pixel limit").
+    return absl::InvalidArgumentError(absl::StrFormat(
+        "intrinsics fx=%g fy=%g give a field-of-view window of about %.3g x %.3g pixels, far "
+        "too large for any frame (are fx/fy in pixels of the sent image?)",
+        k.fx, k.fy, win_w_real, win_h_real));
   }
   const int64_t win_w = static_cast<int64_t>(win_w_real);  // int(): truncation
   const int64_t win_h = static_cast<int64_t>(win_h_real);

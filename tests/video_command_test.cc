@@ -303,6 +303,44 @@ TEST(VideoCommand, AVideoCutOffPartWayIsProcessedToItsEndWithOneWarning) {
   EXPECT_EQ(r.output.find("warning"), std::string::npos) << r.output;
 }
 
+// Intrinsics whose field-of-view window is over the pixel limit (a long lens on the frames)
+// are refused once the backend says its limit, before any frame is sent: every frame was
+// read, sent and failed alone ("12 of 12 frames have no depth"). In process the limit is
+// --max-frame-pixels, through a server the server's. An absurd window names no limit (it
+// named a 1099511627776-pixel one that no flag sets).
+TEST(VideoCommand, AWindowOverThePixelLimitIsRefusedBeforeAnyFrameIsSent) {
+  REQUIRE_VTEST();
+  const std::string dir = testing::MakeTempDir("video-window");
+  const std::string run = " --max-frames 3 --depth-exr --out " + dir + "/o --frames-csv " + dir +
+                          "/o/f.csv";
+  Result r = RunCli("video " + kVideo + " --fx 20000 --fy 20000 --random-weights tiny" + run);
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("sm4depth: intrinsics fx=20000 fy=20000 give a "), std::string::npos)
+      << r.output;
+  EXPECT_NE(r.output.find(" field-of-view window, over the 40000000-pixel limit "
+                          "(--max-frame-pixels raises it)\n"),
+            std::string::npos)
+      << r.output;
+  EXPECT_EQ(r.output.find("have no depth"), std::string::npos) << r.output;
+  EXPECT_FALSE(std::ifstream(dir + "/o/f.csv").good()) << "no frame was sent";
+  r = RunCli("video " + kVideo + " --fx 1e9 --fy 1e9 --random-weights tiny" + run);
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("far too large for any frame"), std::string::npos) << r.output;
+  EXPECT_EQ(r.output.find("1099511627776"), std::string::npos) << r.output;
+  testing::ServerProcess server({"--random-weights", kWeights, "--max-frame-pixels", "1000000"},
+                                "small-windows");
+  ASSERT_TRUE(server.ok()) << server.log();
+  r = RunCli("video " + kVideo + " --fx 2000 --fy 2000 --server " + server.address() + run);
+  EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("-pixel limit of the server (its --max-frame-pixels raises it)\n"),
+            std::string::npos)
+      << r.output;
+  EXPECT_EQ(r.output.find("have no depth"), std::string::npos) << r.output;
+  // Within it, the frames run.
+  r = RunCli("video " + kVideo + " --fx 700 --fy 700 --server " + server.address() + run);
+  EXPECT_EQ(r.code, 0) << r.output;
+}
+
 // A frame of a video file that does not decode (damaged MJPEG frames here: their SOF marker
 // gone) fails alone, with its CSV row, and the frames after it go on, as FFmpeg and players
 // go on: a damaged first frame made the whole video "no frames" (exit 2, nothing written),

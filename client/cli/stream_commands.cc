@@ -196,6 +196,20 @@ struct IntrinsicsFlags {
   }
 };
 
+// Intrinsics whose field-of-view window is over the backend's pixel limit (a narrow lens on a
+// large frame) are refused once the backend has said its limit: they hold for every frame, and
+// each frame of the video was read, sent and failed on its own ("12 of 12 frames have no
+// depth").
+absl::Status WindowWithinLimit(cv::Size size, const Intrinsics& k, const BackendInfo& backend) {
+  if (backend.max_frame_pixels <= 0) return absl::OkStatus();
+  auto a = ComputeFovAlignment(size.width, size.height, k, backend.max_frame_pixels);
+  if (a.ok() || !absl::IsResourceExhausted(a.status())) return absl::OkStatus();
+  return absl::ResourceExhaustedError(absl::StrCat(
+      a.status().message(), backend.where == "in process"
+                                ? " (--max-frame-pixels raises it)"
+                                : " of the server (its --max-frame-pixels raises it)"));
+}
+
 // Which frames are read, and how long a stream may keep them waiting.
 struct SelectionFlags {
   FrameSelection selection;
@@ -690,6 +704,11 @@ int RunVideo(const VideoFlags& f) {
 
   auto backend = StartBackend(f.backend);
   if (!backend.ok()) return Fail(backend.status());
+  if (absl::Status st = WindowWithinLimit((*first)->image.size(), camera->intrinsics,
+                                          backend->second);
+      !st.ok()) {
+    return Fail(st);
+  }
   const double fps = (*source)->fps() > 0 ? (*source)->fps() / f.selection.selection.stride : 0;
   auto outputs = FrameOutputs::Open(f.outputs, fps, backend->second.range_domain_upper_bounds_m,
                                     f.selection.selection.stride);
@@ -1182,6 +1201,9 @@ int RunStereo(const StereoFlags& f) {
 
   auto backend = StartBackend(f.backend);
   if (!backend.ok()) return Fail(backend.status());
+  if (absl::Status st = WindowWithinLimit(eye, rectified, backend->second); !st.ok()) {
+    return Fail(st);
+  }
   const double fps = pairs->fps() > 0 ? pairs->fps() / f.selection.selection.stride : 0;
   auto outputs = FrameOutputs::Open(f.outputs, fps, backend->second.range_domain_upper_bounds_m,
                                     f.selection.selection.stride);

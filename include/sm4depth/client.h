@@ -168,6 +168,9 @@ struct BackendInfo {
   std::string precision;
   std::string server_version;
   int max_inflight_per_stream = 0;
+  // The most pixels a frame, and its field-of-view window, may have (--max-frame-pixels);
+  // 0: the server does not say.
+  int64_t max_frame_pixels = 0;
   std::vector<float> range_domain_upper_bounds_m;
 };
 
