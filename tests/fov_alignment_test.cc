@@ -149,7 +149,7 @@ TEST(FovAlignment, RefusesBadIntrinsicsBeforeAllocating) {
   // A focal length so long that the window would hold ~10^16 pixels: refused by arithmetic.
   auto huge = ComputeFovAlignment(640, 480, Intrinsics(1e8, 1e8));
   EXPECT_EQ(huge.status().code(), absl::StatusCode::kInvalidArgument);
-  EXPECT_NE(huge.status().message().find("pixel limit"), std::string::npos);
+  EXPECT_NE(huge.status().message().find("far too large for any frame"), std::string::npos);
   // Tiny focal lengths give an empty window.
   auto tiny = ComputeFovAlignment(640, 480, Intrinsics(0.5, 0.5));
   EXPECT_NE(tiny.status().message().find("empty field-of-view window"), std::string::npos);
