@@ -91,6 +91,14 @@ absl::Status SplitHostPort(const std::string& target, std::string* host, std::st
   *port = target.substr(colon + 1);
   if (host->size() > 2 && host->front() == '[' && host->back() == ']') {
     *host = host->substr(1, host->size() - 2);
+  } else if (absl::StrContains(*host, ':') &&
+             std::all_of(host->begin(), host->end(), [](char c) {
+               return absl::ascii_isxdigit(c) || c == ':' || c == '.' || c == '%';
+             })) {
+    // TRAP: "::1" was taken as host ":" and port 1, and dialled (exit 1, "Connection refused").
+    return absl::InvalidArgumentError(absl::StrCat(
+        "server address '", target, "' is not HOST:PORT (an IPv6 address goes in brackets, "
+        "its port after them: [", target, "]:PORT)"));
   }
   int p = 0;
   if (!absl::SimpleAtoi(*port, &p) || p < 1 || p > 65535) {

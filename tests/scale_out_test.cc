@@ -198,6 +198,8 @@ TEST(Health, NoServerIsExitOneInTimeAndABadAddressExitTwo) {
   EXPECT_NE(out.find("sm4depth: "), std::string::npos) << out;
   EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << "one line: " << out;
   EXPECT_EQ(RunCommand(Cli() + " health 'not an address' 2>&1", &out), 2) << out;
+  EXPECT_EQ(RunCommand(Cli() + " health ::1 --timeout 1 2>&1", &out), 2) << out;
+  EXPECT_NE(out.find("an IPv6 address goes in brackets"), std::string::npos) << out;
   EXPECT_EQ(RunCommand(Cli() + " health " + addr + " --timeout 0 2>&1", &out), 2) << out;
 }
 

@@ -1465,6 +1465,10 @@ TEST(StreamingCommands, BadArgumentsAndInputsGiveOneLineAndTheirExitCode) {
       {v + " --fx 500 --random-weights tiny" + out, 2, "--fy"},
       {v + " --fx 500 --fy 500 --server 127.0.0.1:1 --random-weights tiny" + out, 2, "excludes"},
       {v + " --fx 500 --fy 500 --server nonsense --connect-timeout 1" + out, 2, "HOST:PORT"},
+      // An IPv6 address without brackets was dialled as host ":" on port 1 (exit 1).
+      {v + " --fx 500 --fy 500 --server ::1 --connect-timeout 1" + out, 2,
+       "server address '::1' is not HOST:PORT (an IPv6 address goes in brackets, its port after "
+       "them: [::1]:PORT)"},
       {v + " --fx 500 --fy 500 --random-weights huge07" + out, 2, "huge07"},
       {v + " --fx 500 --fy 500 --start 100000 --random-weights tiny" + out, 2,
        kVideo + ": --start 100000 is past its end (it has 795 frames, numbered from 0)"},
