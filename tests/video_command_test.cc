@@ -521,6 +521,19 @@ TEST(VideoCommand, ReadsANetworkStreamOrStandardInputAsItReadsTheFile) {
             2);
   EXPECT_NE(out.find("sm4depth: cannot open video from standard input: "), std::string::npos)
       << out;
+  // An ordinary MP4 (its index at the end) gives no frame from a pipe: said why ("no frames").
+  out.clear();
+  EXPECT_EQ(RunCommand("ffmpeg -nostdin -hide_banner -loglevel error -y -i " + kVideo +
+                           " -frames:v 100 -c:v libx264 " + dir + "/plain.mp4 && cat " + dir +
+                           "/plain.mp4 | " + Cli() + " video -" + outputs + " --out " + dir +
+                           "/mp4 2>&1",
+                       &out),
+            2);
+  EXPECT_NE(out.find("sm4depth: standard input: no frames (an MP4 or MOV with its index at the "
+                     "end cannot be read from a pipe: give a streamable container, -f matroska, "
+                     "mpegts or nut, or write the MP4 with -movflags +faststart)\n"),
+            std::string::npos)
+      << out;
   // Nothing there: refused at once, one line, exit 1 (as for a server that cannot be reached).
   r = RunCli("video 'rtsp://viewer:s3cret@127.0.0.1:" + std::to_string(FreeLoopbackPort()) +
              "/live'" + outputs + " --out " + dir + "/none");

@@ -128,7 +128,7 @@ class VideoSource : public FrameSource {
                                                                  const SourceOptions& options) {
     auto s = std::unique_ptr<VideoSource>(new VideoSource());
     const bool piped = url == "pipe:0";
-    s->name_ = piped ? "standard input" : WithoutPassword(url);
+    s->name_ = piped ? kStandardInputName : WithoutPassword(url);
     s->timeout_ms_ = static_cast<int>(std::lround(options.stream_timeout_s * 1000));
     const std::vector<int> params = {cv::CAP_PROP_OPEN_TIMEOUT_MSEC, s->timeout_ms_,
                                      cv::CAP_PROP_READ_TIMEOUT_MSEC, s->timeout_ms_};

@@ -32,6 +32,9 @@ struct SourceFrame {
   std::vector<std::string> warnings;
 };
 
+// The name of `-`, a video on standard input, in messages.
+inline constexpr char kStandardInputName[] = "standard input";
+
 // FFmpeg's image2 demuxer reads a sequence at 25 frames per second unless told (-framerate).
 inline constexpr double kDefaultSequenceFps = 25;
 

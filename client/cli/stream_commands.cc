@@ -57,8 +57,15 @@ absl::Status NoFrames(const FrameSource& source, int64_t start) {
         source.name(), ": --start ", start, " is past its end (it has ", count,
         count == 1 ? " frame" : " frames", ", numbered from 0)"));
   }
-  return absl::InvalidArgumentError(
-      absl::StrCat(source.name(), ": no frames", start > 0 ? " from --start on" : ""));
+  // TRAP: an ordinary MP4 (its index written at the end) opens from a pipe but gives no
+  // frame: FFmpeg cannot seek back to the samples. "no frames" said nothing of why.
+  const bool piped = source.name() == kStandardInputName;
+  return absl::InvalidArgumentError(absl::StrCat(
+      source.name(), ": no frames", start > 0 ? " from --start on" : "",
+      piped && start == 0 ? " (an MP4 or MOV with its index at the end cannot be read from a "
+                            "pipe: give a streamable container, -f matroska, mpegts or nut, or "
+                            "write the MP4 with -movflags +faststart)"
+                          : ""));
 }
 
 // ---- Intrinsics ------------------------------------------------------------------------------
