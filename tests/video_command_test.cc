@@ -461,6 +461,32 @@ TEST(VideoCommand, OnlyAFileShortOfWhatItStatesIsCalledTruncated) {
       << r.output;
 }
 
+// A variable-frame-rate H.264 file with B-frames (as phones record): the last frames the
+// decoder gives back at the end have no time from OpenCV, and were placed at index / fps: the
+// CSV went 2.1 s, 1.0 s, 1.1 s, and the file, taken to end at 1.2 of its 3.2 s, was called
+// truncated. They follow the frame before by the last interval now.
+TEST(VideoCommand, AVariableFrameRateVideosTimesNeverGoBack) {
+  REQUIRE_VTEST();
+  if (RunCommand("command -v ffmpeg", nullptr) != 0) GTEST_SKIP() << "ffmpeg is not installed";
+  const std::string dir = testing::MakeTempDir("video-vfr");
+  ASSERT_EQ(RunCommand("ffmpeg -nostdin -hide_banner -loglevel error -y -i " + kVideo +
+                           " -frames:v 12 -vf \"scale=160:120,setpts='if(lt(N,6),N*0.1,"
+                           "0.6+(N-6)*0.5)/TB'\" -fps_mode vfr -c:v libx264 -pix_fmt yuv420p " +
+                           dir + "/vfr.mp4",
+                       nullptr),
+            0);
+  Result r = RunCli("video " + dir + "/vfr.mp4 --fx 300 --fy 300 --random-weights tiny --out " +
+                    dir + "/o --frames-csv " + dir + "/o/f.csv");
+  EXPECT_EQ(r.code, 0) << r.output;
+  EXPECT_EQ(r.output.find("truncated"), std::string::npos) << r.output;
+  auto csv = ReadCsv(dir + "/o/f.csv");
+  ASSERT_EQ(csv.size(), 13u);
+  const std::vector<std::string> times = {"0.000000", "0.100000", "0.200000", "0.300000",
+                                          "0.400000", "0.500000", "0.600000", "1.100000",
+                                          "1.600000", "2.100000", "2.600000", "3.100000"};
+  for (size_t i = 0; i < times.size(); ++i) EXPECT_EQ(csv[i + 1][2], times[i]) << i;
+}
+
 // The first `frames` depth EXRs of two output directories agree (mean relative difference).
 void ExpectSameDepth(const std::string& a_dir, const std::string& b_dir, int frames) {
   for (int i = 0; i < frames; ++i) {

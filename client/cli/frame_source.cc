@@ -194,7 +194,7 @@ class VideoSource : public FrameSource {
       bad.status = absl::InvalidArgumentError(absl::StrCat(
           name_, ": frame ", bad.index, " could not be decoded (damaged); the frames after it "
           "go on"));
-      if (fps_ > 0) bad.timestamp_us = std::llround(bad.index * 1e6 / fps_);
+      bad.timestamp_us = std::llround(Position(bad.index, 0) * 1000.0);
       return std::optional<SourceFrame>(std::move(bad));
     }
     if (absl::Status st = Stalled(); !st.ok()) return st;
@@ -213,17 +213,14 @@ class VideoSource : public FrameSource {
     }
     Turn(f.image);
     f.index = next_++;
-    const double ms = cap_.get(cv::CAP_PROP_POS_MSEC);
+    const double at_ms = Position(f.index, cap_.get(cv::CAP_PROP_POS_MSEC));
     if (live_) {
       f.timestamp_us = std::chrono::duration_cast<std::chrono::microseconds>(
                            std::chrono::steady_clock::now() - start_)
                            .count();
-    } else if (ms > 0 || f.index == 0) {
-      f.timestamp_us = static_cast<int64_t>(std::llround(ms * 1000.0));
-    } else if (fps_ > 0) {
-      f.timestamp_us = static_cast<int64_t>(std::llround(f.index * 1e6 / fps_));
+    } else {
+      f.timestamp_us = static_cast<int64_t>(std::llround(at_ms * 1000.0));
     }
-    last_ms_ = f.timestamp_us / 1000.0;
     return std::optional<SourceFrame>(std::move(f));
   }
 
@@ -237,7 +234,7 @@ class VideoSource : public FrameSource {
           after_damage_.reset();
         }
         ++next_;
-        if (fps_ > 0) last_ms_ = (next_ - 1) * 1000.0 / fps_;
+        Position(next_ - 1, 0);
         continue;
       }
       const auto asked = std::chrono::steady_clock::now();
@@ -256,9 +253,7 @@ class VideoSource : public FrameSource {
         continue;
       }
       ++next_;
-      // As Read's timestamps: OpenCV says 0 where a frame has no time (an MP4's edit list).
-      const double ms = cap_.get(cv::CAP_PROP_POS_MSEC);
-      last_ms_ = ms > 0 ? ms : fps_ > 0 ? (next_ - 1) * 1000.0 / fps_ : 0;
+      Position(next_ - 1, cap_.get(cv::CAP_PROP_POS_MSEC));
     }
   }
   double fps() const override { return fps_; }
@@ -375,6 +370,28 @@ class VideoSource : public FrameSource {
     return false;
   }
 
+  // The position of frame `index` (just read or passed over) in ms, from what OpenCV reports
+  // for it (`reported_ms`; 0 for none), kept in last_ms_.
+  // TRAP: OpenCV says 0 for a frame without a time: those an MP4's edit list leaves out and,
+  // at the end of a file with B-frames, the last frames the decoder gives back. They were
+  // placed at index / fps, wrong for a variable frame rate: a phone's video went 2.1 s, 1.0 s,
+  // 1.1 s in frames.csv, and its end, taken for 1.2 s of 3.2, was called truncated. Now such
+  // a frame comes one frame interval (the last one seen; 1 / fps before any) after the frame
+  // before it, so that times never go back.
+  double Position(int64_t index, double reported_ms) {
+    double at = reported_ms;
+    if (index > 0 && !(reported_ms > last_ms_ && std::isfinite(reported_ms))) {
+      const double step = last_step_ms_ > 0 ? last_step_ms_ : fps_ > 0 ? 1000.0 / fps_ : 0;
+      at = last_ms_ + step * static_cast<double>(index - last_index_);
+    } else if (index > last_index_ && last_index_ >= 0 && at > last_ms_) {
+      last_step_ms_ = (at - last_ms_) / static_cast<double>(index - last_index_);
+    }
+    if (index == 0 && !(at >= 0 && std::isfinite(at))) at = 0;
+    last_ms_ = at;
+    last_index_ = index;
+    return at;
+  }
+
   cv::VideoCapture cap_;
   bool file_ = false;  // a file (not a stream or camera): see ReadOrFrameAfterDamage
   int64_t undecodable_ = 0;  // damaged frames read past, not yet given as failures
@@ -386,7 +403,9 @@ class VideoSource : public FrameSource {
   int rotation_ = 0;
   double sample_aspect_ = 1;
   ContainerFacts container_;  // files: what the container says of its length
-  double last_ms_ = 0;        // the position of the last frame read or passed over
+  double last_ms_ = 0;        // the position of the last frame read or passed over (Position)
+  int64_t last_index_ = -1;   // its index
+  double last_step_ms_ = 0;   // the last interval between frames OpenCV gave times for
   bool camera_ = false;
   int timeout_ms_ = 0;   // streams: OpenCV's open and read timeout; 0 for files and cameras
   bool detect_stalls_ = false;  // network streams: their reads give up at the timeout
