@@ -3,9 +3,11 @@
 #include <arpa/inet.h>
 #include <netinet/in.h>
 #include <microhttpd.h>
+#include <sys/resource.h>
 #include <sys/socket.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <cerrno>
 #include <cmath>
 #include <cstring>
@@ -194,6 +196,18 @@ std::string ServiceMetrics::RenderPrometheus() const {
 namespace {
 
 constexpr unsigned kMaxConnections = 1024;
+
+// TRAP: 1024 held connections were the whole of a container's usual open-file limit (1024):
+// gRPC's accept then failed with EMFILE and never took a connection again, while /healthz
+// still said SERVING. So the metrics endpoint takes at most a quarter of the process's limit
+// (server_main raises the soft limit to the hard one first), leaving the rest to gRPC, the
+// checkpoint and the logs.
+unsigned ConnectionLimit() {
+  rlimit r{};
+  if (::getrlimit(RLIMIT_NOFILE, &r) != 0 || r.rlim_cur == RLIM_INFINITY) return kMaxConnections;
+  return static_cast<unsigned>(
+      std::clamp<rlim_t>(r.rlim_cur / 4, 16, static_cast<rlim_t>(kMaxConnections)));
+}
 constexpr unsigned kConnectionTimeoutS = 5;
 constexpr size_t kMaxRequestBytes = 16 * 1024;
 constexpr unsigned kBacklog = 256;
@@ -263,7 +277,7 @@ absl::StatusOr<int> MetricsHttpServer::Start(const std::string& listen) {
       flags, 0, nullptr, nullptr, &Handle, this,
       MHD_OPTION_SOCK_ADDR, reinterpret_cast<sockaddr*>(&addr),
       MHD_OPTION_LISTEN_BACKLOG_SIZE, kBacklog,
-      MHD_OPTION_CONNECTION_LIMIT, kMaxConnections,
+      MHD_OPTION_CONNECTION_LIMIT, ConnectionLimit(),
       MHD_OPTION_CONNECTION_TIMEOUT, kConnectionTimeoutS,
       MHD_OPTION_CONNECTION_MEMORY_LIMIT, kMaxRequestBytes,
       MHD_OPTION_END);

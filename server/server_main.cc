@@ -1,8 +1,10 @@
 // sm4depth-server: the streaming depth service. SIGTERM/SIGINT stop it gracefully (exit 0).
+#include <sys/resource.h>
 #include <CLI/CLI.hpp>
 
 #include <grpc/support/log.h>
 #include <pthread.h>
+#include <sys/resource.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -88,6 +90,12 @@ int main(int argc, char** argv) {
   // Before any thread starts: the network's heap settings (one arena; see depth_model.h) for
   // glibc's malloc. With jemalloc (process_allocator.h) its malloc_conf does the same.
   sm4depth::RetainFreedMemory();
+  // Open files up to the hard limit (a container's soft limit is often 1024): held
+  // connections to the metrics endpoint and gRPC's share it (metrics.cc's ConnectionLimit).
+  if (rlimit r{}; ::getrlimit(RLIMIT_NOFILE, &r) == 0 && r.rlim_cur < r.rlim_max) {
+    r.rlim_cur = r.rlim_max;
+    ::setrlimit(RLIMIT_NOFILE, &r);
+  }
   sm4depth::server::ServerOptions o;
   std::string log_format = "text";
   CLI::App app{"sm4depth-server: streaming monocular metric depth (SM4Depth) over gRPC"};

@@ -174,6 +174,30 @@ int FreePort() {
 
 std::string Cli() { return testing::BinaryDir() + "/sm4depth"; }
 
+// Tried as an operator would, in a container whose open-file limit is 1024: 1100 slow clients
+// of the metrics endpoint took every file the process may open (it allowed 1024 connections);
+// gRPC's accept failed with EMFILE and took no connection again, while /healthz said SERVING.
+// The endpoint now takes at most a quarter of the limit, and health answers on new
+// connections while more clients than that hold on.
+TEST(Health, HeldMetricsConnectionsLeaveOpenFilesForGrpc) {
+  ServerProcess server({"--random-weights", kWeights, "--threads", "1"}, "few-files",
+                       {"prlimit", "--nofile=256:256"});
+  ASSERT_TRUE(server.ok()) << server.log();
+  std::vector<int> held;
+  for (int i = 0; i < 300; ++i) {
+    const int fd = testing::ConnectLoopback(server.metrics_port(), "GET /metrics HTTP/1.1\r\n");
+    if (fd >= 0) held.push_back(fd);
+  }
+  std::this_thread::sleep_for(std::chrono::milliseconds(500));  // accepted, or closed
+  for (int i = 0; i < 3; ++i) {
+    std::string out;
+    EXPECT_EQ(RunCommand(Cli() + " health " + server.address() + " --timeout 5 2>&1", &out), 0)
+        << out << "\n" << server.log();
+  }
+  for (int fd : held) ::close(fd);
+  EXPECT_EQ(server.log().find("Too many open files"), std::string::npos) << server.log();
+}
+
 TEST(Health, ServingIsExitZeroAndTheAddressComesFromSm4depthListen) {
   ServerProcess server({"--random-weights", kWeights, "--threads", "1"});
   ASSERT_TRUE(server.ok()) << server.log();

@@ -16,11 +16,15 @@ extern char** environ;
 
 namespace sm4depth::testing {
 
-ServerProcess::ServerProcess(const std::vector<std::string>& args, const std::string& name) {
+ServerProcess::ServerProcess(const std::vector<std::string>& args, const std::string& name,
+                             const std::vector<std::string>& prefix) {
   log_path_ = MakeTempDir("server-" + name) + "/server.log";
   const std::string binary = BinaryDir() + "/sm4depth-server";
-  std::vector<std::string> all = {binary, "--listen", "127.0.0.1:0", "--metrics-listen",
-                                  "127.0.0.1:0"};
+  std::vector<std::string> all = prefix;
+  for (const char* a : {"--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"}) {
+    if (all.size() == prefix.size()) all.push_back(binary);
+    all.push_back(a);
+  }
   all.insert(all.end(), args.begin(), args.end());
   std::vector<char*> argv;
   for (auto& a : all) argv.push_back(a.data());
@@ -30,7 +34,9 @@ ServerProcess::ServerProcess(const std::vector<std::string>& args, const std::st
   posix_spawn_file_actions_addopen(&actions, 1, "/dev/null", O_WRONLY, 0);
   posix_spawn_file_actions_addopen(&actions, 2, log_path_.c_str(), O_WRONLY | O_CREAT | O_TRUNC,
                                    0644);
-  if (posix_spawn(&pid_, binary.c_str(), &actions, nullptr, argv.data(), environ) != 0) pid_ = -1;
+  if (posix_spawnp(&pid_, all.front().c_str(), &actions, nullptr, argv.data(), environ) != 0) {
+    pid_ = -1;
+  }
   posix_spawn_file_actions_destroy(&actions);
   if (pid_ <= 0) return;
   const std::regex listening(R"(\(port (\d+)\), metrics on port (\d+))");

@@ -14,7 +14,9 @@ class ServerProcess {
  public:
   // Starts `sm4depth-server --listen 127.0.0.1:0 --metrics-listen 127.0.0.1:0 ARGS...` and
   // waits (up to 120 s) until it is SERVING; ok() says whether it got there.
-  explicit ServerProcess(const std::vector<std::string>& args, const std::string& name = "server");
+  // `prefix`: a command that runs it (`prlimit --nofile=256:256`), looked up on PATH.
+  explicit ServerProcess(const std::vector<std::string>& args, const std::string& name = "server",
+                         const std::vector<std::string>& prefix = {});
   ~ServerProcess();  // SIGKILL if still running
   ServerProcess(const ServerProcess&) = delete;
   ServerProcess& operator=(const ServerProcess&) = delete;
