@@ -3,6 +3,7 @@
 #include <grpcpp/security/auth_metadata_processor.h>
 #include <grpcpp/security/tls_certificate_provider.h>
 #include <grpcpp/security/tls_credentials_options.h>
+#include <arpa/inet.h>
 #include <netdb.h>
 #include <sys/stat.h>
 
@@ -185,7 +186,13 @@ bool IsLoopbackListenAddress(const std::string& listen) {
   if (!address.ok()) return false;
   if (address->unix_socket) return true;
   const std::string host = absl::AsciiStrToLower(address->host);
-  return host == "localhost" || host == "::1" || absl::StartsWith(host, "127.");
+  if (host == "localhost") return true;
+  // A literal address only. TRAP: "starts with 127." took the name 127.attacker.example for
+  // loopback, and plain text was served without --insecure wherever that name pointed.
+  in_addr v4{};
+  if (::inet_pton(AF_INET, host.c_str(), &v4) == 1) return (ntohl(v4.s_addr) >> 24) == 127;
+  in6_addr v6{};
+  return ::inet_pton(AF_INET6, host.c_str(), &v6) == 1 && IN6_IS_ADDR_LOOPBACK(&v6);
 }
 
 absl::StatusOr<ServerCredentials> MakeServerCredentials(const SecurityOptions& o,

@@ -205,6 +205,11 @@ TEST(Security, PlainTextOnlyOnLoopbackOrWithInsecureAndTokensOnlyWithTls) {
   EXPECT_FALSE(server::IsLoopbackListenAddress("0.0.0.0:50051"));
   EXPECT_FALSE(server::IsLoopbackListenAddress("[::]:50051"));
   EXPECT_FALSE(server::IsLoopbackListenAddress("10.1.2.3:50051"));
+  EXPECT_TRUE(server::IsLoopbackListenAddress("127.1.2.3:50051"));
+  EXPECT_TRUE(server::IsLoopbackListenAddress("[0:0:0:0:0:0:0:1]:50051"));
+  // A name that only starts like a loopback address is a name, wherever it points.
+  EXPECT_FALSE(server::IsLoopbackListenAddress("127.attacker.example:50051"));
+  EXPECT_FALSE(server::IsLoopbackListenAddress("127.0.0.1.nip.io:50051"));
 }
 
 TEST(Security, ATlsServerRefusesAPlainTextClientAndServesATlsOne) {
@@ -655,6 +660,9 @@ TEST(Limits, InconsistentOrNonPositiveLimitsAreRefusedAtStartUp) {
             "--shutdown-grace-ms must be at least 0, got -1");
   EXPECT_EQ(message([](server::ServerOptions& o) { o.max_message_bytes = 10; }),
             "--max-message-bytes must be in 1048576..2147483647 (1 MiB to 2 GiB), got 10");
+  // gRPC takes 0 strikes for "no limit": a ping flood went unanswered by GOAWAY.
+  EXPECT_EQ(message([](server::ServerOptions& o) { o.keepalive_max_ping_strikes = 0; }),
+            "--keepalive-max-ping-strikes must be at least 1 (gRPC takes 0 for no limit), got 0");
   // Pings the client library sends every 20 s would all be strikes.
   EXPECT_TRUE(refused([](server::ServerOptions& o) { o.keepalive_min_ping_interval_ms = 30000; }));
   // gRPC's memory quota must hold a message each way.
