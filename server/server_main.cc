@@ -1,5 +1,5 @@
-// sm4depth-server: the streaming depth service. SIGTERM/SIGINT stop it gracefully (exit 0).
-#include <sys/resource.h>
+// sm4depth-server: the streaming depth service. SIGTERM, SIGINT or SIGHUP stop it gracefully
+// (exit 0); a second one during the drain stops it at once (exit 1).
 #include <CLI/CLI.hpp>
 
 #include <grpc/support/log.h>
@@ -9,6 +9,7 @@
 
 #include <algorithm>
 #include <csignal>
+#include <cstdlib>
 #include <cstring>
 #include <iostream>
 
@@ -249,16 +250,29 @@ int main(int argc, char** argv) {
   }
   ConfigureLogging(log_format);
 
-  // Signals go to a waiting thread only: block them before any thread starts.
+  // The line a failure after the flags ends with: JSON too with --log-format json (it was the
+  // one plain line in a JSON log).
+  auto fatal = [&](absl::string_view message) {
+    if (log_format == "json") {
+      spdlog::critical("{}", std::string(message));
+    } else {
+      std::cerr << "sm4depth-server: " << message << "\n";
+    }
+  };
+
+  // Signals go to a waiting thread only: block them before any thread starts. SIGHUP (the
+  // terminal closed, a supervisor's stop) drains as SIGTERM does: it killed the server at
+  // once, and the frames in flight were lost.
   sigset_t signals;
   sigemptyset(&signals);
   sigaddset(&signals, SIGTERM);
   sigaddset(&signals, SIGINT);
+  sigaddset(&signals, SIGHUP);
   pthread_sigmask(SIG_BLOCK, &signals, nullptr);
 
   auto server = sm4depth::server::DepthServer::Start(o);
   if (!server.ok()) {
-    std::cerr << "sm4depth-server: " << server.status().message() << "\n";
+    fatal(server.status().message());
     return server.status().code() == absl::StatusCode::kUnavailable ? 1 : 2;
   }
   // After Start: a refused flag or checkpoint is one line on stderr and nothing else.
@@ -273,13 +287,28 @@ int main(int argc, char** argv) {
       kill(getpid(), SIGTERM);
     }
   });
+  auto name = [](int sig) {
+    return sig == SIGTERM ? "SIGTERM" : sig == SIGINT ? "SIGINT" : "SIGHUP";
+  };
   int sig = 0;
   sigwait(&signals, &sig);
-  if (!load_failed.load()) spdlog::info("received {}", sig == SIGTERM ? "SIGTERM" : "SIGINT");
+  if (!load_failed.load()) spdlog::info("received {}", name(sig));
+  // A second signal during the drain (up to --shutdown-grace-ms, 30 s) stops at once, as a
+  // second Ctrl-C does: it was ignored, and only SIGKILL ended a long drain. Exit 1: the frames
+  // still in flight are not answered.
+  std::thread second([&] {
+    int again = 0;
+    sigwait(&signals, &again);
+    spdlog::warn("received {} during the drain: exiting without answering the frames in flight",
+                 name(again));
+    spdlog::default_logger()->flush();
+    std::_Exit(1);
+  });
+  second.detach();
   (*server)->Shutdown();
   if (watcher.joinable()) watcher.join();
   if (load_failed.load()) {
-    std::cerr << "sm4depth-server: " << (*server)->load_status().message() << "\n";
+    fatal((*server)->load_status().message());
     return 2;
   }
   return 0;

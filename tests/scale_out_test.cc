@@ -198,6 +198,48 @@ TEST(Health, HeldMetricsConnectionsLeaveOpenFilesForGrpc) {
   EXPECT_EQ(server.log().find("Too many open files"), std::string::npos) << server.log();
 }
 
+// Tried as an operator would: SIGHUP (a closed terminal, a supervisor's stop) killed the server
+// at once (exit 129, no line), and the frames in flight were lost; it drains as SIGTERM does.
+// A second signal during a drain was ignored, so only SIGKILL ended a long one; it now stops
+// at once, exit 1.
+TEST(Signals, SighupDrainsAsSigtermAndASecondSignalStopsAtOnce) {
+  {
+    ServerProcess server({"--random-weights", kWeights, "--threads", "1"}, "hup");
+    ASSERT_TRUE(server.ok()) << server.log();
+    EXPECT_EQ(server.Stop(SIGHUP), 0) << server.log();
+    EXPECT_NE(server.log().find("received SIGHUP"), std::string::npos) << server.log();
+    EXPECT_NE(server.log().find("stopped"), std::string::npos) << server.log();
+  }
+  // A drain of several base07 frames on one thread (seconds), cut short by the second signal.
+  ServerProcess server({"--random-weights", "base07", "--threads", "1", "--max-batch-size", "1"},
+                       "twice");
+  ASSERT_TRUE(server.ok()) << server.log();
+  const std::string dir = testing::MakeTempDir("signals-twice");
+  std::thread client([&] {
+    std::string out;
+    RunCommand(Cli() + " video /usr/share/doc/opencv-doc/examples/data/vtest.avi --server " +
+                   server.address() + " --fx 700 --fy 700 --max-frames 12 --window 8 "
+                   "--connect-timeout 2 --out " + dir + " --depth-exr > /dev/null 2>&1",
+               &out);
+  });
+  const auto start = std::chrono::steady_clock::now();
+  while (Metric(server.metrics_port(), "sm4depth_frames_in_flight") < 4 &&
+         std::chrono::steady_clock::now() - start < std::chrono::seconds(60)) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  }
+  ASSERT_GE(Metric(server.metrics_port(), "sm4depth_frames_in_flight"), 4) << server.log();
+  ::kill(server.pid(), SIGTERM);
+  std::this_thread::sleep_for(std::chrono::milliseconds(300));
+  const auto second = std::chrono::steady_clock::now();
+  EXPECT_EQ(server.Stop(SIGINT), 1) << server.log();
+  EXPECT_LT(std::chrono::steady_clock::now() - second, std::chrono::seconds(3));
+  EXPECT_NE(server.log().find("received SIGINT during the drain: exiting without answering the "
+                              "frames in flight"),
+            std::string::npos)
+      << server.log();
+  client.join();
+}
+
 TEST(Health, ServingIsExitZeroAndTheAddressComesFromSm4depthListen) {
   ServerProcess server({"--random-weights", kWeights, "--threads", "1"});
   ASSERT_TRUE(server.ok()) << server.log();

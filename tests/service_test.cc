@@ -975,8 +975,9 @@ TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
                    "free port), got '" + listen + "'\n");
   }
   {
-    // A port in use: exit 1 with the system's reason. With --log-format json every line before
-    // it is JSON, gRPC's own error too (it wrote "E1217 13:11:42.07 ... chttp2_server.cc]").
+    // A port in use: exit 1 with the system's reason. With --log-format json every line is
+    // JSON, gRPC's own error too (it wrote "E1217 13:11:42.07 ... chttp2_server.cc]"), and so
+    // is the reason itself (it was the one plain line).
     const int fd = ::socket(AF_INET, SOCK_STREAM, 0);
     sockaddr_in addr{};
     addr.sin_family = AF_INET;
@@ -994,9 +995,10 @@ TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
     EXPECT_EQ(rc, 1) << out;
     std::vector<std::string> lines = absl::StrSplit(out, '\n', absl::SkipEmpty());
     ASSERT_FALSE(lines.empty());
-    EXPECT_EQ(lines.back(), "sm4depth-server: cannot listen on " + listen + ": " +
-                                std::strerror(EADDRINUSE));
-    lines.pop_back();
+    auto last = nlohmann::json::parse(lines.back(), nullptr, /*allow_exceptions=*/false);
+    ASSERT_TRUE(last.is_object()) << lines.back();
+    EXPECT_EQ(last["level"], "critical") << lines.back();
+    EXPECT_EQ(last["msg"], "cannot listen on " + listen + ": " + std::strerror(EADDRINUSE));
     bool grpc_line = false;
     for (const std::string& line : lines) {
       auto j = nlohmann::json::parse(line, nullptr, /*allow_exceptions=*/false);
