@@ -225,8 +225,9 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
 
   if (!options.metrics_listen.empty()) {
     ServiceCore* core = server->core_.get();
-    server->metrics_server_ =
-        std::make_unique<MetricsHttpServer>(&server->metrics_, [core] { return core->serving(); });
+    const std::atomic<bool>* tls_ok = &server->tls_ok_;
+    server->metrics_server_ = std::make_unique<MetricsHttpServer>(
+        &server->metrics_, [core, tls_ok] { return core->serving() && tls_ok->load(); });
     auto port = server->metrics_server_->Start(options.metrics_listen);
     if (!port.ok()) {
       server->Shutdown();
@@ -241,14 +242,36 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
   spdlog::info("transport: {}", credentials->description);
   server->announced_ = true;
   server->loader_ = std::thread([s = server.get()] { s->LoadModel(); });
+  if (credentials->tls) server->tls_monitor_ = std::thread([s = server.get()] { s->MonitorTls(); });
   return server;
 }
 
 void DepthServer::SetHealth(bool serving) {
   if (!grpc_server_) return;
+  serving = serving && tls_ok_.load();
   if (auto* health = grpc_server_->GetHealthCheckService()) {
     health->SetServingStatus(serving);
     health->SetServingStatus(kHealthServiceName, serving);
+  }
+}
+
+void DepthServer::MonitorTls() {
+  const auto interval = std::chrono::seconds(options_.security.tls_reload_interval_s);
+  std::unique_lock<std::mutex> lock(mu_);
+  while (!cv_.wait_for(lock, interval, [&] { return shut_down_.load(); })) {
+    lock.unlock();
+    const absl::Status files = CheckTlsFiles(options_.security);
+    lock.lock();
+    if (shut_down_.load() || files.ok() == tls_ok_.load()) continue;
+    tls_ok_.store(files.ok());
+    if (!files.ok()) {
+      spdlog::error("the TLS files no longer serve: {}; NOT_SERVING until they do (new "
+                    "connections fail their handshake meanwhile)",
+                    std::string(files.message()));
+    } else {
+      spdlog::info("the TLS files serve again");
+    }
+    SetHealth(core_->serving());
   }
 }
 
@@ -339,6 +362,8 @@ void DepthServer::Shutdown() {
     std::lock_guard<std::mutex> lock(mu_);  // against LoadModel's install (see there)
     if (shut_down_.exchange(true)) return;
   }
+  cv_.notify_all();  // the TLS monitor
+  if (tls_monitor_.joinable()) tls_monitor_.join();
   if (announced_) spdlog::info("shutting down: NOT_SERVING, finishing frames in flight");
   SetHealth(false);
   if (core_) {

@@ -82,6 +82,9 @@ class DepthServer {
  private:
   explicit DepthServer(const ServerOptions& options);
   void LoadModel();
+  // With TLS: checks the files every --tls-reload-interval-s, as gRPC's watcher reloads them.
+  void MonitorTls();
+  // `serving`, and the TLS files usable (tls_ok_).
   void SetHealth(bool serving);
 
   ServerOptions options_;
@@ -93,6 +96,12 @@ class DepthServer {
   int port_ = 0;
   int metrics_port_ = 0;
   std::thread loader_;
+  std::thread tls_monitor_;
+  // TRAP: a renewal that put a certificate of another key (or garbage) in place made gRPC's
+  // watcher fail every new handshake, while health and /healthz stayed SERVING, so the
+  // orchestrator kept routing clients to a server none could reach. False while the files on
+  // disk do not form a pair: NOT_SERVING until they do again.
+  std::atomic<bool> tls_ok_{true};
   mutable std::mutex mu_;
   std::condition_variable cv_;
   bool load_finished_ = false;

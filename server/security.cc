@@ -195,6 +195,23 @@ bool IsLoopbackListenAddress(const std::string& listen) {
   return ::inet_pton(AF_INET6, host.c_str(), &v6) == 1 && IN6_IS_ADDR_LOOPBACK(&v6);
 }
 
+absl::Status CheckTlsFiles(const SecurityOptions& o) {
+  auto cert_pem = ReadPemFile(o.tls_cert, "--tls-cert", PemKind::kCertificate);
+  if (!cert_pem.ok()) return cert_pem.status();
+  auto key_pem = ReadPemFile(o.tls_key, "--tls-key", PemKind::kPrivateKey);
+  if (!key_pem.ok()) return key_pem.status();
+  if (absl::Status st =
+          CheckKeyPair(*cert_pem, *key_pem, "--tls-cert", o.tls_cert, "--tls-key", o.tls_key);
+      !st.ok()) {
+    return st;
+  }
+  if (!o.tls_client_ca.empty()) {
+    auto pem = ReadPemFile(o.tls_client_ca, "--tls-client-ca", PemKind::kCertificate);
+    if (!pem.ok()) return pem.status();
+  }
+  return absl::OkStatus();
+}
+
 absl::StatusOr<ServerCredentials> MakeServerCredentials(const SecurityOptions& o,
                                                         const std::string& listen) {
   ServerCredentials out;
@@ -231,20 +248,8 @@ absl::StatusOr<ServerCredentials> MakeServerCredentials(const SecurityOptions& o
   }
   // The files are checked once here so that a wrong path or a swapped certificate and key
   // fail at start-up with the flag's name; gRPC's file watcher itself only logs and then fails
-  // every handshake.
-  auto cert_pem = ReadPemFile(o.tls_cert, "--tls-cert", PemKind::kCertificate);
-  if (!cert_pem.ok()) return cert_pem.status();
-  auto key_pem = ReadPemFile(o.tls_key, "--tls-key", PemKind::kPrivateKey);
-  if (!key_pem.ok()) return key_pem.status();
-  if (absl::Status st =
-          CheckKeyPair(*cert_pem, *key_pem, "--tls-cert", o.tls_cert, "--tls-key", o.tls_key);
-      !st.ok()) {
-    return st;
-  }
-  if (!o.tls_client_ca.empty()) {
-    auto pem = ReadPemFile(o.tls_client_ca, "--tls-client-ca", PemKind::kCertificate);
-    if (!pem.ok()) return pem.status();
-  }
+  // every handshake. (The server checks them again at each reload: CheckTlsFiles.)
+  if (absl::Status st = CheckTlsFiles(o); !st.ok()) return st;
   // The watcher re-reads the files every interval: a renewed certificate (cert-manager, a
   // Secret's projected volume) is served to new connections without a restart. TRAP: write
   // the new key and certificate atomically (rename), or a connection in between may get a key

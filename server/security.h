@@ -62,6 +62,10 @@ struct ServerCredentials {
 absl::StatusOr<ServerCredentials> MakeServerCredentials(const SecurityOptions& options,
                                                         const std::string& listen);
 
+// TLS's files as they are now: the certificate and key readable PEM of their kinds and one
+// pair, the client CA (when given) readable PEM. At start-up and at every reload.
+absl::Status CheckTlsFiles(const SecurityOptions& options);
+
 // The header every RPC but health must carry when tokens are on.
 inline constexpr char kAuthorizationHeader[] = "authorization";
 

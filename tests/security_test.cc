@@ -353,6 +353,44 @@ TEST(Security, ARenewedCertificateIsServedWithoutARestart) {
   EXPECT_FALSE(Info(TlsChannel(port, certs)).ok()) << "the old certificate is still served";
 }
 
+// Tried as an operator would: a renewal that put a certificate of another key in place (or
+// garbage) made every new handshake fail, while health and /healthz, the probe SECURITY.md
+// gives for TLS, stayed SERVING. Now the server is NOT_SERVING while its files do not form a
+// pair, and SERVING again once they do.
+TEST(Security, ARenewalThatCannotServeIsNotServingUntilMended) {
+  const std::string certs = MakeCerts("sec-bad-renewal");
+  const std::string other = MakeCerts("sec-bad-renewal-other");
+  const std::string served = MakeTempDir("sec-bad-renewal-served");
+  WriteFileBytes(served + "/server.pem", ReadFileBytes(certs + "/server.pem"));
+  WriteFileBytes(served + "/server.key", ReadFileBytes(certs + "/server.key"));
+  server::ServerOptions o = TestServerOptions();
+  o.security.tls_cert = served + "/server.pem";
+  o.security.tls_key = served + "/server.key";
+  o.security.tls_reload_interval_s = 1;
+  auto server = StartTestServer(o);
+  ASSERT_NE(server, nullptr);
+  const int metrics = server->metrics_port();
+  auto healthz = [&] {
+    int code = 0;
+    HttpGet(metrics, "/healthz", &code);
+    return code;
+  };
+  ASSERT_EQ(healthz(), 200);
+  auto put = [&](const std::string& from) {
+    WriteFileBytes(served + "/server.pem.new", ReadFileBytes(from + "/server.pem"));
+    ASSERT_EQ(
+        std::rename((served + "/server.pem.new").c_str(), (served + "/server.pem").c_str()), 0);
+  };
+  put(other);  // another pair's certificate over this key
+  EXPECT_TRUE(WaitFor([&] { return healthz() == 503; }, 10s))
+      << "still SERVING with a certificate that is not the key's";
+  put(certs);
+  EXPECT_TRUE(WaitFor([&] { return healthz() == 200; }, 10s)) << "not SERVING once mended";
+  EXPECT_TRUE(WaitFor([&] { return Info(TlsChannel(server->port(), certs)).ok(); }, 10s));
+  WriteFileBytes(served + "/server.pem", "not a certificate");
+  EXPECT_TRUE(WaitFor([&] { return healthz() == 503; }, 10s)) << "SERVING with garbage";
+}
+
 TEST(Security, TokensAreRequiredByEveryCallButHealth) {
   const std::string certs = MakeCerts("sec-tokens");
   const std::string dir = MakeTempDir("sec-token-files");
