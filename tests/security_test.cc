@@ -327,17 +327,22 @@ TEST(Security, MtlsRequiresAClientCertificateFromItsCa) {
       << out;
 }
 
-TEST(Security, ARenewedCertificateIsServedWithoutARestart) {
-  const std::string certs = MakeCerts("sec-rotate");
-  const std::string renewed = MakeCerts("sec-rotate-new");  // another CA: tells them apart
-  const std::string served = MakeTempDir("sec-rotate-served");
+// TLS from a copy of `certs`' server pair in `served`, looked at every second.
+server::ServerOptions RenewableTls(const std::string& certs, const std::string& served) {
   WriteFileBytes(served + "/server.pem", ReadFileBytes(certs + "/server.pem"));
   WriteFileBytes(served + "/server.key", ReadFileBytes(certs + "/server.key"));
   server::ServerOptions o = TestServerOptions();
   o.security.tls_cert = served + "/server.pem";
   o.security.tls_key = served + "/server.key";
   o.security.tls_reload_interval_s = 1;
-  auto server = StartTestServer(o);
+  return o;
+}
+
+TEST(Security, ARenewedCertificateIsServedWithoutARestart) {
+  const std::string certs = MakeCerts("sec-rotate");
+  const std::string renewed = MakeCerts("sec-rotate-new");  // another CA: tells them apart
+  const std::string served = MakeTempDir("sec-rotate-served");
+  auto server = StartTestServer(RenewableTls(certs, served));
   ASSERT_NE(server, nullptr);
   const int port = server->port();
   ASSERT_TRUE(Info(TlsChannel(port, certs)).ok());
@@ -361,13 +366,7 @@ TEST(Security, ARenewalThatCannotServeIsNotServingUntilMended) {
   const std::string certs = MakeCerts("sec-bad-renewal");
   const std::string other = MakeCerts("sec-bad-renewal-other");
   const std::string served = MakeTempDir("sec-bad-renewal-served");
-  WriteFileBytes(served + "/server.pem", ReadFileBytes(certs + "/server.pem"));
-  WriteFileBytes(served + "/server.key", ReadFileBytes(certs + "/server.key"));
-  server::ServerOptions o = TestServerOptions();
-  o.security.tls_cert = served + "/server.pem";
-  o.security.tls_key = served + "/server.key";
-  o.security.tls_reload_interval_s = 1;
-  auto server = StartTestServer(o);
+  auto server = StartTestServer(RenewableTls(certs, served));
   ASSERT_NE(server, nullptr);
   const int metrics = server->metrics_port();
   auto healthz = [&] {
