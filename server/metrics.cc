@@ -270,7 +270,9 @@ absl::StatusOr<int> MetricsHttpServer::Start(const std::string& listen) {
   if (!bind.ok()) return bind.status();
   const int port = bind->port;
   unsigned flags = MHD_USE_INTERNAL_POLLING_THREAD | MHD_USE_EPOLL | MHD_USE_ITC;
-  if (bind->family == AF_INET6) flags |= MHD_USE_IPv6;
+  // Both families on [::], as gRPC listens there (MHD_USE_IPv6 alone was IPv6 only: a scrape
+  // of 127.0.0.1 was refused).
+  if (bind->family == AF_INET6) flags |= MHD_USE_DUAL_STACK;
   sockaddr_storage addr = bind->addr;
   errno = 0;
   daemon_ = MHD_start_daemon(

@@ -666,6 +666,18 @@ TEST(MetricsEndpoint, ScrapesStayFastWithHundredsOfIdleAndSlowConnectionsHeld) {
   EXPECT_EQ(code, 200);
 }
 
+// --metrics-listen [::]:P listened on IPv6 only (libmicrohttpd's MHD_USE_IPv6), while --listen
+// [::] takes both families: a scrape of 127.0.0.1 was refused. Both families now.
+TEST(MetricsEndpoint, TheWildcardIPv6AddressTakesIPv4ScrapesToo) {
+  server::ServerOptions o = TestServerOptions();
+  o.metrics_listen = "[::]:0";
+  auto server = StartTestServer(o);
+  ASSERT_NE(server, nullptr);
+  int code = 0;
+  HttpGet(server->metrics_port(), "/healthz", &code);  // over 127.0.0.1
+  EXPECT_EQ(code, 200);
+}
+
 // Tried as a new user would: a 7680 x 4320 JPEG (33 Mpx, under the pixel limit) asking for
 // FLOAT32 depth on its own grid would be a 132 MB answer, over the 64 MiB message limit; gRPC
 // failed the whole stream and the good frames behind it were lost. Now it fails alone, before
