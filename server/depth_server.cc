@@ -1,12 +1,15 @@
 #include "depth_server.h"
 
 #include <sys/socket.h>
+#include <sys/stat.h>
+#include <sys/un.h>
 #include <unistd.h>
 
 #include <algorithm>
 #include <cerrno>
 #include <cstdint>
 #include <cstring>
+#include <filesystem>
 #include <limits>
 #include <system_error>
 
@@ -15,6 +18,7 @@
 #include <grpcpp/health_check_service_interface.h>
 #include <grpcpp/resource_quota.h>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "fault_injection.h"
@@ -36,7 +40,45 @@ namespace {
 
 // Why gRPC could not listen, for the one-line error: gRPC only logs it (its error text names
 // the system call deep inside). Bind the address once ourselves and say what the system said.
+// The path of a unix: listen address (unix:PATH, unix:///PATH); "" for any other.
+std::string UnixSocketPath(const std::string& listen) {
+  if (!absl::StartsWith(listen, "unix:")) return "";
+  std::string path = listen.substr(5);
+  if (absl::StartsWith(path, "//")) path = path.substr(2);
+  return path;
+}
+
+// TRAP: gRPC unlinks a unix socket's path before it binds its own, so a second server on the
+// path took it over: new clients reached it, and the first served on, unreachable for good. A
+// path some process accepts connections on is refused, as a port in use is; a stale socket
+// (nobody accepts) is replaced.
+absl::Status UnixSocketFree(const std::string& listen, const std::string& path) {
+  struct stat st {};
+  if (::lstat(path.c_str(), &st) != 0 || !S_ISSOCK(st.st_mode)) return absl::OkStatus();
+  sockaddr_un addr{};
+  addr.sun_family = AF_UNIX;
+  if (path.size() >= sizeof(addr.sun_path)) return absl::OkStatus();  // gRPC refuses it
+  std::memcpy(addr.sun_path, path.c_str(), path.size());
+  const int fd = ::socket(AF_UNIX, SOCK_STREAM, 0);
+  if (fd < 0) return absl::OkStatus();
+  const bool taken = ::connect(fd, reinterpret_cast<const sockaddr*>(&addr), sizeof(addr)) == 0;
+  ::close(fd);
+  if (!taken) return absl::OkStatus();
+  return absl::UnavailableError(absl::StrCat("cannot listen on ", listen, ": ",
+                                             std::strerror(EADDRINUSE),
+                                             " (another server accepts connections there)"));
+}
+
 std::string WhyNoBind(const std::string& listen) {
+  if (const std::string path = UnixSocketPath(listen); !path.empty()) {
+    // It said "a TCP address is needed" for a directory that does not exist.
+    std::string dir = std::filesystem::path(path).parent_path().string();
+    if (dir.empty()) dir = ".";
+    if (::access(dir.c_str(), W_OK) != 0) {
+      return absl::StrCat("cannot make a socket in ", dir, ": ", std::strerror(errno));
+    }
+    return "see the log above";
+  }
   auto address = ResolveForBinding("--listen", listen);
   if (!address.ok()) return std::string(address.status().message());
   std::string why = "see the log above";
@@ -216,6 +258,9 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
   quota.SetMaxThreads(options.grpc_max_threads);
   builder.SetResourceQuota(quota);
   builder.RegisterService(server->service_.get());
+  if (const std::string path = UnixSocketPath(options.listen); !path.empty()) {
+    if (absl::Status st = UnixSocketFree(options.listen, path); !st.ok()) return st;
+  }
   server->grpc_server_ = builder.BuildAndStart();
   if (!server->grpc_server_ || server->port_ == 0) {
     return absl::UnavailableError(

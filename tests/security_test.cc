@@ -7,6 +7,7 @@
 #include <gtest/gtest.h>
 #include <poll.h>
 #include <sys/socket.h>
+#include <sys/un.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -655,6 +656,44 @@ TEST(Listen, ASecondServerOnAPortInUseIsRefusedAndSaysWhy) {
   EXPECT_EQ(second.status().message(),
             absl::StrCat("cannot listen on ", o.listen, ": ", std::strerror(EADDRINUSE)));
   EXPECT_TRUE(Info(Channel(first->port())).ok());
+}
+
+// gRPC unlinks a unix socket's path before it binds: a second server on the path took it over,
+// and the first served on, unreachable. Refused now, as a port in use is; a stale socket that
+// nobody accepts on is replaced; a directory that does not exist is named (it said "a TCP
+// address is needed").
+TEST(Listen, AUnixSocketInUseIsRefusedAndAStaleOneReplaced) {
+  const std::string dir = MakeTempDir("listen-unix");
+  server::ServerOptions o = TestServerOptions();
+  o.listen = "unix:" + dir + "/s.sock";
+  o.metrics_listen = "";
+  auto first = StartTestServer(o);
+  ASSERT_NE(first, nullptr);
+  auto second = server::DepthServer::Start(o);
+  ASSERT_FALSE(second.ok()) << "a second server took over " << o.listen;
+  EXPECT_EQ(second.status().code(), absl::StatusCode::kUnavailable);
+  EXPECT_EQ(second.status().message(),
+            absl::StrCat("cannot listen on ", o.listen, ": ", std::strerror(EADDRINUSE),
+                         " (another server accepts connections there)"));
+  first.reset();
+  // A socket left behind by a process that is gone.
+  {
+    const int fd = ::socket(AF_UNIX, SOCK_STREAM, 0);
+    sockaddr_un addr{};
+    addr.sun_family = AF_UNIX;
+    const std::string path = dir + "/stale.sock";
+    std::memcpy(addr.sun_path, path.c_str(), path.size());
+    ASSERT_EQ(::bind(fd, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)), 0);
+    ::close(fd);
+  }
+  o.listen = "unix:" + dir + "/stale.sock";
+  EXPECT_NE(StartTestServer(o), nullptr);
+  o.listen = "unix:" + dir + "/missing/s.sock";
+  auto missing = server::DepthServer::Start(o);
+  ASSERT_FALSE(missing.ok());
+  EXPECT_EQ(missing.status().message(),
+            absl::StrCat("cannot listen on ", o.listen, ": cannot make a socket in ", dir,
+                         "/missing: No such file or directory"));
 }
 
 TEST(Limits, InconsistentOrNonPositiveLimitsAreRefusedAtStartUp) {
