@@ -1672,9 +1672,24 @@ TEST(ImageCommand, OtherFormatsFFmpegReadsGiveThePngsDepth) {
                        "/anim.webp",
                        nullptr),
             0);
+  // An animated PNG: libpng read its first frame, and it passed for a still.
+  ASSERT_EQ(RunCommand("ffmpeg -nostdin -hide_banner -loglevel error -f lavfi -i "
+                       "testsrc=size=64x48:rate=5 -t 0.6 -plays 0 -f apng " + dir + "/moving.png",
+                       nullptr),
+            0);
   r = RunCli("image " + dir + "/cut.bmp " + kVideo + " " + dir + "/anim.webp " + dir +
-             "/a.png --fx 150 --fy 150 --random-weights tiny --out " + dir + "/bad --depth-exr");
+             "/moving.png " + dir + "/a.png --fx 150 --fy 150 --random-weights tiny --out " + dir +
+             "/bad --depth-exr");
   EXPECT_EQ(r.code, 2) << r.output;
+  EXPECT_NE(r.output.find("\nsm4depth: " + dir + "/moving.png: an animated PNG, not a still (give "
+                          "it to sm4depth video)\n"),
+            std::string::npos)
+      << r.output;
+  // ... which reads all its frames.
+  Result v = RunCli("video " + dir + "/moving.png --fx 150 --fy 150 --random-weights tiny --out " +
+                    dir + "/apng --depth-exr");
+  EXPECT_EQ(v.code, 0) << v.output;
+  EXPECT_EQ(List(dir + "/apng/depth").size(), 3u) << v.output;
   EXPECT_NE(r.output.find("\nsm4depth: " + dir + "/anim.webp: an animated WebP, which this "
                           "FFmpeg cannot decode (give its frames as stills: webpmux -get frame N " +
                           dir + "/anim.webp -o frameN.webp, from the webp package)\n"),

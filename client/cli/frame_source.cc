@@ -6,6 +6,8 @@
 #include <chrono>
 #include <cmath>
 #include <condition_variable>
+#include <cstdint>
+#include <cstring>
 #include <fstream>
 #include <iterator>
 #include <memory>
@@ -700,7 +702,31 @@ std::string ExifOrientationWarning(const std::string& path) {
                       "itself first: exiftran -ai or jhead -autorot)");
 }
 
+// An animated PNG (APNG): an acTL chunk before the first IDAT. TRAP: libpng reads its default
+// image and says nothing, so `infer anim.png` took its first frame as a still, and `video
+// anim.png` gave one frame where `video anim.apng` gave them all (FFmpeg's apng demuxer).
+bool IsAnimatedPng(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  char signature[8];
+  if (!in.read(signature, 8) || std::memcmp(signature, "\x89PNG\r\n\x1a\n", 8) != 0) return false;
+  for (int chunks = 0; chunks < 64; ++chunks) {
+    unsigned char header[8];
+    if (!in.read(reinterpret_cast<char*>(header), 8)) return false;
+    const uint32_t length = (uint32_t{header[0]} << 24) | (uint32_t{header[1]} << 16) |
+                            (uint32_t{header[2]} << 8) | uint32_t{header[3]};
+    const std::string type(reinterpret_cast<const char*>(header + 4), 4);
+    if (type == "acTL") return true;
+    if (type == "IDAT" || type == "IEND") return false;
+    if (!in.seekg(static_cast<std::streamoff>(length) + 4, std::ios::cur)) return false;
+  }
+  return false;
+}
+
 absl::StatusOr<cv::Mat> ReadStillWithin(const std::string& path, int64_t max_pixels) {
+  if (IsAnimatedPng(path)) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        path, ": an animated PNG, not a still (give it to sm4depth video)"));
+  }
   std::string head(32, '\0');
   {
     std::ifstream in(path, std::ios::binary);
@@ -781,7 +807,7 @@ absl::StatusOr<std::unique_ptr<FrameSource>> FrameSource::Open(const std::string
   }
   const std::string lower = absl::AsciiStrToLower(spec);
   if (absl::EndsWith(lower, ".jpg") || absl::EndsWith(lower, ".jpeg") ||
-      absl::EndsWith(lower, ".png")) {
+      (absl::EndsWith(lower, ".png") && !IsAnimatedPng(spec))) {
     return ImageSource::OpenStill(spec, options.max_still_pixels);
   }
   return VideoSource::OpenFile(spec);
