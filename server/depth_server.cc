@@ -173,9 +173,17 @@ absl::StatusOr<std::unique_ptr<DepthServer>> DepthServer::Start(const ServerOpti
     auto wildcard = [](const std::string& host) {
       return host.empty() || host == "0.0.0.0" || host == "::";
     };
+    // One address by two names (localhost and 127.0.0.1) is one address too.
+    auto same_address = [&] {
+      auto a = ResolveForBinding("--listen", options.listen);
+      auto b = ResolveForBinding("--metrics-listen", options.metrics_listen);
+      return a.ok() && b.ok() && a->family == b->family && a->length == b->length &&
+             std::memcmp(&a->addr, &b->addr, a->length) == 0;
+    };
     if (!listen->unix_socket && !metrics->unix_socket && listen->port != 0 &&
         listen->port == metrics->port &&
-        (listen->host == metrics->host || wildcard(listen->host) || wildcard(metrics->host))) {
+        (listen->host == metrics->host || wildcard(listen->host) || wildcard(metrics->host) ||
+         same_address())) {
       return absl::InvalidArgumentError(absl::StrCat(
           "--metrics-listen ", options.metrics_listen, " and --listen ", options.listen,
           " are the same port: give the metrics another one"));

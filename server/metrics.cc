@@ -183,7 +183,8 @@ std::string ServiceMetrics::RenderPrometheus() const {
   for (const auto& [k, v] : model_labels) {
     absl::StrAppend(&labels, labels.empty() ? "" : ",", k, "=\"", Escape(v), "\"");
   }
-  absl::StrAppend(&out, "sm4depth_model_info{", labels, "} 1\n");
+  // Only once a model serves (it said `sm4depth_model_info{} 1` while none was loaded).
+  if (!model_labels.empty()) absl::StrAppend(&out, "sm4depth_model_info{", labels, "} 1\n");
   return out;
 }
 

@@ -666,6 +666,16 @@ TEST(MetricsEndpoint, ScrapesStayFastWithHundredsOfIdleAndSlowConnectionsHeld) {
   EXPECT_EQ(code, 200);
 }
 
+// sm4depth_model_info{} 1 was reported while no model was loaded: a dashboard counting
+// loaded models counted it.
+TEST(MetricsEndpoint, ModelInfoOnlyOnceAModelServes) {
+  server::ServiceMetrics m;
+  EXPECT_EQ(m.RenderPrometheus().find("sm4depth_model_info{"), std::string::npos);
+  m.model_labels = {{"variant", "tiny"}};
+  EXPECT_NE(m.RenderPrometheus().find("sm4depth_model_info{variant=\"tiny\"} 1\n"),
+            std::string::npos);
+}
+
 // --metrics-listen [::]:P listened on IPv6 only (libmicrohttpd's MHD_USE_IPv6), while --listen
 // [::] takes both families: a scrape of 127.0.0.1 was refused. Both families now.
 TEST(MetricsEndpoint, TheWildcardIPv6AddressTakesIPv4ScrapesToo) {
@@ -965,7 +975,7 @@ TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
     EXPECT_EQ(out, "sm4depth-server: --max-batch-size: must be a whole number, got 'abc' (see "
                    "--help)\n");
   }
-  for (const std::string metrics : {"127.0.0.1:50123", "0.0.0.0:50123"}) {
+  for (const std::string metrics : {"127.0.0.1:50123", "0.0.0.0:50123", "localhost:50123"}) {
     // The same port twice: said before anything listens, not after gRPC has started.
     std::string out;
     EXPECT_EQ(RunCommand(BinaryDir() + "/sm4depth-server --random-weights tiny --listen "
