@@ -1539,6 +1539,15 @@ TEST(StreamingCommands, BadArgumentsAndInputsGiveOneLineAndTheirExitCode) {
     EXPECT_EQ(std::count(r.output.begin(), r.output.end(), '\n'), 1)
         << "one line: " << c.args << "\n" << r.output;
   }
+  // A file whose name starts with '-' is read as a flag: said so (it said "IMG is required").
+  testing::WriteFileBytes(dir + "/-dash.png", "any");
+  std::string said;
+  EXPECT_EQ(RunCommand("cd " + dir + " && " + testing::BinaryDir() + "/sm4depth image -dash.png "
+                       "--fx 5 --fy 5 --random-weights tiny --out o --depth-exr 2>&1",
+                       &said),
+            2);
+  EXPECT_EQ(said, "sm4depth: IMG is required; -dash.png was taken for a flag: give it as "
+                  "./-dash.png (see sm4depth image --help)\n");
 }
 
 // Through a server, a still whose raw pixels are over the message limit (a 24 MP photo) fails

@@ -4,6 +4,7 @@
 #include <CLI/CLI.hpp>
 
 #include <cstdlib>
+#include <filesystem>
 
 #include <functional>
 #include <iostream>
@@ -11,6 +12,8 @@
 #include <string>
 
 #include <opencv2/core/utils/logger.hpp>
+
+#include "absl/strings/str_cat.h"
 
 #include "bench_command.h"
 #include "exit_codes.h"
@@ -83,8 +86,18 @@ int main(int argc, char** argv) {
     // Point at the help of the command whose flags were wrong.
     std::string help = "sm4depth";
     for (const CLI::App* sub : app.get_subcommands()) help += " " + sub->get_name();
-    std::cerr << "sm4depth: " << sm4depth::cli::FlagErrorMessage(app, e) << " (see " << help
-              << " --help)\n";
+    // A file whose name starts with '-' is read as a flag: `image -dash.png` said only "IMG is
+    // required". Named, where such a file exists.
+    std::string dashed;
+    for (int i = 2; i < argc && dashed.empty(); ++i) {
+      std::error_code ec;
+      const std::string arg = argv[i];
+      if (arg.size() > 1 && arg[0] == '-' && arg != "--" && std::filesystem::exists(arg, ec)) {
+        dashed = absl::StrCat("; ", arg, " was taken for a flag: give it as ./", arg);
+      }
+    }
+    std::cerr << "sm4depth: " << sm4depth::cli::FlagErrorMessage(app, e) << dashed << " (see "
+              << help << " --help)\n";
     return sm4depth::cli::kExitBadInput;
   }
   for (CLI::App* sub : app.get_subcommands()) {
