@@ -296,7 +296,8 @@ int main(int argc, char** argv) {
   // A second signal during the drain (up to --shutdown-grace-ms, 30 s) stops at once, as a
   // second Ctrl-C does: it was ignored, and only SIGKILL ended a long drain. Exit 1: the frames
   // still in flight are not answered.
-  std::thread second([&] {
+  // By value: the thread is detached, and main's locals are gone once it returns.
+  std::thread second([signals, name] {
     int again = 0;
     sigwait(&signals, &again);
     spdlog::warn("received {} during the drain: exiting without answering the frames in flight",

@@ -189,7 +189,7 @@ class VideoSource : public FrameSource {
 
   absl::StatusOr<std::optional<SourceFrame>> Read() override {
     if (undecodable_ > 0) {
-      // A frame that did not decode, before the good one already read (ReadOrFrameAfterDamage).
+      // A frame that did not decode, before the good one already grabbed (GrabPastDamage).
       --undecodable_;
       SourceFrame bad;
       bad.index = next_++;
@@ -200,13 +200,18 @@ class VideoSource : public FrameSource {
       return std::optional<SourceFrame>(std::move(bad));
     }
     if (absl::Status st = Stalled(); !st.ok()) return st;
-    SourceFrame f;
-    if (after_damage_) {
-      f.image = std::move(*after_damage_);
-      after_damage_.reset();
-    } else if (!ReadOrFrameAfterDamage(&f.image)) {
-      if (undecodable_ > 0) return Read();
-      if (absl::Status st = Stalled(); !st.ok()) return st;
+    const auto asked = std::chrono::steady_clock::now();
+    if (!grabbed_) {
+      if (!GrabPastDamage()) {
+        if (absl::Status st = Stalled(); !st.ok()) return st;
+        return std::optional<SourceFrame>();
+      }
+      if (undecodable_ > 0) return Read();  // those first
+    }
+    grabbed_ = false;
+    SourceFrame f;  // a fresh Mat per frame: results keep the frames they were computed from
+    if (!cap_.retrieve(f.image) || f.image.empty()) {
+      Ended(asked);
       return std::optional<SourceFrame>();
     }
     if (f.image.type() != CV_8UC3) {
@@ -229,31 +234,21 @@ class VideoSource : public FrameSource {
   // grab() moves on without decoding: exact frame numbers, unlike seeking to a key frame.
   void Skip(int64_t n) override {
     for (int64_t i = 0; i < n && !ended_; ++i) {
-      if (undecodable_ > 0 || after_damage_) {  // read ahead (ReadOrFrameAfterDamage)
-        if (undecodable_ > 0) {
-          --undecodable_;
-        } else {
-          after_damage_.reset();
-        }
+      // A damaged frame is passed over as any other (GrabPastDamage).
+      if (undecodable_ > 0) {
+        --undecodable_;
         ++next_;
         Position(next_ - 1, 0);
         continue;
       }
-      const auto asked = std::chrono::steady_clock::now();
-      if (!cap_.grab()) {
-        // A damaged frame is passed over as any other: where frames follow it, go on.
-        int64_t damaged = 1;
-        while (file_ && damaged <= kMaxDamagedInARow && !cap_.grab()) ++damaged;
-        cv::Mat image;
-        if (!file_ || damaged > kMaxDamagedInARow || !cap_.retrieve(image) || image.empty()) {
-          Ended(asked);
-          return;
+      if (!grabbed_) {
+        if (!GrabPastDamage()) return;
+        if (undecodable_ > 0) {
+          --i;
+          continue;
         }
-        undecodable_ = damaged;
-        after_damage_ = std::move(image);
-        --i;
-        continue;
       }
+      grabbed_ = false;
       ++next_;
       Position(next_ - 1, cap_.get(cv::CAP_PROP_POS_MSEC));
     }
@@ -345,27 +340,22 @@ class VideoSource : public FrameSource {
         next_ == 0 ? "before its first frame" : absl::StrFormat("after frame %d", next_ - 1)));
   }
 
-  // A file's frame that does not decode (a damaged MJPEG or ProRes frame) fails alone.
-  // TRAP: OpenCV's read() fails for it just as at the end of the file, and the next read
-  // gives the frame after it: a damaged first frame made a whole video "no frames", and one in
-  // the middle ended the run there, while FFmpeg and players skip it. So a file's failed read
-  // is tried again, up to kMaxDamagedInARow times (at the real end each try fails at once):
-  // false at the end; true with the image of the frame after `undecodable_` damaged ones.
-  // Streams and cameras end or stall where a read fails (their retries would wait out the
+  // Grabs the next frame (grabbed_), past the damaged ones before it (undecodable_); false at
+  // the end. A file's frame that does not decode (a damaged MJPEG or ProRes frame) fails alone.
+  // TRAP: OpenCV's grab() fails for it just as at the end of the file, and the next grab gives
+  // the frame after it: a damaged first frame made a whole video "no frames", and one in the
+  // middle ended the run there, while FFmpeg and players skip it. So a file's failed grab is
+  // tried again, up to kMaxDamagedInARow times (at the real end each try fails at once).
+  // Streams and cameras end or stall where a grab fails (their retries would wait out the
   // timeout).
   static constexpr int64_t kMaxDamagedInARow = 250;
-  bool ReadOrFrameAfterDamage(cv::Mat* image) {
-    // A fresh Mat per frame: results keep the frames they were computed from.
+  bool GrabPastDamage() {
     const auto asked = std::chrono::steady_clock::now();
-    if (cap_.read(*image) && !image->empty()) return true;
-    if (file_) {
-      for (int64_t tries = 1; tries <= kMaxDamagedInARow; ++tries) {
-        cv::Mat next;
-        if (cap_.read(next) && !next.empty()) {
-          undecodable_ = tries;
-          after_damage_ = std::move(next);
-          return false;
-        }
+    for (int64_t damaged = 0; damaged <= (file_ ? kMaxDamagedInARow : 0); ++damaged) {
+      if (cap_.grab()) {
+        undecodable_ = damaged;
+        grabbed_ = true;
+        return true;
       }
     }
     Ended(asked);
@@ -395,9 +385,9 @@ class VideoSource : public FrameSource {
   }
 
   cv::VideoCapture cap_;
-  bool file_ = false;  // a file (not a stream or camera): see ReadOrFrameAfterDamage
-  int64_t undecodable_ = 0;  // damaged frames read past, not yet given as failures
-  std::optional<cv::Mat> after_damage_;  // the frame read after them
+  bool file_ = false;  // a file (not a stream or camera): see GrabPastDamage
+  int64_t undecodable_ = 0;  // damaged frames grabbed past, not yet given or passed over
+  bool grabbed_ = false;     // the frame after them, grabbed and not yet retrieved
   double fps_ = 0;
   int64_t count_ = -1;
   int64_t next_ = 0;
