@@ -208,6 +208,7 @@ int main(int argc, char** argv) {
   auto config_file = [config] {
     return config->results().empty() ? std::string() : config->results().front();
   };
+  sm4depth::cli::DecimalIntegers(app);
   try {
     app.parse(argc, argv);
   } catch (const CLI::CallForHelp&) {

@@ -235,6 +235,25 @@ TEST(CliErrors, NumericFlagsSayWhatTheyTakeAndWhatTheyGot) {
     EXPECT_EQ(r.output.find("0.000000"), std::string::npos) << r.output;
     EXPECT_NE(r.output.find("(see sm4depth video --help)"), std::string::npos) << r.output;
   }
+  // Whole numbers are decimal: CLI11 read "010" as octal 8 (after the range check had read
+  // 10), "0x2" as 2, and a number past 64 bits as INT64_MAX.
+  ExpectBadInput(video + " --max-frames 0x2", "--max-frames: must be a whole number >= 1, got '0x2'");
+  ExpectBadInput(video + " --max-frames 99999999999999999999",
+                 "--max-frames: must be a whole number >= 1, got '99999999999999999999'");
+  ExpectBadInput(video + " --max-batch-size 065",
+                 "--max-batch-size: must be a whole number in 1..64, got '65'");
+  const std::string csv = Tmp() + "/decimal.csv";
+  Result r = RunCli("video /usr/share/doc/opencv-doc/examples/data/vtest.avi"
+                    " --random-weights tiny --fx 500 --fy 500 --max-frames 02 --stride 010 "
+                    "--out " + Tmp() + "/decimal --frames-csv " + csv);
+  ASSERT_EQ(r.code, 0) << r.output;
+  std::ifstream in(csv);
+  std::string header, first, second;
+  std::getline(in, header);
+  std::getline(in, first);
+  std::getline(in, second);
+  EXPECT_EQ(first.substr(0, 2), "0,") << first;
+  EXPECT_EQ(second.substr(0, 3), "10,") << second;  // not 8
 }
 
 // No output is written over an input or over another output: the check comes before anything

@@ -974,6 +974,25 @@ TEST(ServiceLifecycle, BadFlagsAndCheckpointsExitTwoWithOneLine) {
               2);
     EXPECT_EQ(out, "sm4depth-server: --max-batch-size: must be a whole number, got 'abc' (see "
                    "--help)\n");
+    // Decimal only: "065" was octal 53 and served; "0x10" was 16; past 64 bits was INT64_MAX.
+    // (Bounded: a server that took the value would serve until killed.)
+    const std::string server = "timeout 60 " + BinaryDir() +
+                               "/sm4depth-server --random-weights tiny --listen 127.0.0.1:0 ";
+    out.clear();
+    EXPECT_EQ(RunCommand(server + "--max-batch-size 065", &out), 2);
+    EXPECT_EQ(out, "sm4depth-server: --max-batch-size must be in 1..64, got 65\n");
+    out.clear();
+    EXPECT_EQ(RunCommand(server + "--max-batch-size 0x10", &out), 2);
+    EXPECT_EQ(out, "sm4depth-server: --max-batch-size: must be a whole number, got '0x10' (see "
+                   "--help)\n");
+    out.clear();
+    EXPECT_EQ(RunCommand(server + "--max-batch-size 99999999999", &out), 2);
+    EXPECT_EQ(out, "sm4depth-server: --max-batch-size: 99999999999 is out of range (see "
+                   "--help)\n");
+    out.clear();
+    EXPECT_EQ(RunCommand(server + "--max-frame-pixels 99999999999999999999", &out), 2);
+    EXPECT_EQ(out, "sm4depth-server: --max-frame-pixels: 99999999999999999999 is out of range "
+                   "(see --help)\n");
   }
   for (const std::string metrics : {"127.0.0.1:50123", "0.0.0.0:50123", "localhost:50123"}) {
     // The same port twice: said before anything listens, not after gRPC has started.

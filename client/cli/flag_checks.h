@@ -24,6 +24,7 @@
 #include <vector>
 
 #include "absl/status/status.h"
+#include "absl/strings/ascii.h"
 #include "absl/strings/str_format.h"
 
 namespace sm4depth::cli {
@@ -38,6 +39,12 @@ inline bool ParseWhole(const std::string& s, int64_t* v) {
   const char* end = s.data() + s.size();
   auto r = std::from_chars(s.data(), end, *v);
   return r.ec == std::errc() && r.ptr == end && !s.empty();
+}
+
+// Digits, after an optional '-': a whole number written in decimal, of any size.
+inline bool IsDecimal(const std::string& s) {
+  const size_t digits = !s.empty() && s[0] == '-' ? 1 : 0;
+  return s.size() > digits && s.find_first_not_of("0123456789", digits) == std::string::npos;
 }
 
 inline bool ParseNumber(const std::string& s, double* v) {
@@ -103,6 +110,45 @@ inline CLI::Validator NumberIn(double min, double max) {
       });
 }
 
+// Whole numbers are read in decimal only, in every integer flag of `app` and its subcommands
+// (and so in the server's --config file, whose values go through the same flags).
+// TRAP: CLI11 2.1 converts an integer with strtoll(s, nullptr, 0): "--max-batch-size 010" was 8
+// (octal) while the range checks above (from_chars) read 10, "0x10" was 16, and a number past
+// 64 bits was clamped to INT64_MAX without a word. The transform below runs before any other
+// check and the conversion: leading zeros go ("010" -> "10", "-007" -> "-7"); a flag with no
+// check of its own (the server's) also refuses anything but a decimal whole number in 64 bits.
+inline void DecimalIntegers(CLI::App& app) {
+  for (CLI::Option* option : app.get_options()) {
+    const std::string type = option->get_type_name();
+    if (type.rfind("INT", 0) != 0 && type.rfind("UINT", 0) != 0) continue;
+    bool checked = true;
+    try {
+      option->get_validator(0);
+    } catch (const CLI::OptionNotFound&) {
+      checked = false;
+    }
+    option->transform(CLI::Validator(
+        [checked](std::string& s) -> std::string {
+          const size_t digits = !s.empty() && s[0] == '-' ? 1 : 0;
+          const size_t first = s.find_first_not_of('0', digits);
+          if (first != digits && first != std::string::npos && absl::ascii_isdigit(s[first])) {
+            s.erase(digits, first - digits);
+          } else if (first == std::string::npos && s.size() > digits) {
+            s = "0";
+          }
+          int64_t v = 0;
+          if (checked || flag_checks_internal::ParseWhole(s, &v)) return std::string();
+          return flag_checks_internal::IsDecimal(s)
+                     ? absl::StrFormat("%s is out of range", s)
+                     : absl::StrFormat("must be a whole number, got '%s'", s);
+        },
+        ""));
+  }
+  for (CLI::App* sub : app.get_subcommands([](CLI::App*) { return true; })) {
+    DecimalIntegers(*sub);
+  }
+}
+
 // A file to write, where "-" stands for standard output (as for `bench --json -`): it was a
 // file named "-" in the working directory.
 inline CLI::Validator DashIsStdout() {
@@ -147,11 +193,18 @@ inline std::string FlagErrorMessage(const CLI::App& app, const CLI::ParseError& 
       option = apps[i]->get_option_no_throw(name);
       for (const CLI::App* sub : apps[i]->get_subcommands()) apps.push_back(sub);
     }
-    const std::string type = option != nullptr ? option->get_type_name() : "";
-    const std::string want = type == "INT" || type == "UINT" ? "a whole number"
-                             : type == "FLOAT"               ? "a number"
-                             : type == "BOOLEAN"             ? "true or false"
-                                                             : "";
+    // The option's type name, without its checks' descriptions ("INT:>=1").
+    std::string type = option != nullptr ? option->get_type_name() : "";
+    type = type.substr(0, type.find(':'));
+    const bool whole = type == "INT" || type == "UINT";
+    // A decimal whole number that did not convert is past the flag's type (an int).
+    if (whole && flag_checks_internal::IsDecimal(value)) {
+      return absl::StrFormat("%s: %s is out of range", name, value);
+    }
+    const std::string want = whole               ? "a whole number"
+                             : type == "FLOAT"   ? "a number"
+                             : type == "BOOLEAN" ? "true or false"
+                                                 : "";
     if (!want.empty()) return absl::StrFormat("%s: must be %s, got '%s'", name, want, value);
     return absl::StrFormat("%s: cannot take '%s'", name, value);
   }

@@ -71,6 +71,7 @@ int main(int argc, char** argv) {
       return sm4depth::cli::kExitBadInput;
     }
   }
+  sm4depth::cli::DecimalIntegers(app);
   try {
     app.parse(argc, argv);
   } catch (const CLI::CallForHelp&) {
