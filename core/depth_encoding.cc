@@ -278,6 +278,28 @@ absl::StatusOr<cv::Mat> DecodeExr(const std::string& path, absl::string_view byt
   }
 }
 
+// PFM, byte for byte as OpenCV 4.6's writer makes it: "Pf\n<w> <h>\n-1\n" (one channel,
+// little-endian), then the rows bottom to top.
+// TRAP: cv::imencode(".pfm") cannot encode to memory: it writes a temporary file
+// ($OPENCV_TEMP_PATH, else /tmp), does not check that write, and reads back what is there. A
+// full /tmp (or a file size limit) gave a cut-short depth file under its name, and exit 0; a
+// read-only /tmp gave none. DepthFiles.PfmIsOpenCvsBytesWithNoTemporaryFile holds both.
+std::string EncodePfm(const cv::Mat& depth_m) {
+  static_assert(sizeof(float) == 4);
+  const uint16_t one = 1;
+  uint8_t low = 0;
+  std::memcpy(&low, &one, 1);
+  const bool little_endian = low == 1;
+  std::string out = absl::StrCat("Pf\n", depth_m.cols, " ", depth_m.rows, "\n",
+                                 little_endian ? "-1" : "1", "\n");
+  const size_t row_bytes = static_cast<size_t>(depth_m.cols) * sizeof(float);
+  out.reserve(out.size() + row_bytes * static_cast<size_t>(depth_m.rows));
+  for (int y = depth_m.rows - 1; y >= 0; --y) {
+    out.append(reinterpret_cast<const char*>(depth_m.ptr<float>(y)), row_bytes);
+  }
+  return out;
+}
+
 }  // namespace
 
 bool IsDepthFileExtension(absl::string_view path) {
@@ -303,9 +325,7 @@ absl::StatusOr<std::string> EncodeDepthFile(const cv::Mat& depth_m, DepthFileFor
     std::vector<uchar> bytes;
     switch (format) {
       case DepthFileFormat::kExr: return EncodeExr(depth_m);
-      case DepthFileFormat::kPfm:
-        if (!cv::imencode(".pfm", depth_m, bytes)) break;
-        return std::string(bytes.begin(), bytes.end());
+      case DepthFileFormat::kPfm: return EncodePfm(depth_m);
       case DepthFileFormat::kPng256:
       case DepthFileFormat::kPngMm: {
         const bool mm = format == DepthFileFormat::kPngMm;

@@ -331,6 +331,40 @@ TEST(CliErrors, NoOutputOverwritesAnInputOrAnotherOutput) {
 // Outputs that are not regular files are written through, not replaced: a link to standard
 // output prints, /dev/null stays a device, and a bench result nobody can write is said before
 // the run waits for a server.
+// A depth file cut short by a file size limit is a failure (exit 1, one line) and is not left
+// under its name. Trap: the PFM went through OpenCV's unchecked temporary file, so under
+// `ulimit -f` (or a full /tmp) a cut-short .pfm was written and the run said "wrote", exit 0;
+// with no usable temporary directory no PFM could be written at all.
+TEST(CliOutputs, AFileSizeLimitLeavesNoCutShortDepthFileAndPfmNeedsNoTemporaryFile) {
+  SM4DEPTH_REQUIRE_FIXTURE(dir);
+  const std::string d = testing::MakeTempDir("cli-fsize");
+  const std::string infer = "infer --checkpoint " + dir + "/checkpoint.pth --image " + dir +
+                            "/aloe_left.png --fx 1000 --fy 1000 --out ";
+  for (const char* name : {"big.pfm", "big.exr"}) {
+    const std::string out = d + "/" + name;
+    Result r;
+    r.code = RunCommand("ulimit -f 1000; exec env -u SM4DEPTH_CHECKPOINT " + Cli() + " " +
+                            infer + out,
+                        &r.output);
+    EXPECT_EQ(r.code, 1) << r.output;
+    EXPECT_NE(r.output.find("sm4depth: cannot write " + out + ": File too large"),
+              std::string::npos)
+        << r.output;
+    EXPECT_FALSE(std::ifstream(out).good()) << "a cut-short " << out << " was left";
+  }
+  Result r;
+  r.code = RunCommand("ls -A " + d, &r.output);
+  EXPECT_EQ(r.output, "") << "partial files left behind";
+  // 1282 x 1110 floats and a 16-byte header, with nowhere for a temporary file.
+  const std::string whole = d + "/whole.pfm";
+  r.code = RunCommand("env -u SM4DEPTH_CHECKPOINT OPENCV_TEMP_PATH=/nonexistent-dir " + Cli() +
+                          " " + infer + whole,
+                      &r.output);
+  ASSERT_EQ(r.code, 0) << r.output;
+  std::ifstream in(whole, std::ios::binary | std::ios::ate);
+  EXPECT_EQ(static_cast<int64_t>(in.tellg()), 16 + int64_t{1282} * 1110 * 4);
+}
+
 TEST(CliOutputs, LinksAndDevicesAreWrittenThroughNotReplaced) {
   SM4DEPTH_REQUIRE_FIXTURE(dir);
   const std::string d = testing::MakeTempDir("cli-through");
@@ -358,7 +392,8 @@ TEST(CliCheckpoint, ConvertThenInfo) {
   // A file size limit (or a full disk) part-way: a failure while running, exit 1 (it was 2,
   // "bad input"), and nothing under the name.
   Result limited;
-  limited.code = RunCommand("trap '' XFSZ; ulimit -f 100; exec env -u SM4DEPTH_CHECKPOINT " +
+  // (As a user's shell runs it: SIGXFSZ not ignored by the caller.)
+  limited.code = RunCommand("ulimit -f 100; exec env -u SM4DEPTH_CHECKPOINT " +
                                 Cli() + " convert " + dir + "/checkpoint.pth " + out,
                             &limited.output);
   EXPECT_EQ(limited.code, 1) << limited.output;

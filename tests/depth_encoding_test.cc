@@ -77,6 +77,20 @@ TEST(DepthFiles, PfmPngAndExrRoundTrip) {
   EXPECT_FALSE(WriteDepthFile("/nonexistent-dir/d.pfm", d).ok());
 }
 
+// The PFM is OpenCV's byte for byte (its reader and other tools read it the same), made in
+// memory: OpenCV's writer goes through an unchecked temporary file (depth_encoding.cc).
+TEST(DepthFiles, PfmIsOpenCvsBytesWithNoTemporaryFile) {
+  const cv::Mat d = SampleDepth();
+  const cv::Mat roi = d(cv::Rect(2, 1, 5, 4));  // not continuous
+  for (const cv::Mat& m : {d, roi}) {
+    std::vector<uchar> opencv;
+    ASSERT_TRUE(cv::imencode(".pfm", m, opencv));
+    auto ours = EncodeDepthFile(m, DepthFileFormat::kPfm);
+    ASSERT_TRUE(ours.ok()) << ours.status();
+    EXPECT_EQ(*ours, std::string(opencv.begin(), opencv.end()));
+  }
+}
+
 TEST(DepthFiles, ExrIsReadableByOpenExr) {
   // OpenCV's EXR reader: the way other tools open these files.
   setenv("OPENCV_IO_ENABLE_OPENEXR", "1", 1);

@@ -1162,7 +1162,9 @@ TEST(VideoCommand, AWriteThatFailsStopsTheRunAndTheSummaryCountsOnlyWhatWasWritt
 TEST(VideoCommand, AFullDiskOrSizeLimitIsARuntimeErrorAndLeavesNoTruncatedFile) {
   REQUIRE_VTEST();
   const std::string dir = testing::MakeTempDir("video-disk-full");
-  const std::string limited = "trap '' XFSZ; ulimit -f 400; exec " + Cli() + " video " + kVideo +
+  // (As a user's shell runs it: SIGXFSZ not ignored by the caller; its default killed the run
+  // with exit 153 and no line.)
+  const std::string limited = "ulimit -f 400; exec " + Cli() + " video " + kVideo +
                               " --fx 700 --fy 700 --random-weights tiny:11 --out " + dir;
   for (const char* ext : {"mp4", "avi"}) {
     const std::string preview = absl::StrCat(dir, "/side.", ext);

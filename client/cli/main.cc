@@ -3,6 +3,7 @@
 // and info work on one image or one checkpoint.
 #include <CLI/CLI.hpp>
 
+#include <csignal>
 #include <cstdlib>
 #include <filesystem>
 
@@ -28,6 +29,11 @@ int main(int argc, char** argv) {
   // Before any thread starts: the network's heap settings (one arena; see depth_model.h) for
   // glibc's malloc. With jemalloc (process_allocator.h) its malloc_conf does the same.
   sm4depth::RetainFreedMemory();
+  // A file size limit (`ulimit -f`, a service's LimitFSIZE) is a write that fails with EFBIG,
+  // reported as a full disk is (exit 1, one line, nothing cut short left under its name).
+  // TRAP: the signal's default killed the command at the limit: exit 153, no line of its own,
+  // and the .partial files of its atomic writes left behind.
+  std::signal(SIGXFSZ, SIG_IGN);
   // OpenCV's own warnings (camera probing, GStreamer, FileStorage) would break the one-line
   // errors; every failure is reported here. OPENCV_LOG_LEVEL still applies when set.
   if (std::getenv("OPENCV_LOG_LEVEL") == nullptr) {
