@@ -121,6 +121,7 @@ class EmbeddedBackend final : public DepthBackend {
     b.precision = PrecisionName(m.precision);
     b.max_inflight_per_stream = shared_->core->scheduler_options().max_inflight_per_stream;
     b.max_frame_pixels = shared_->max_frame_pixels;
+    b.max_batch_size = shared_->core->scheduler_options().max_batch_size;
     for (double x : m.range_domain_upper_bounds_m) {
       b.range_domain_upper_bounds_m.push_back(static_cast<float>(x));
     }

@@ -1095,6 +1095,7 @@ absl::StatusOr<BackendInfo> DepthClient::Describe() {
   b.precision = info.precision();
   b.server_version = info.server_version();
   b.max_inflight_per_stream = static_cast<int>(info.limits().max_inflight_per_stream());
+  b.max_batch_size = static_cast<int>(std::min<uint32_t>(info.max_batch_size(), 1 << 20));
   if (const uint64_t pixels = info.limits().max_frame_pixels(); pixels < (uint64_t{1} << 62)) {
     b.max_frame_pixels = static_cast<int64_t>(pixels);
   }

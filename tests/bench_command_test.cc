@@ -77,6 +77,7 @@ TEST(BenchCommand, InProcessClosedLoopIsStableAndKeepsTheNetworkBusy) {
   EXPECT_TRUE(r.json.at("stable").get<bool>());
   EXPECT_EQ(r.json.at("backend").get<std::string>(), "in process");
   EXPECT_EQ(r.json.at("mode").get<std::string>(), "max");
+  EXPECT_EQ(r.json.at("max_batch_size"), 1);  // the in-process default
   EXPECT_GE(r.json.at("windows").size(), 3u);
   const nlohmann::json& result = r.json.at("result");
   ExpectSaneResult(result, 2);
@@ -99,11 +100,30 @@ TEST(BenchCommand, FourStreamsThroughAServerShareItFairly) {
   BenchRun r = Bench("--server " + server.address() + " --streams 4 --seconds 8", "server");
   ASSERT_EQ(r.code, 0) << r.output;
   EXPECT_NE(r.json.at("backend").get<std::string>(), "in process");
+  // The server's batch size (ModelInfo's limits), not this command's in-process default of 1.
+  EXPECT_EQ(r.json.at("max_batch_size"), 4);
   const nlohmann::json& result = r.json.at("result");
   ExpectSaneResult(result, 4);
   EXPECT_GE(Num(result, "network_busy"), 0.95);
   // No stream starved: per-stream throughput within 10 % of each other.
   EXPECT_GE(Num(result, "slowest_over_fastest"), 0.9) << r.output;
+}
+
+// `--json -`: standard output is the JSON alone (for jq), the report goes to standard error.
+// It came first on standard output, so the JSON could not be parsed.
+TEST(BenchCommand, JsonOnStandardOutputIsItsOnlyContent) {
+  REQUIRE_VTEST();
+  const std::string bench = "env -u SM4DEPTH_CHECKPOINT " + testing::BinaryDir() +
+                            "/sm4depth bench --random-weights tiny:5 --seconds 0.5 "
+                            "--max-windows 3 --json -";
+  std::string out, err;
+  testing::RunCommand("(" + bench + " 2>/dev/null)", &out);  // (RunCommand adds 2>&1)
+  const auto parsed = nlohmann::json::parse(out, nullptr, false);
+  ASSERT_FALSE(parsed.is_discarded()) << "standard output is not JSON:\n" << out;
+  EXPECT_EQ(parsed.at("backend"), "in process");
+  testing::RunCommand("(" + bench + " 2>&1 >/dev/null)", &err);
+  EXPECT_NE(err.find("sm4depth bench: in process"), std::string::npos) << err;
+  EXPECT_NE(err.find("throughput"), std::string::npos) << err;
 }
 
 TEST(BenchCommand, FixedRateIsHeld) {

@@ -431,14 +431,17 @@ int RunBench(const BenchFlags& f) {
   for (WindowStats& w : windows) w.device_busy = NetworkBusy(all, w.from, w.to);
   const std::string mode =
       f.fps > 0 ? absl::StrFormat("%.3g frames/s per stream", f.fps) : std::string("max load");
-  std::cout << absl::StrFormat(
+  // With --json - the JSON is standard output's only content (piped to jq); the report goes
+  // to standard error then.
+  std::ostream& report = f.json == "-" ? std::cerr : std::cout;
+  report << absl::StrFormat(
       "sm4depth bench: %s; %d stream%s, %s, window %d, windows of %.3g s: %s\n",
       backend->second.where, f.streams, f.streams == 1 ? "" : "s", mode, f.backend.window,
       f.seconds,
       stable ? absl::StrFormat("stable after %d windows (last 3 within %.3g %%)", windows.size(),
                                f.stability_percent)
              : absl::StrFormat("NOT stable in %d windows", windows.size()));
-  if (used > 0) PrintReport(result, std::cout);
+  if (used > 0) PrintReport(result, report);
 
   if (!f.json.empty()) {
     Json j;
@@ -452,7 +455,13 @@ int RunBench(const BenchFlags& f) {
     j["mode"] = f.fps > 0 ? "fps" : "max";
     if (f.fps > 0) j["fps_per_stream"] = f.fps;
     j["window_frames"] = f.backend.window;
-    j["max_batch_size"] = f.backend.max_batch_size;
+    // The backend's own: the server's --max-batch-size through a server (null where it does
+    // not say), not this command's in-process flag.
+    if (backend->second.max_batch_size > 0) {
+      j["max_batch_size"] = backend->second.max_batch_size;
+    } else {
+      j["max_batch_size"] = nullptr;
+    }
     j["window_seconds"] = f.seconds;
     j["stability_percent"] = f.stability_percent;
     j["stable"] = stable;

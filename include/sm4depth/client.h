@@ -171,6 +171,9 @@ struct BackendInfo {
   // The most pixels a frame, and its field-of-view window, may have (--max-frame-pixels);
   // 0: the server does not say.
   int64_t max_frame_pixels = 0;
+  // The most frames run together, across streams (--max-batch-size; ModelInfo's
+  // max_batch_size); 0: the server does not say.
+  int max_batch_size = 0;
   std::vector<float> range_domain_upper_bounds_m;
 };
 
