@@ -53,6 +53,19 @@ absl::Status FromGrpc(const grpc::Status& s) {
   return absl::Status(static_cast<absl::StatusCode>(s.error_code()), s.error_message());
 }
 
+// As FromGrpc, with what this caller sets to give a token named where the server asks for one
+// (server/security.cc's message names no client's setting: the CLI's is --token-file, the
+// frei0r plugin's SM4DEPTH_TOKEN_FILE; the plugin said "(--token-file)", a flag it has not).
+absl::Status FromGrpc(const grpc::Status& s, const ClientOptions& o) {
+  absl::Status st = FromGrpc(s);
+  if (absl::IsUnauthenticated(st) && o.token_file.empty() &&
+      absl::StartsWith(st.message(), "this server needs 'authorization")) {
+    return absl::UnauthenticatedError(
+        absl::StrCat(st.message(), ": give one with ", o.names.token_file));
+  }
+  return st;
+}
+
 // Failures worth another stream: the server went away, drained, or the transport broke.
 // Anything else (bad request, message too large, unauthenticated, ...) would fail again.
 bool Retriable(const absl::Status& s) {
@@ -942,7 +955,7 @@ RemoteSession::AttemptOutcome RemoteSession::RunAttempt(Clock::time_point connec
   if (!reader_error.ok()) {
     outcome.status = reader_error;
   } else if (!finish.ok()) {
-    outcome.status = FromGrpc(finish);
+    outcome.status = FromGrpc(finish, client_->options);
   } else {
     std::lock_guard<std::mutex> lock(mu_);
     if (!EndedLocked() && FirstUnansweredLocked() != slots_.end()) {
@@ -1052,7 +1065,8 @@ absl::StatusOr<DepthResult> DepthClient::Estimate(const DepthFrame& frame,
       if (!r.ok()) return r.status;
       return r;
     }
-    last = st.ok() ? client_internal::FromFrameStatus(response.status()) : FromGrpc(st);
+    last = st.ok() ? client_internal::FromFrameStatus(response.status())
+                   : FromGrpc(st, shared_->options);
     const bool full = ServerFull(last);
     if ((!Retriable(last) && !full) || absl::IsDeadlineExceeded(last) ||
         attempt >= shared_->options.retry.max_attempts) {
@@ -1081,9 +1095,9 @@ absl::StatusOr<BackendInfo> DepthClient::Describe() {
   v1::ModelInfo info;
   grpc::Status st = endpoint->stub->GetModelInfo(&ctx, v1::GetModelInfoRequest(), &info);
   if (!st.ok()) {
-    return absl::Status(static_cast<absl::StatusCode>(st.error_code()),
-                        absl::StrCat("server at ", shared_->options.targets, ": ",
-                                     st.error_message()));
+    const absl::Status why = FromGrpc(st, shared_->options);
+    return absl::Status(why.code(), absl::StrCat("server at ", shared_->options.targets, ": ",
+                                                 why.message()));
   }
   shared_->LearnLimit(info);
   BackendInfo b;

@@ -71,7 +71,7 @@ class TokenAuthProcessor : public grpc::AuthMetadataProcessor {
     auto header = auth_metadata.find(kAuthorizationHeader);
     if (header == auth_metadata.end()) {
       return grpc::Status(grpc::StatusCode::UNAUTHENTICATED,
-                          "this server needs 'authorization: Bearer <token>' (--token-file)");
+                          "this server needs 'authorization: Bearer <token>'");
     }
     absl::string_view value(header->second.data(), header->second.size());
     if (!absl::ConsumePrefix(&value, "Bearer ")) {

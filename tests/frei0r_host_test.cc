@@ -115,6 +115,32 @@ TEST(Frei0rFFmpeg, WritesEveryFrameThroughALiveServerAndInProcess) {
   EXPECT_LE(max_level, 1);
 }
 
+// A raw frame over the server's message limit: one line that names the server's limit, not the
+// library's hint to send it PNG-encoded, which a host's user cannot do (an 8K frame, 99.5 MB
+// raw, through a server on its default 64 MiB). Here a 1 MiB limit and vtest's 768 x 576
+// frames (1.3 MB raw).
+TEST(Frei0rFFmpeg, AFrameOverTheServersMessageLimitNamesTheServersLimit) {
+  REQUIRE_HOST("ffmpeg");
+  testing::ServerProcess small({"--random-weights", "tiny:11", "--max-message-bytes", "1048576"},
+                               "frei0r-small");
+  ASSERT_TRUE(small.ok()) << small.log();
+  const std::string dir = testing::MakeTempDir("ffmpeg-limit");
+  std::string out;
+  ASSERT_EQ(testing::RunCommand(Ffmpeg("-i " + kVideo + " -frames:v 3 -vf '" +
+                                       FilterParams(small.address(), "") +
+                                       "' -fps_mode passthrough -pix_fmt rgba " + dir +
+                                       "/f%03d.png"),
+                                &out),
+            0)
+      << out;
+  EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << out;
+  EXPECT_NE(out.find("over the server's 1048576-byte message limit (raise --max-message-bytes "
+                     "on the server"),
+            std::string::npos)
+      << out;
+  EXPECT_EQ(out.find("PNG"), std::string::npos) << out;
+}
+
 TEST(Frei0rFFmpeg, GreyMatteIsTheMappingOfOfflineInferOnTheDecodedFrame) {
   REQUIRE_HOST("ffmpeg");
   const std::string dir = testing::MakeTempDir("ffmpeg-grey");
@@ -242,6 +268,23 @@ TEST(Frei0rFFmpeg, TimesAreSecondsAndParametersOutOfRangeAreNamed) {
                      "[0, 1], got 60 ("),
             std::string::npos)
       << out;
+  // At 720 wide (not a multiple of 64) FFmpeg 5.1 copies each frame and gives the copy no time
+  // (AV_NOPTS_VALUE): the frame is named by its number. It was "t=-9223372036854776.000 s".
+  // (An FFmpeg that keeps the time here gives t=7.000 s, right too.)
+  out.clear();
+  EXPECT_EQ(testing::RunCommand(
+                Ffmpeg("-i " + kVideo + " -frames:v 3 -vf 'scale=720:528,setpts=PTS+7/TB,"
+                       "frei0r=filter_name=sm4depth:filter_params=|random\\\\\\:tiny\\\\\\:11|60|"
+                       "0.05|0.4|grey|n' -f null -"),
+                &out),
+            0)
+      << out;
+  EXPECT_TRUE(out.find("sm4depth frei0r: no depth from frame 0 (the host gave no time) on: hfov "
+                       "must be in") != std::string::npos ||
+              out.find("sm4depth frei0r: no depth from t=7.000 s on: hfov must be in") !=
+                  std::string::npos)
+      << out;
+  EXPECT_EQ(out.find("t=-"), std::string::npos) << out;
 }
 
 // A host passes no flags: TLS and the token come from the environment, and an error names the
@@ -259,6 +302,7 @@ TEST(Frei0rFFmpeg, TakesTlsFromTheEnvironmentAndNamesItsVariablesInErrors) {
                                 "frei0r-tls");
   ASSERT_TRUE(server.ok()) << server.log();
   int run = 0;
+  std::string address = server.address();
   // Three frames with ENV; their depth pixels (alpha > 0) and what FFmpeg printed.
   auto render = [&](const std::string& env, std::string* log) {
     const std::string out = dir + "/r" + std::to_string(++run);
@@ -266,7 +310,7 @@ TEST(Frei0rFFmpeg, TakesTlsFromTheEnvironmentAndNamesItsVariablesInErrors) {
     log->clear();
     EXPECT_EQ(testing::RunCommand("env SM4DEPTH_FREI0R_CONNECT_TIMEOUT_MS=1000 " + env + " " +
                                       Ffmpeg("-i " + kVideo + " -frames:v 3 -vf '" +
-                                             FilterParams(server.address(), "") +
+                                             FilterParams(address, "") +
                                              "' -fps_mode passthrough -pix_fmt rgba " + out +
                                              "/f%03d.png 2>&1"),
                                   log),
@@ -305,6 +349,26 @@ TEST(Frei0rFFmpeg, TakesTlsFromTheEnvironmentAndNamesItsVariablesInErrors) {
   // SM4DEPTH_TLS takes the usual spellings of yes; the CA then still has to be given.
   EXPECT_EQ(render("SM4DEPTH_TLS=true", &log), 0);
   EXPECT_NE(log.find("not signed by the system's roots"), std::string::npos) << log;
+  // A server that needs a token, given none: the variable that gives one is named (the
+  // server's refusal named the CLI's --token-file).
+  const std::string tokens = dir + "/tokens";
+  std::ofstream(tokens) << "s3cret-token\n";
+  testing::ServerProcess token_server({"--random-weights", "tiny:11", "--tls-cert",
+                                       certs + "/server.pem", "--tls-key", certs + "/server.key",
+                                       "--auth-token-file", tokens},
+                                      "frei0r-token");
+  ASSERT_TRUE(token_server.ok()) << token_server.log();
+  address = token_server.address();
+  const std::string ca = "SM4DEPTH_TLS_CA=" + certs + "/ca.pem";
+  EXPECT_EQ(render(ca, &log), 0) << log;
+  EXPECT_EQ(std::count(log.begin(), log.end(), '\n'), 1) << log;
+  EXPECT_NE(log.find("this server needs 'authorization: Bearer <token>': give one with "
+                     "SM4DEPTH_TOKEN_FILE"),
+            std::string::npos)
+      << log;
+  EXPECT_EQ(log.find("--token-file"), std::string::npos) << log;
+  EXPECT_GT(render(ca + " SM4DEPTH_TOKEN_FILE=" + tokens, &log), 0) << log;
+  EXPECT_EQ(log, "");
 }
 
 TEST(Frei0rFFmpeg, ServerKilledMidRenderStillFinishesWithBlackFramesAndExitsZero) {

@@ -20,6 +20,7 @@ extern "C" {
 #include <map>
 #include <memory>
 #include <mutex>
+#include <optional>
 #include <string>
 
 #include <opencv2/imgproc.hpp>
@@ -27,6 +28,7 @@ extern "C" {
 #include "absl/strings/match.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_replace.h"
 #include "absl/strings/str_format.h"
 #include "depth_matte.h"
 #include "sm4depth/client.h"
@@ -262,30 +264,46 @@ class DepthFilter {
     const int w = static_cast<int>(width_), h = static_cast<int>(height_);
     cv::Mat input(h, w, CV_8UC4, const_cast<uint32_t*>(in));
     cv::Mat output(h, w, CV_8UC4, out);
+    // A time the host could not give. TRAP: FFmpeg 5.1's frei0r filter copies a frame whose
+    // rows are padded otherwise than its own buffer's (every width that is not a multiple of
+    // 64: 720, 1440, 480 too), and the copy has no pts: it passes AV_NOPTS_VALUE x time base
+    // (about -9.2e15 s). It was logged as "t=-9223372036854776.000 s"; now the frame is named
+    // by its number, and the stabiliser takes it for the previous frame's time (a step of 0,
+    // never a gap).
+    const bool timed = std::isfinite(time) && std::abs(time) < 1e9;
+    const std::string when =
+        timed ? absl::StrFormat("t=%.3f s", time)
+              : absl::StrFormat("frame %d (the host gave no time)", updates_);
+    ++updates_;
     absl::Status status;
     try {
-      status = Render(time, input, &output);
+      status = Render(timed ? std::optional<double>(time) : std::nullopt, input, &output);
     } catch (const std::exception& e) {  // never into the host
       status = absl::InternalError(e.what());
     }
     if (!status.ok()) {
       RenderNoDepth(&output);
+      // The library's hint for a raw frame over the server's message limit is for programs
+      // that can send it PNG-encoded; a host's user cannot (and the FLOAT32 answer, 4 bytes a
+      // pixel, is over the limit before a 3-byte raw frame is): the server's limit is the fix.
+      status = absl::Status(status.code(), absl::StrReplaceAll(status.message(),
+                                                               {{"send it PNG-encoded, or ", ""}}));
       if (failures_++ == 0) {
         std::cerr << absl::StrFormat(
-            "sm4depth frei0r: no depth from t=%.3f s on: %s (transparent black frames until it "
+            "sm4depth frei0r: no depth from %s on: %s (transparent black frames until it "
             "recovers)\n",
-            time, status.message());
+            when, status.message());
       }
     } else if (failures_ > 0) {
-      std::cerr << absl::StrFormat("sm4depth frei0r: depth again at t=%.3f s after %d frames "
+      std::cerr << absl::StrFormat("sm4depth frei0r: depth again at %s after %d frames "
                                    "without\n",
-                                   time, failures_);
+                                   when, failures_);
       failures_ = 0;
     }
   }
 
  private:
-  absl::Status Render(double time, const cv::Mat& input, cv::Mat* output) {
+  absl::Status Render(std::optional<double> time, const cv::Mat& input, cv::Mat* output) {
     if (width_ == 0 || height_ == 0) return absl::InvalidArgumentError("empty frame");
     if (!env_error_.ok()) return env_error_;
     for (int i : {2, 3, 4}) {
@@ -310,7 +328,7 @@ class DepthFilter {
     return absl::OkStatus();
   }
 
-  absl::StatusOr<DepthResult> Estimate(double time, const cv::Mat& input) {
+  absl::StatusOr<DepthResult> Estimate(std::optional<double> time, const cv::Mat& input) {
     const auto timeout = EnvMillis("SM4DEPTH_FREI0R_TIMEOUT_MS", 30000);
     if (!timeout.ok()) return timeout.status();
     if (!session_) {
@@ -341,11 +359,8 @@ class DepthFilter {
     cv::cvtColor(input, frame.image, cv::COLOR_RGBA2BGR);  // lossless: raw pixels on the wire
     frame.intrinsics = Intrinsics(f, f);
     frame.index = frames_++;
-    // A time the host could not give (FFmpeg 5.1 passes garbage for frames it had to copy,
-    // about -1.8e21) is the previous frame's: a step of 0, never a gap.
-    if (std::isfinite(time) && std::abs(time) < 1e9) {
-      last_timestamp_us_ = static_cast<int64_t>(std::llround(time * 1e6));
-    }
+    // A time the host could not give (Update) is the previous frame's.
+    if (time) last_timestamp_us_ = static_cast<int64_t>(std::llround(*time * 1e6));
     frame.timestamp_us = last_timestamp_us_;
     auto sent = session_->Send(frame, SendMode::kNoWait);
     if (!sent.ok()) {
@@ -384,7 +399,8 @@ class DepthFilter {
   absl::Status env_error_;  // a bad SM4DEPTH_FREI0R_STABILIZE, until the host sets stabilize
   std::shared_ptr<DepthBackend> backend_;
   std::unique_ptr<DepthSession> session_;
-  int64_t frames_ = 0;
+  int64_t frames_ = 0;   // sent
+  int64_t updates_ = 0;  // rendered, failed or not
   int64_t last_timestamp_us_ = 0;  // of the last frame whose time the host gave
   int failures_ = 0;  // frames without depth in the current burst
 };
