@@ -47,10 +47,14 @@ absl::Status ConvertCheckpointToSafetensors(const std::string& in_path,
     Sm4DepthNet net(*config);
     if (absl::Status st = LoadStateDict(*net, *dict); !st.ok()) return st;
   }
+  // A safetensors file converted again keeps what its first conversion was made from.
+  const auto from = dict->metadata.find("converted_from");
   std::map<std::string, std::string> metadata = {
       {"format", "pt"},
       {"sm4depth_variant", VariantName(*config)},
-      {"converted_from", WeightsFormatName(dict->format)},
+      {"converted_from", dict->format == WeightsFormat::kSafetensors && from != dict->metadata.end()
+                             ? from->second
+                             : WeightsFormatName(dict->format)},
   };
   if (dict->global_step) metadata["global_step"] = std::to_string(*dict->global_step);
   return WriteSafetensors(*dict, out_path, metadata);

@@ -5,6 +5,7 @@
 #include <fstream>
 
 #include "absl/strings/match.h"
+#include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
 #include "sm4depth/atomic_file.h"
@@ -333,6 +334,13 @@ absl::StatusOr<StateDict> ReadSafetensors(std::shared_ptr<const MappedFile> file
       for (const auto& [k, v] : entry.items()) {
         if (!v.is_string()) return bad("__metadata__ values must be strings");
         out.metadata[k] = v.get<std::string>();
+      }
+      // The training step `convert` keeps from the authors' checkpoint (a torch.save dict's
+      // global_step): `info` showed it for the .pth and not for the safetensors made from it,
+      // and a second conversion dropped it.
+      if (auto step = out.metadata.find("global_step"); step != out.metadata.end()) {
+        int64_t v = 0;
+        if (absl::SimpleAtoi(step->second, &v)) out.global_step = v;
       }
       continue;
     }

@@ -411,6 +411,14 @@ TEST(CliCheckpoint, ConvertThenInfo) {
   EXPECT_EQ(info.at("parameters").get<int64_t>(), 1585558);
   EXPECT_EQ(info.at("range_domains").get<int64_t>(), 4);
   EXPECT_EQ(info.at("bins").get<int64_t>(), 64);
+  // The training step is kept, and shown for the safetensors file too (it was for the .pth
+  // only), also after a second conversion (which dropped it).
+  EXPECT_EQ(info.value("global_step", int64_t{0}), 123456) << r.output;
+  const std::string again = Tmp() + "/converted-again.safetensors";
+  ASSERT_EQ(RunCli("convert " + out + " " + again).code, 0);
+  r = RunCli("info " + again);
+  ASSERT_EQ(r.code, 0) << r.output;
+  EXPECT_NE(r.output.find("global step: 123456"), std::string::npos) << r.output;
   r = RunCli("info " + dir + "/checkpoint.pth");
   ASSERT_EQ(r.code, 0);
   EXPECT_NE(r.output.find("format: torch-zip"), std::string::npos) << r.output;
