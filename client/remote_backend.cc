@@ -419,12 +419,15 @@ struct DepthClient::Shared {
         // client's certificate, so a server that requires one (mTLS) and refuses it only closes
         // the connection: "Socket closed", whether none was given or one of another CA. (The
         // server's log says which: "peer did not return a certificate", "certificate verify
-        // failed".)
+        // failed".) So does a server whose own certificate cannot serve (a renewal that does
+        // not match its key): it is named too, not to send a user after mTLS alone.
         if (tls && absl::StrContains(why, "Socket closed")) {
           if (options.tls.cert_file.empty()) {
             return absl::StrCat(why, "; a server that requires client certificates (mTLS) "
                                      "closes the connection like this when none is given: give ",
-                                n.tls_cert, " and ", n.tls_key);
+                                n.tls_cert, " and ", n.tls_key,
+                                " (a server whose own certificate cannot serve does the same: "
+                                "its log says which)");
           }
           return absl::StrCat(why, "; a server that requires client certificates (mTLS) "
                                    "closes the connection like this when it does not accept ",

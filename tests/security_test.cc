@@ -314,7 +314,9 @@ TEST(Security, MtlsRequiresAClientCertificateFromItsCa) {
   EXPECT_EQ(std::count(out.begin(), out.end(), '\n'), 1) << out;
   EXPECT_TRUE(absl::StrContains(out, "Socket closed; a server that requires client certificates "
                                      "(mTLS) closes the connection like this when none is "
-                                     "given: give --tls-cert and --tls-key)"))
+                                     "given: give --tls-cert and --tls-key (a server whose own "
+                                     "certificate cannot serve does the same: its log says "
+                                     "which))"))
       << out;
   out.clear();
   EXPECT_EQ(RunCommand(cli + " --tls-cert " + other + "/client.pem --tls-key " + other +

@@ -207,14 +207,15 @@ struct IntrinsicsFlags {
 // large frame) are refused once the backend has said its limit: they hold for every frame, and
 // each frame of the video was read, sent and failed on its own ("12 of 12 frames have no
 // depth").
-absl::Status WindowWithinLimit(cv::Size size, const Intrinsics& k, const BackendInfo& backend) {
+// `through_server`: the limit is the server's (--server given), not this command's.
+absl::Status WindowWithinLimit(cv::Size size, const Intrinsics& k, const BackendInfo& backend,
+                               bool through_server) {
   if (backend.max_frame_pixels <= 0) return absl::OkStatus();
   auto a = ComputeFovAlignment(size.width, size.height, k, backend.max_frame_pixels);
   if (a.ok() || !absl::IsResourceExhausted(a.status())) return absl::OkStatus();
   return absl::ResourceExhaustedError(absl::StrCat(
-      a.status().message(), backend.where == "in process"
-                                ? " (--max-frame-pixels raises it)"
-                                : " of the server (its --max-frame-pixels raises it)"));
+      a.status().message(), through_server ? " of the server (its --max-frame-pixels raises it)"
+                                           : " (--max-frame-pixels raises it)"));
 }
 
 // Which frames are read, and how long a stream may keep them waiting.
@@ -712,7 +713,7 @@ int RunVideo(const VideoFlags& f) {
   auto backend = StartBackend(f.backend);
   if (!backend.ok()) return Fail(backend.status());
   if (absl::Status st = WindowWithinLimit((*first)->image.size(), camera->intrinsics,
-                                          backend->second);
+                                          backend->second, !f.backend.server.empty());
       !st.ok()) {
     return Fail(st);
   }
@@ -1208,7 +1209,9 @@ int RunStereo(const StereoFlags& f) {
 
   auto backend = StartBackend(f.backend);
   if (!backend.ok()) return Fail(backend.status());
-  if (absl::Status st = WindowWithinLimit(eye, rectified, backend->second); !st.ok()) {
+  if (absl::Status st =
+          WindowWithinLimit(eye, rectified, backend->second, !f.backend.server.empty());
+      !st.ok()) {
     return Fail(st);
   }
   const double fps = pairs->fps() > 0 ? pairs->fps() / f.selection.selection.stride : 0;
