@@ -35,6 +35,7 @@ find_package(nlohmann_json 3.10 CONFIG REQUIRED)
 find_package(OpenEXR 3 CONFIG REQUIRED)
 # TLS files are parsed at start-up (core/credential_files.cc): gRPC's own OpenSSL.
 find_package(OpenSSL REQUIRED)
+find_package(ZLIB REQUIRED)  # PNG chunks' CRCs (core/image_decode.cc)
 
 # Torch's exported flags carry -D_GLIBCXX_USE_CXX11_ABI; keep them on torch users only.
 add_compile_options(-Wall -Wextra)

@@ -18,7 +18,7 @@ target_include_directories(sm4depth_imaging PUBLIC $<BUILD_INTERFACE:${PROJECT_S
 target_link_libraries(sm4depth_imaging
   PUBLIC absl::status absl::statusor absl::strings absl::str_format absl::span
          opencv_core opencv_imgproc opencv_imgcodecs
-  PRIVATE OpenEXR::OpenEXR OpenSSL::Crypto)
+  PRIVATE OpenEXR::OpenEXR OpenSSL::Crypto ZLIB::ZLIB)
 # OpenCV's own targets carry its include directory to programs on the installed library.
 target_include_directories(sm4depth_imaging SYSTEM PUBLIC $<BUILD_INTERFACE:${OpenCV_INCLUDE_DIRS}>)
 

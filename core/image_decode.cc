@@ -1,11 +1,16 @@
 #include "sm4depth/image_decode.h"
 
+#include <zlib.h>
+
+#include <algorithm>
 #include <cerrno>
 #include <cstring>
+#include <string>
 #include <vector>
 
 #include <opencv2/imgcodecs.hpp>
 
+#include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/escaping.h"
 #include "sm4depth/readable_file.h"
@@ -90,10 +95,34 @@ bool JpegHasEndMarker(absl::string_view bytes) {
   return false;
 }
 
-bool PngHasEndChunk(absl::string_view bytes) {
-  // IEND is the last chunk: length 0, "IEND", CRC. Allow a little trailing junk.
-  const size_t tail = std::min<size_t>(bytes.size(), 1024);
-  return bytes.substr(bytes.size() - tail).find("IEND") != absl::string_view::npos;
+// Every chunk up to IEND whole and with its CRC (bytes after IEND are left alone, as libpng
+// leaves them).
+// TRAP: libpng reports a damaged chunk through its default error handler, which prints
+// "libpng error: IDAT: CRC error" on stderr before OpenCV's imdecode fails: a second line
+// beside the CLI's one, and a raw line in the middle of the server's JSON log. Checked here
+// first, the damage is this frame's error alone. (The authors' loader, PIL, refuses such a
+// file too, ancillary chunks included.) zlib's crc32 costs about 1 ms for a 1080p PNG.
+absl::Status CheckPngChunks(absl::string_view bytes) {
+  const auto* d = reinterpret_cast<const unsigned char*>(bytes.data());
+  const size_t n = bytes.size();
+  size_t p = 8;  // after the signature
+  while (p + 12 <= n) {
+    const uint32_t len = Be32(d + p);
+    const std::string type(reinterpret_cast<const char*>(d + p + 4), 4);
+    if (!std::all_of(type.begin(), type.end(), absl::ascii_isalpha) || len > 0x7fffffffu) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("corrupt PNG: no chunk where one should start (byte ", p, ")"));
+    }
+    if (len > n - p - 12) break;  // cut short inside this chunk
+    const uLong crc = crc32(crc32(0L, Z_NULL, 0), d + p + 4, 4 + len);
+    if (crc != Be32(d + p + 8 + len)) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "corrupt PNG: its ", type, " chunk (byte ", p, ") fails its CRC check: damaged"));
+    }
+    if (type == "IEND") return absl::OkStatus();
+    p += 12 + len;
+  }
+  return absl::InvalidArgumentError("truncated PNG: no IEND chunk");
 }
 
 }  // namespace
@@ -161,8 +190,8 @@ absl::StatusOr<cv::Mat> DecodeImage(absl::string_view bytes, int64_t max_pixels,
   if (header->codec == ImageCodec::kJpeg && !JpegHasEndMarker(bytes)) {
     return absl::InvalidArgumentError("truncated JPEG: no end-of-image marker");
   }
-  if (header->codec == ImageCodec::kPng && !PngHasEndChunk(bytes)) {
-    return absl::InvalidArgumentError("truncated PNG: no IEND chunk");
+  if (header->codec == ImageCodec::kPng) {
+    if (absl::Status st = CheckPngChunks(bytes); !st.ok()) return st;
   }
   // TRAP: imdecode(buf, flags, dst) returns *dst untouched when the decoder cannot read the
   // header (OpenCV's imdecode_ gives up before Mat::create). With a reused buffer that is the

@@ -44,6 +44,7 @@ find_package(Protobuf REQUIRED)
 find_package(gRPC CONFIG REQUIRED)  # proto/CMakeLists.txt generates the gRPC stubs as well
 find_package(OpenEXR CONFIG REQUIRED)      # depth_encoding.cc's EXR files
 find_package(nlohmann_json CONFIG REQUIRED)  # the safetensors header (state_dict.cc)
+find_package(ZLIB REQUIRED)                 # PNG chunks' CRCs (image_decode.cc)
 
 add_compile_options(-Wall -Wextra)
 # Everything compiled here is instrumented, generated protobuf code included (its parser gives
@@ -72,7 +73,8 @@ target_include_directories(fuzz_imaging PUBLIC ${SM4DEPTH_ROOT}/include)
 target_include_directories(fuzz_imaging SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 target_link_libraries(fuzz_imaging
   PUBLIC absl::status absl::statusor absl::strings absl::str_format absl::span
-         opencv_core opencv_imgproc opencv_imgcodecs OpenEXR::OpenEXR nlohmann_json::nlohmann_json)
+         opencv_core opencv_imgproc opencv_imgcodecs OpenEXR::OpenEXR nlohmann_json::nlohmann_json
+         ZLIB::ZLIB)
 
 # The weight-file readers, with in_memory_file.cc in place of core/mapped_file.cc: the same
 # MappedFile class over an exactly sized heap copy of the fuzzer's input (see that file).

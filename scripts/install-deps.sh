@@ -21,7 +21,7 @@ packages="build-essential cmake ninja-build ccache pkg-config ca-certificates
   $torch libopencv-dev libavformat-dev
   libgrpc++-dev libprotobuf-dev protobuf-compiler protobuf-compiler-grpc libssl-dev
   libabsl-dev libspdlog-dev libfmt-dev libcli11-dev libmicrohttpd-dev frei0r-plugins-dev
-  nlohmann-json3-dev libopenexr-dev libjemalloc-dev libsleef-dev"
+  nlohmann-json3-dev libopenexr-dev libjemalloc-dev libsleef-dev zlib1g-dev"
 if [ "$deps" = all ]; then
   packages="$packages git libgtest-dev libgmock-dev libbenchmark-dev ffmpeg melt opencv-doc"
   # The fuzzers (scripts/fuzz.sh): clang with libFuzzer and the sanitizer runtimes; llvm-14

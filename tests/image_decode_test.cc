@@ -90,6 +90,26 @@ TEST(ImageDecode, RefusesTruncatedAndCorruptImages) {
             absl::StatusCode::kInvalidArgument);
 }
 
+// One damaged byte in a PNG's image data: this frame's error, said once, with nothing on stderr.
+// libpng's own handler printed "libpng error: IDAT: CRC error" there (a second line beside the
+// CLI's, a raw line in the server's JSON log). Bytes after IEND are left alone, as libpng does.
+TEST(ImageDecode, ADamagedPngChunkIsNamedWithNothingOnStderr) {
+  const std::string png = Encode(".png", Gradient(200, 150));
+  std::string damaged = png;
+  damaged[damaged.size() / 2] ^= 0x10;  // inside IDAT
+  ::testing::internal::CaptureStderr();
+  auto d = DecodeImage(damaged, kDefaultMaxFramePixels);
+  const std::string err = ::testing::internal::GetCapturedStderr();
+  EXPECT_EQ(d.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(d.status().message().find("corrupt PNG: its IDAT chunk"), std::string::npos)
+      << d.status();
+  EXPECT_NE(d.status().message().find("fails its CRC check"), std::string::npos) << d.status();
+  EXPECT_EQ(err, "");
+  auto trailing = DecodeImage(png + "trailing bytes", kDefaultMaxFramePixels);
+  ASSERT_TRUE(trailing.ok()) << trailing.status();
+  EXPECT_EQ(cv::norm(*trailing, Gradient(200, 150), cv::NORM_INF), 0);
+}
+
 TEST(ImageDecode, PixelLimitIsCheckedFromTheHeaderBeforeDecoding) {
   // A PNG whose IHDR claims 100000 x 100000 pixels followed by no data at all: refused from
   // the header (an allocation of 30 GB would be the alternative).
