@@ -1461,6 +1461,9 @@ TEST(StreamingCommands, BadArgumentsAndInputsGiveOneLineAndTheirExitCode) {
   const std::string dir = testing::MakeTempDir("video-bad");
   testing::WriteFileBytes(dir + "/not_a_video.avi", "hello, this is text");
   testing::WriteFileBytes(dir + "/nomatrix.yml", "%YAML:1.0\nimage_width: 640\n");
+  ASSERT_EQ(RunCommand("ffmpeg -v error -f lavfi -i sine=duration=0.2 " + dir + "/sound.wav",
+                       nullptr),
+            0);
   const std::string out = " --out " + dir + "/o --depth-exr";
   const std::string v = "video " + kVideo;
   struct Case {
@@ -1473,7 +1476,10 @@ TEST(StreamingCommands, BadArgumentsAndInputsGiveOneLineAndTheirExitCode) {
       {"video /nonexistent/clip.mp4 --fx 500 --fy 500 --random-weights tiny" + out, 2,
        "no such file"},
       {"video " + dir + "/not_a_video.avi --fx 500 --fy 500 --random-weights tiny" + out, 2,
-       "cannot open video"},
+       "cannot open video " + dir + "/not_a_video.avi: not a video FFmpeg can read"},
+      // (It said "not a video FFmpeg can read" too.)
+      {"video " + dir + "/sound.wav --fx 500 --fy 500 --random-weights tiny" + out, 2,
+       "cannot open video " + dir + "/sound.wav: it has sound but no video stream"},
       {"video " + dir + " --fx 500 --fy 500 --random-weights tiny" + out, 2,
        "is a directory (for its images give a pattern such as " + dir + "/%06d.png)"},
       {v + " --calib " + dir + "/nomatrix.yml --random-weights tiny" + out, 2, "no camera matrix"},

@@ -90,6 +90,21 @@ ContainerFacts ProbeContainer(const std::string& path) {
   return c;
 }
 
+// Why OpenCV could not open a file FFmpeg may still read: a sound file (.mp3, .wav, an .m4a)
+// was "not a video FFmpeg can read", which sent users to check their FFmpeg.
+std::string WhyNotAVideo(const std::string& path) {
+  std::string why = "not a video FFmpeg can read";
+  AVFormatContext* ctx = nullptr;
+  if (avformat_open_input(&ctx, path.c_str(), nullptr, nullptr) != 0) return why;
+  if (avformat_find_stream_info(ctx, nullptr) >= 0 && ctx->nb_streams > 0 &&
+      av_find_best_stream(ctx, AVMEDIA_TYPE_VIDEO, -1, -1, nullptr, 0) < 0) {
+    const bool audio = av_find_best_stream(ctx, AVMEDIA_TYPE_AUDIO, -1, -1, nullptr, 0) >= 0;
+    why = audio ? "it has sound but no video stream" : "it has no video stream";
+  }
+  avformat_close_input(&ctx);
+  return why;
+}
+
 class VideoSource : public FrameSource {
  public:
   static absl::StatusOr<std::unique_ptr<FrameSource>> OpenFile(const std::string& path) {
@@ -107,7 +122,7 @@ class VideoSource : public FrameSource {
     }
     if (!s->cap_.isOpened()) {
       return absl::InvalidArgumentError(
-          absl::StrCat("cannot open video ", path, ": not a video FFmpeg can read"));
+          absl::StrCat("cannot open video ", path, ": ", WhyNotAVideo(path)));
     }
     s->fps_ = s->cap_.get(cv::CAP_PROP_FPS);
     const double n = s->cap_.get(cv::CAP_PROP_FRAME_COUNT);
