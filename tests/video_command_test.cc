@@ -26,6 +26,7 @@
 #include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
 #include "absl/strings/strip.h"
@@ -1413,6 +1414,71 @@ TEST(VideoCommand, APercentInAFilesNameAndSequencesFromTwoToFour) {
   EXPECT_EQ(r.code, 2) << r.output;
   EXPECT_NE(r.output.find("no file for any first number from 0 to 4"), std::string::npos)
       << r.output;
+}
+
+// `image` through a server lost part-way: every input still has its CSV row, in order (those
+// never sent say why), and the run exits 1 saying the server was lost; one Ctrl-C while it is
+// gone still exits 130. Trap: of 201 inputs a lost server left about 50 rows (the rest, a bad
+// file among them, in neither the CSV nor the summary), and one Ctrl-C in the outage waited for
+// the reconnection to give up and exited 1.
+TEST(ImageCommand, AServerLostPartWayLeavesARowForEveryInputAndCtrlCIsStill130) {
+  const std::string dir = testing::MakeTempDir("image-lost");
+  const int kImages = 40;
+  ASSERT_EQ(RunCommand("mkdir -p " + dir + "/in", nullptr), 0);
+  for (int i = 0; i < kImages; ++i) {
+    cv::Mat frame(72, 96, CV_8UC3, cv::Scalar(5 * i, 90, 150));
+    ASSERT_TRUE(cv::imwrite(absl::StrFormat("%s/in/f%04d.png", dir, i), frame));
+  }
+  testing::WriteFileBytes(dir + "/in/f0030.png", "not a png");
+  for (const bool interrupt : {false, true}) {
+    testing::FakeBehaviour slow;
+    slow.network_ms = 100;
+    testing::FakeDepthServer server(slow);
+    const std::string out = dir + (interrupt ? "/int" : "/lost");
+    const std::string log = out + ".log";
+    const pid_t pid = testing::SpawnLogging(
+        {testing::BinaryDir() + "/sm4depth", "image", dir + "/in", "--fx", "90", "--fy", "90",
+         "--server", server.address(), "--connect-timeout", "3", "--window", "2", "--out", out,
+         "--depth-exr", "--frames-csv", out + ".csv"},
+        log);
+    ASSERT_GT(pid, 0);
+    ASSERT_TRUE(testing::WaitForCondition([&] { return List(out + "/depth").size() >= 3; },
+                                          std::chrono::seconds(60)))
+        << testing::ReadFileBytes(log);
+    server.Shutdown();
+    if (interrupt) {
+      std::this_thread::sleep_for(std::chrono::milliseconds(300));
+      ::kill(pid, SIGINT);
+    }
+    int status = 0;
+    const bool ended = testing::WaitForCondition(
+        [&] { return ::waitpid(pid, &status, WNOHANG) == pid; }, std::chrono::seconds(60));
+    if (!ended) {
+      ::kill(pid, SIGKILL);
+      ::waitpid(pid, &status, 0);
+    }
+    const std::string said = testing::ReadFileBytes(log);
+    ASSERT_TRUE(ended) << said;
+    ASSERT_TRUE(WIFEXITED(status)) << said;
+    EXPECT_EQ(WEXITSTATUS(status), interrupt ? 130 : 1) << said;
+    EXPECT_NE(said.find("sm4depth: lost the server at " + server.address()), std::string::npos)
+        << said;
+    EXPECT_EQ(said.find("interrupted: wrote") != std::string::npos, interrupt) << said;
+    const auto csv = ReadCsv(out + ".csv");
+    ASSERT_EQ(csv.size(), 1u + kImages) << testing::ReadFileBytes(out + ".csv");
+    int answered = 0, not_sent = 0;
+    for (int i = 0; i < kImages; ++i) {
+      const auto& row = csv[1 + static_cast<size_t>(i)];
+      ASSERT_GE(row.size(), 4u);
+      EXPECT_EQ(row[0], std::to_string(i)) << "in input order";
+      EXPECT_EQ(row[1], absl::StrFormat("f%04d", i));
+      if (row[3] == "ok") ++answered;
+      if (row.back().find("not sent: ") == 0) ++not_sent;
+    }
+    EXPECT_GE(answered, 3);
+    EXPECT_GT(not_sent, 0);
+    EXPECT_EQ(static_cast<int>(List(out + "/depth").size()), answered);
+  }
 }
 
 // A second Ctrl-C cancels at once also while the reading thread waits in Send for room in the

@@ -504,12 +504,18 @@ int Conclude(const RunOutcome& run, FrameOutputs& outputs, const std::string& ex
                                written == 1 ? "" : "s", dir, summary, run.seconds, fps, backend);
   if (!run.write_status.ok()) return Fail(run.write_status);
   if (!close.ok()) return Fail(close);
-  if (!run.session_status.ok()) return Fail(run.session_status);
+  // Interrupted, the exit is 130 even where the session then failed. TRAP: one Ctrl-C while
+  // the server was gone waited for the frames in flight until the reconnection gave up, and
+  // exited 1 with only "lost the server". The loss is still said, on its line.
   if (run.interrupted) {
+    if (!run.session_status.ok()) {
+      std::cerr << "sm4depth: " << run.session_status.message() << "\n";
+    }
     std::cerr << absl::StrFormat("sm4depth: interrupted: wrote %d frames (%d read and sent)\n",
                                  run.written, run.sent);
     return kExitInterrupted;
   }
+  if (!run.session_status.ok()) return Fail(run.session_status);
   if (!run.read_status.ok()) return Fail(run.read_status);
   const int64_t inputs = run.done + unsent.count;
   const DepthResult& f = run.first_failure;
@@ -559,6 +565,12 @@ class UnsentRows {
       first_index_ = index;
     }
     rows_.emplace(index, Row{std::move(why), timestamp_us});
+  }
+  // A row only: no line and not counted (the inputs a run that ended early never sent, under
+  // the one line that says why it ended).
+  void Note(int64_t index, absl::Status why) {
+    std::lock_guard<std::mutex> lock(mu_);
+    rows_.emplace(index, Row{std::move(why), 0});
   }
   absl::Status WriteBefore(int64_t index) {
     std::map<int64_t, Row> due;
@@ -889,7 +901,9 @@ int RunImage(ImageFlags f) {
   size_t at = 0;
   ProgressReporter progress("image", static_cast<int64_t>(f.images.size()));
   UnsentRows unsent(out, progress, [&](int64_t i) { return names[static_cast<size_t>(i)]; });
+  std::vector<char> has_row(f.images.size(), 0);  // answered, or noted as not sent
   auto fail_alone = [&](size_t i, absl::Status bad) {
+    has_row[i] = 1;
     unsent.Fail(static_cast<int64_t>(i), std::move(bad));
   };
   Producer next = [&]() -> absl::StatusOr<std::optional<FrameToSend>> {
@@ -928,6 +942,7 @@ int RunImage(ImageFlags f) {
     return std::optional<FrameToSend>();
   };
   Consumer consume = [&](const DepthResult& r) {
+    has_row[static_cast<size_t>(r.index)] = 1;
     if (absl::Status st = unsent.WriteBefore(r.index); !st.ok()) return st;
     return out.Write(r, names[static_cast<size_t>(r.index)]);
   };
@@ -946,6 +961,19 @@ int RunImage(ImageFlags f) {
   };
   RunOutcome run = RunSession(*backend->first, f.backend.Session(), next, consume, progress,
                               nullptr, refused);
+  // A run that ended early (a lost server, Ctrl-C) still gives every input its row: those it
+  // never sent say why. TRAP: of 201 inputs, a server lost part-way left about 50 rows, and
+  // the other inputs (a bad file among them) were in neither the CSV nor the summary.
+  const absl::Status ended = !run.session_status.ok()
+                                 ? run.session_status
+                                 : run.interrupted ? absl::CancelledError("interrupted")
+                                                   : run.read_status;
+  if (!ended.ok()) {
+    const absl::Status why(ended.code(), absl::StrCat("not sent: ", ended.message()));
+    for (size_t i = 0; i < has_row.size(); ++i) {
+      if (!has_row[i]) unsent.Note(static_cast<int64_t>(i), why);
+    }
+  }
   // The rows of those after the last answer (after a failed write, the CSV is not kept).
   if (run.write_status.ok()) {
     if (absl::Status st = unsent.WriteBefore(std::numeric_limits<int64_t>::max()); !st.ok()) {
