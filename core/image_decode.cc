@@ -100,8 +100,8 @@ bool JpegHasEndMarker(absl::string_view bytes) {
 // TRAP: libpng reports a damaged chunk through its default error handler, which prints
 // "libpng error: IDAT: CRC error" on stderr before OpenCV's imdecode fails: a second line
 // beside the CLI's one, and a raw line in the middle of the server's JSON log. Checked here
-// first, the damage is this frame's error alone. (The authors' loader, PIL, refuses such a
-// file too, ancillary chunks included.) zlib's crc32 takes about 0.6 ms for a 2.5 MB 1080p PNG.
+// first, the damage is this frame's error alone, ancillary chunks included (libpng would only
+// warn of those). zlib's crc32 takes about 0.6 ms for a 2.5 MB 1080p PNG.
 absl::Status CheckPngChunks(absl::string_view bytes) {
   const auto* d = reinterpret_cast<const unsigned char*>(bytes.data());
   const size_t n = bytes.size();
